@@ -1,0 +1,192 @@
+"""Stationary intervals of image tracks, in two forms that agree exactly.
+
+A track is ``positions`` float[T, 2] (image [x, y]) with ``valid`` bool[T] (False while
+the track is lost). Frame t is *linked* to t-1 when both are valid and
+``|p_t - p_{t-1}| <= still_px``. A stationary interval ("rest") is a maximal run of
+frames s..e (0-based, inclusive) in which every frame is valid and every frame after s
+is linked to its predecessor, with ``e - s + 1 >= min_len``.
+
+- Whole-trajectory form: :func:`stationary_intervals` (batched over any leading axes).
+- Streaming form: :func:`rest_init` / :func:`rest_update` / :func:`rest_view`, a small
+  state carried through ``lax.scan`` in the closed loop, one control step at a time.
+
+Why fixed point: interval means are sums of positions. Both forms accumulate positions
+quantised to 1/``QUANT`` px in int32, so they produce bit-identical means, independent
+of summation order (prefix sums in one form, a running sum in the other); int32
+wrap-around keeps prefix-sum differences exact. Positions are clipped to
++-``CLIP_PX``; a rest may then last up to 2**31 / (QUANT * CLIP_PX) = 4096 frames.
+The quantisation error of a mean is below 1 / (2 * QUANT) px.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+QUANT = 256
+CLIP_PX = 2048.0
+MAX_REST_FRAMES = 4096
+
+
+@struct.dataclass
+class Intervals:
+    """Stationary intervals of one or many tracks (leading axes ``...``).
+
+    start, end: int32[..., R] 0-based inclusive frame indices, -1 in unused slots.
+    mean: float32[..., R, 2] mean [x, y] over start..end (0 in unused slots).
+    count: int32[...] intervals found; may exceed R, only the first R are stored.
+    """
+    start: jax.Array
+    end: jax.Array
+    mean: jax.Array
+    count: jax.Array
+
+    @property
+    def mask(self) -> jax.Array:
+        """bool[..., R]: slot holds an interval."""
+        return self.start >= 0
+
+
+def _quantise(positions):
+    p = jnp.clip(jnp.asarray(positions, jnp.float32), -CLIP_PX, CLIP_PX)
+    return jnp.round(p * QUANT).astype(jnp.int32)
+
+
+def _check(positions, valid, still_px, min_len, max_intervals):
+    if positions.ndim < 2 or positions.shape[-1] != 2:
+        raise ValueError(f"positions: expected float[..., T, 2], got shape {positions.shape}")
+    if valid.shape != positions.shape[:-1]:
+        raise ValueError(f"valid: expected shape {positions.shape[:-1]} (positions without its last "
+                         f"axis), got {valid.shape}")
+    if not (isinstance(min_len, int) and min_len >= 1):
+        raise ValueError(f"min_len: expected an int >= 1, got {min_len!r}")
+    if not (isinstance(max_intervals, int) and max_intervals >= 1):
+        raise ValueError(f"max_intervals: expected an int >= 1, got {max_intervals!r}")
+    if not float(still_px) >= 0:
+        raise ValueError(f"still_px: expected a number >= 0, got {still_px!r}")
+
+
+def stationary_intervals(positions, valid, *, still_px: float, min_len: int, max_intervals: int) -> Intervals:
+    """Whole-trajectory stationary intervals; see the module docstring.
+
+    positions float[..., T, 2], valid bool[..., T]; jittable (the keyword arguments are
+    static: bind them with functools.partial before ``jit``), static output shapes.
+    """
+    positions = jnp.asarray(positions)
+    valid = jnp.asarray(valid, bool)
+    _check(positions, valid, still_px, min_len, max_intervals)
+    lead = valid.shape[:-1]
+    T = valid.shape[-1]
+    flat_p = positions.reshape((-1, T, 2))
+    flat_v = valid.reshape((-1, T))
+    out = jax.vmap(lambda p, v: _intervals_1(p, v, float(still_px), min_len, max_intervals))(flat_p, flat_v)
+    return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
+
+
+def _intervals_1(p, v, still_px, min_len, R) -> Intervals:
+    """One track: p float[T, 2], v bool[T]. Only forward scans and R binary searches."""
+    T = v.shape[0]
+    t = jnp.arange(T, dtype=jnp.int32)
+    step = jnp.sum(jnp.square(p[1:] - p[:-1]), axis=-1)
+    linked = jnp.concatenate([jnp.zeros(1, bool), v[1:] & v[:-1] & (step <= still_px * still_px)])
+    is_start = v & ~linked
+    is_end = v & ~jnp.concatenate([linked[1:], jnp.zeros(1, bool)])
+    run_start = jax.lax.cummax(jnp.where(is_start, t, -1))
+    q_end = is_end & (t - run_start + 1 >= min_len)
+    cs = jnp.cumsum(q_end.astype(jnp.int32))
+    count = cs[-1]
+    slots = jnp.arange(R, dtype=jnp.int32)
+    e = jnp.searchsorted(cs, slots + 1, side="left").astype(jnp.int32)   # T where slot unused
+    used = slots < count
+    e_safe = jnp.minimum(e, T - 1)
+    s = run_start[e_safe]
+    # int32 prefix sums of quantised positions (wrap-around keeps differences exact)
+    P = jnp.cumsum(jnp.where(v[:, None], _quantise(p), 0), axis=0)
+    P0 = jnp.concatenate([jnp.zeros((1, 2), jnp.int32), P], axis=0)           # P0[k] = sum of frames < k
+    total = P0[e_safe + 1] - P0[jnp.maximum(s, 0)]
+    n = (e_safe - s + 1).astype(jnp.float32)
+    mean = total.astype(jnp.float32) / (n[:, None] * QUANT)
+    return Intervals(start=jnp.where(used, s, -1), end=jnp.where(used, e_safe, -1),
+                     mean=jnp.where(used[:, None], mean, 0.0), count=count)
+
+
+# --- streaming form -------------------------------------------------------------------
+
+@struct.dataclass
+class RestState:
+    """Streaming state of one track (vmap it over objects and episodes).
+
+    t: frames seen so far; prev_pos/prev_valid: the last frame; run_*: the open run of
+    linked valid frames (run_len 0 when none); closed: the intervals closed so far.
+    """
+    t: jax.Array
+    prev_pos: jax.Array
+    prev_valid: jax.Array
+    run_start: jax.Array
+    run_len: jax.Array
+    run_sum: jax.Array
+    closed: Intervals
+
+
+def rest_init(max_intervals: int) -> RestState:
+    """Empty state for one track with capacity ``max_intervals`` rests."""
+    R = max_intervals
+    i0 = jnp.zeros((), jnp.int32)
+    return RestState(t=i0, prev_pos=jnp.zeros(2, jnp.float32), prev_valid=jnp.zeros((), bool),
+                     run_start=jnp.full((), -1, jnp.int32), run_len=i0, run_sum=jnp.zeros(2, jnp.int32),
+                     closed=Intervals(start=jnp.full(R, -1, jnp.int32), end=jnp.full(R, -1, jnp.int32),
+                                      mean=jnp.zeros((R, 2), jnp.float32), count=i0))
+
+
+def _append(iv: Intervals, write, start, end, total, n) -> Intervals:
+    """Write one interval into slot ``iv.count`` when ``write`` (and a slot is free)."""
+    R = iv.start.shape[-1]
+    hit = write & (jnp.arange(R) == iv.count)
+    mean = total.astype(jnp.float32) / (jnp.maximum(n, 1).astype(jnp.float32) * QUANT)
+    return Intervals(start=jnp.where(hit, start, iv.start), end=jnp.where(hit, end, iv.end),
+                     mean=jnp.where(hit[:, None], mean, iv.mean), count=iv.count + write.astype(jnp.int32))
+
+
+def rest_update(state: RestState, position, valid, *, still_px: float, min_len: int) -> RestState:
+    """Consume one frame (position float[2], valid bool[]) of one track."""
+    position = jnp.asarray(position, jnp.float32)
+    valid = jnp.asarray(valid, bool)
+    d2 = jnp.sum(jnp.square(position - state.prev_pos))
+    linked = valid & state.prev_valid & (d2 <= still_px * still_px)
+    closing = ~linked & (state.run_len >= min_len)
+    closed = _append(state.closed, closing, state.run_start, state.t - 1, state.run_sum, state.run_len)
+    q = jnp.where(valid, _quantise(position), 0)
+    return RestState(
+        t=state.t + 1, prev_pos=position, prev_valid=valid,
+        run_start=jnp.where(linked, state.run_start, jnp.where(valid, state.t, -1)),
+        run_len=jnp.where(linked, state.run_len + 1, valid.astype(jnp.int32)),
+        run_sum=jnp.where(linked, state.run_sum + q, q),
+        closed=closed)
+
+
+def rest_view(state: RestState, *, min_len: int) -> Intervals:
+    """The intervals of the frames seen so far, the open run included when long enough."""
+    open_ok = state.run_len >= min_len
+    return _append(state.closed, open_ok, state.run_start, state.t - 1, state.run_sum, state.run_len)
+
+
+def stream_intervals(positions, valid, *, still_px: float, min_len: int, max_intervals: int) -> Intervals:
+    """The streaming form run over whole tracks with ``lax.scan`` (for tests and offline use);
+    equals :func:`stationary_intervals` exactly."""
+    positions = jnp.asarray(positions, jnp.float32)
+    valid = jnp.asarray(valid, bool)
+    _check(positions, valid, still_px, min_len, max_intervals)
+    lead = valid.shape[:-1]
+    T = valid.shape[-1]
+    flat_p = jnp.moveaxis(positions.reshape((-1, T, 2)), 1, 0)
+    flat_v = jnp.moveaxis(valid.reshape((-1, T)), 1, 0)
+    B = flat_v.shape[1]
+    init = jax.vmap(lambda _: rest_init(max_intervals))(jnp.arange(B))
+    upd = jax.vmap(lambda s, p, v: rest_update(s, p, v, still_px=float(still_px), min_len=min_len))
+
+    def body(s, pv):
+        return upd(s, *pv), None
+
+    final, _ = jax.lax.scan(body, init, (flat_p, flat_v))
+    out = jax.vmap(lambda s: rest_view(s, min_len=min_len))(final)
+    return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)

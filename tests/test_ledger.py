@@ -1,0 +1,204 @@
+"""Stationary intervals and co-location queries against plain NumPy references."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from ledger_jax.ledger import (Intervals, colocated, covered_by, nth_target, placement_counts,
+                               stationary_intervals, stream_intervals)
+
+STILL, MIN_LEN, R = 1.5, 3, 4
+
+
+# --- NumPy references (loops, float64) -------------------------------------------------
+
+def ref_intervals(p, v, still_px, min_len):
+    """All intervals of one track as a list of (s, e, mean[2])."""
+    out, s = [], None
+    T = len(v)
+    for t in range(T + 1):
+        linked = (t < T and t > 0 and v[t] and v[t - 1]
+                  and np.hypot(*(p[t].astype(np.float64) - p[t - 1])) <= still_px)
+        if s is not None and not linked:
+            if t - s >= min_len:
+                out.append((s, t - 1, p[s:t].astype(np.float64).mean(axis=0)))
+            s = None
+        if t < T and v[t] and not linked:
+            s = t
+    return out
+
+
+def ref_placements(rests, near):
+    """counts[j][i] by the queries module's definition, from lists of rests per object."""
+    N = len(rests)
+    c = np.zeros((N, N), int)
+    for j in range(N):
+        for i in range(N):
+            if i == j:
+                continue
+            for r, (_, ej, mj) in enumerate(rests[j]):
+                if r >= 1 and any(np.hypot(*(mj - mi)) < near and si <= ej for si, _, mi in rests[i]):
+                    c[j, i] += 1
+    return c
+
+
+def assert_matches_ref(iv, p, v, R):
+    ref = ref_intervals(p, v, STILL, MIN_LEN)
+    assert int(iv.count) == len(ref)
+    for k in range(R):
+        if k < len(ref):
+            s, e, m = ref[k]
+            assert (int(iv.start[k]), int(iv.end[k])) == (s, e)
+            np.testing.assert_allclose(np.asarray(iv.mean[k]), m, atol=2e-3)
+        else:
+            assert int(iv.start[k]) == -1 and int(iv.end[k]) == -1
+
+
+# --- track generator --------------------------------------------------------------------
+
+@st.composite
+def tracks(draw, max_T=40):
+    """Piecewise rests (with sub-threshold jitter) joined by moves, with lost stretches."""
+    T = draw(st.integers(1, max_T))
+    seed = draw(st.integers(0, 2 ** 31 - 1))
+    rng = np.random.default_rng(seed)
+    p = np.zeros((T, 2), np.float32)
+    cur = rng.uniform(0, 256, 2)
+    for t in range(T):
+        u = rng.uniform()
+        if u < 0.12:
+            cur = rng.uniform(0, 256, 2)                      # jump: breaks the link
+        elif u < 0.2:
+            cur = cur + rng.normal(0, 2.0, 2)                  # drift near the threshold
+        p[t] = cur + rng.uniform(-0.5, 0.5, 2) * draw(st.sampled_from([0.0, 1.0]))
+    mode = draw(st.sampled_from(["gaps", "never", "always"]))
+    v = {"gaps": rng.uniform(size=T) > 0.15, "never": np.zeros(T, bool), "always": np.ones(T, bool)}[mode]
+    return p.astype(np.float32), v
+
+
+_whole = jax.jit(functools.partial(stationary_intervals, still_px=STILL, min_len=MIN_LEN, max_intervals=R))
+_stream = jax.jit(functools.partial(stream_intervals, still_px=STILL, min_len=MIN_LEN, max_intervals=R))
+
+
+def _pad(p, v, T=40):
+    """Pad to a fixed length with invalid frames (one compile for all examples)."""
+    P = np.zeros((T, 2), np.float32)
+    V = np.zeros(T, bool)
+    P[:len(v)], V[:len(v)] = p, v
+    return P, V
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(tracks())
+def test_intervals_match_numpy_and_streaming(track):
+    p, v = _pad(*track)
+    whole, stream = _whole(p, v), _stream(p, v)
+    assert_matches_ref(whole, p, v, R)
+    for a, b in zip(jax.tree_util.tree_leaves(whole), jax.tree_util.tree_leaves(stream)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))   # bit-identical
+
+
+def test_edge_cases():
+    # never visible
+    iv = stationary_intervals(np.zeros((5, 2)), np.zeros(5, bool), still_px=1.0, min_len=1, max_intervals=2)
+    assert int(iv.count) == 0 and np.all(np.asarray(iv.start) == -1)
+    # one frame
+    iv = stationary_intervals(np.array([[3.0, 4.0]]), np.ones(1, bool), still_px=1.0, min_len=1, max_intervals=2)
+    assert (int(iv.count), int(iv.start[0]), int(iv.end[0])) == (1, 0, 0)
+    np.testing.assert_allclose(np.asarray(iv.mean[0]), [3.0, 4.0], atol=1e-3)
+    iv = stationary_intervals(np.array([[3.0, 4.0]]), np.ones(1, bool), still_px=1.0, min_len=2, max_intervals=2)
+    assert int(iv.count) == 0
+    # still all episode
+    p = np.tile([[120.25, 93.5]], (1500, 1)).astype(np.float32)
+    iv = stationary_intervals(p, np.ones(1500, bool), still_px=1.0, min_len=5, max_intervals=3)
+    assert (int(iv.count), int(iv.start[0]), int(iv.end[0])) == (1, 0, 1499)
+    np.testing.assert_allclose(np.asarray(iv.mean[0]), [120.25, 93.5], atol=1e-3)
+    # overflow: count exceeds capacity, first R kept in order of start
+    p = np.repeat(np.arange(6, dtype=np.float32)[:, None] * 10, 3, axis=0)[:, [0, 0]]
+    iv = stationary_intervals(p, np.ones(18, bool), still_px=1.0, min_len=3, max_intervals=4)
+    assert int(iv.count) == 6 and list(np.asarray(iv.start)) == [0, 3, 6, 9]
+    # exactly still_px apart links; just over does not
+    p = np.array([[0, 0], [1.0, 0], [2.0, 0], [3.01, 0]], np.float32)
+    iv = stationary_intervals(p, np.ones(4, bool), still_px=1.0, min_len=1, max_intervals=3)
+    assert list(np.asarray(iv.end)) == [2, 3, -1]
+
+
+def test_batched_leading_axes_match_per_track():
+    rng = np.random.default_rng(0)
+    p = np.round(rng.uniform(0, 4, (2, 3, 40, 2)) / 2) * 2          # coarse values: many rests
+    v = rng.uniform(size=(2, 3, 40)) > 0.1
+    iv = _whole(p.astype(np.float32), v)
+    assert iv.start.shape == (2, 3, R) and iv.mean.shape == (2, 3, R, 2) and iv.count.shape == (2, 3)
+    for a in range(2):
+        for b in range(3):
+            sub = jax.tree_util.tree_map(lambda x: x[a, b], iv)
+            assert_matches_ref(sub, p[a, b].astype(np.float32), v[a, b], R)
+
+
+def test_bad_input_names_field():
+    with pytest.raises(ValueError, match="valid"):
+        stationary_intervals(np.zeros((4, 2)), np.zeros(5, bool), still_px=1, min_len=1, max_intervals=1)
+    with pytest.raises(ValueError, match="positions"):
+        stationary_intervals(np.zeros((4, 3)), np.zeros(4, bool), still_px=1, min_len=1, max_intervals=1)
+    with pytest.raises(ValueError, match="min_len"):
+        stationary_intervals(np.zeros((4, 2)), np.zeros(4, bool), still_px=1, min_len=0, max_intervals=1)
+
+
+def test_colocated_is_strict():
+    assert bool(colocated([0.0, 0.0], [3.0, 4.0], 5.0001))
+    assert not bool(colocated([0.0, 0.0], [3.0, 4.0], 5.0))
+    np.testing.assert_array_equal(np.asarray(colocated(np.zeros((3, 2)), np.array([[1, 0], [0, 2], [0, 3]]), 2.5)),
+                                  [True, True, False])
+
+
+def _ivs(rests, R=4):
+    N = len(rests)
+    s = -np.ones((N, R), np.int32)
+    e = -np.ones((N, R), np.int32)
+    m = np.zeros((N, R, 2), np.float32)
+    for j, rs in enumerate(rests):
+        for k, (a, b, mu) in enumerate(rs):
+            s[j, k], e[j, k], m[j, k] = a, b, mu
+    return Intervals(start=jnp.asarray(s), end=jnp.asarray(e), mean=jnp.asarray(m),
+                     count=jnp.asarray([len(r) for r in rests], jnp.int32))
+
+
+def test_placements_place_order_scenario():
+    """A cube (0) placed on target 1, then target 3, then target 1 again; target 2 never."""
+    t1, t2, t3 = (50.0, 50.0), (100.0, 50.0), (150.0, 50.0)
+    cube = [(0, 9, (20.0, 80.0)), (20, 29, (51.0, 49.0)), (40, 49, (149.0, 52.0)), (60, 99, (52.0, 50.0))]
+    rests = [cube, [(0, 99, t1)], [(0, 99, t2)], [(0, 99, t3)]]
+    iv = _ivs(rests)
+    counts = np.asarray(placement_counts(iv, 5.0))
+    np.testing.assert_array_equal(counts, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 5.0))
+    assert counts[0, 1] == 2 and counts[0, 3] == 1 and counts[0, 2] == 0
+    ref = iv.mean[:, 0]
+    cand = jnp.array([False, True, True, True])
+    cube_iv = jax.tree_util.tree_map(lambda a: a[0], iv)
+    assert [int(nth_target(cube_iv, ref, cand, 5.0, n)) for n in (0, 1, 2, 3, -1, -2, -4)] == [1, 3, 1, -1, 1, 3, -1]
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1))
+def test_placement_counts_random(seed):
+    rng = np.random.default_rng(seed)
+    rests = []
+    for _ in range(4):
+        k = rng.integers(0, 5)
+        starts = np.sort(rng.choice(100, k, replace=False))
+        rests.append([(int(s), int(s) + 3, rng.integers(0, 4, 2) * 6.0) for s in starts])
+    got = np.asarray(placement_counts(_ivs(rests, R=4), 7.0))
+    np.testing.assert_array_equal(got, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 7.0))
+
+
+def test_covered_by():
+    pos = np.array([[10, 10], [11, 10], [80, 80], [10, 12]], np.float32)
+    cov = np.array([5, -1, 7, -1])
+    got = np.asarray(covered_by(cov, pos, 4.0))
+    want = np.zeros((4, 4), bool)
+    want[0, 1] = want[0, 3] = True         # 0 covered, 1 and 3 sit on it; 2 covered but nothing there
+    np.testing.assert_array_equal(got, want)

@@ -1,0 +1,194 @@
+"""Sweep configuration: one frozen dataclass, loaded from TOML/JSON files and CLI flags.
+
+Host code. Every field can be set in a config file under ``configs/`` or with the
+matching ``--flag`` (underscores become dashes). Unknown fields, unknown names and
+bad values raise ``ConfigError`` naming the field and suggesting the closest valid one.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import json
+import os
+from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    tomllib = None  # type: ignore
+
+CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+
+SUITES = ("Counting", "Permanence", "Reference", "Imitation")
+SPLITS = ("train", "val", "test")
+BACKENDS = ("auto", "cpu", "mjx")
+DECISION_LOOPS = ("once", "redecide", "carry")
+POLICIES = ("scripted", "pi05")
+
+
+class ConfigError(ValueError):
+    """A configuration field or value is invalid; the message names it."""
+
+
+def suggest(name: str, valid: Iterable[str]) -> str:
+    valid = list(valid)
+    close = difflib.get_close_matches(name, valid, n=1, cutoff=0.4)
+    return f"; did you mean {close[0]!r}?" if close else ""
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """What a sweep runs. Defaults are the embedded CPU smoke run."""
+    tasks: Tuple[str, ...] = ("all",)
+    split: str = "test"
+    episodes: int = 2
+    seeds: Tuple[int, ...] = (7,)
+    planner: str = "ledger"
+    policy: str = "scripted"
+    checkpoint: Optional[str] = None
+    backend: str = "auto"
+    batch: int = 16
+    decision_loop: str = "carry"
+    out: str = "runs/smoke"
+    resume: bool = False
+    videos: int = 0
+    chunk: int = 25
+    max_reprompts: int = 2
+    planner_model: Optional[str] = None
+    planner_base_url: Optional[str] = None
+    planner_concurrency: int = 16
+    planner_timeout_s: float = 60.0
+    planner_cache: Optional[str] = None
+    episode_offset: int = 0
+    name: str = "smoke"
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["tasks"] = list(self.tasks)
+        d["seeds"] = list(self.seeds)
+        return d
+
+
+FIELDS = {f.name: f for f in dataclasses.fields(SweepConfig)}
+
+
+def _coerce(name: str, value: Any) -> Any:
+    """Convert a raw value (from TOML/JSON or a CLI string) to the field's type."""
+    default = FIELDS[name].default
+    try:
+        if name in ("tasks",):
+            if isinstance(value, str):
+                value = [v for v in value.replace(",", " ").split() if v]
+            return tuple(str(v) for v in value)
+        if name == "seeds":
+            if isinstance(value, (int, str)):
+                value = [v for v in str(value).replace(",", " ").split() if v]
+            return tuple(int(v) for v in value)
+        if isinstance(default, bool):
+            if isinstance(value, str):
+                if value.lower() in ("1", "true", "yes", "on"):
+                    return True
+                if value.lower() in ("0", "false", "no", "off"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if isinstance(default, int):
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError(value)
+            return int(value)
+        if isinstance(default, float):
+            return float(value)
+        return None if value is None else str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"field {name!r}: cannot use {value!r} (expected {type(default).__name__}"
+                          f"{' list' if name in ('tasks', 'seeds') else ''})") from None
+
+
+def from_mapping(data: Mapping[str, Any], base: Optional[SweepConfig] = None, source: str = "config") -> SweepConfig:
+    base = base or SweepConfig()
+    updates = {}
+    for key, value in data.items():
+        k = key.replace("-", "_")
+        if k not in FIELDS:
+            raise ConfigError(f"{source}: unknown field {key!r}{suggest(k, FIELDS)} "
+                              f"(valid: {', '.join(sorted(FIELDS))})")
+        updates[k] = _coerce(k, value)
+    cfg = dataclasses.replace(base, **updates)
+    validate(cfg)
+    return cfg
+
+
+def named_config_path(name: str) -> str:
+    return os.path.join(CONFIG_DIR, f"{name}.toml")
+
+
+def available_configs() -> Tuple[str, ...]:
+    if not os.path.isdir(CONFIG_DIR):
+        return ()
+    return tuple(sorted(f[:-5] for f in os.listdir(CONFIG_DIR) if f.endswith(".toml")))
+
+
+def load_file(path_or_name: str, base: Optional[SweepConfig] = None) -> SweepConfig:
+    """Load a config file (TOML or JSON), or a shipped config by name (``smoke``, ``paper``...)."""
+    path = path_or_name
+    if not os.path.exists(path):
+        named = named_config_path(path_or_name)
+        if os.path.exists(named):
+            path = named
+        else:
+            raise ConfigError(f"config {path_or_name!r} not found (no such file, and no shipped config of that "
+                              f"name{suggest(path_or_name, available_configs())}; shipped: "
+                              f"{', '.join(available_configs())})")
+    with open(path, "rb") as f:
+        raw = f.read()
+    try:
+        if path.endswith(".json"):
+            data = json.loads(raw)
+        else:
+            data = tomllib.loads(raw.decode())
+    except Exception as e:  # noqa: BLE001 - any parse error becomes a ConfigError naming the file
+        raise ConfigError(f"config file {path}: cannot parse: {e}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path}: top level must be a table of fields")
+    return from_mapping(data, base, source=f"config file {path}")
+
+
+def validate(cfg: SweepConfig) -> None:
+    def choice(field: str, value: str, valid: Sequence[str]):
+        if value not in valid:
+            raise ConfigError(f"field {field!r}: unknown value {value!r}{suggest(value, valid)} "
+                              f"(valid: {', '.join(valid)})")
+
+    choice("split", cfg.split, SPLITS)
+    choice("backend", cfg.backend, BACKENDS)
+    choice("decision_loop", cfg.decision_loop, DECISION_LOOPS)
+    for field in ("episodes", "batch", "chunk"):
+        if getattr(cfg, field) < 1:
+            raise ConfigError(f"field {field!r}: must be >= 1, got {getattr(cfg, field)}")
+    for field in ("videos", "max_reprompts", "episode_offset"):
+        if getattr(cfg, field) < 0:
+            raise ConfigError(f"field {field!r}: must be >= 0, got {getattr(cfg, field)}")
+    if not cfg.seeds:
+        raise ConfigError("field 'seeds': needs at least one seed")
+    if not cfg.tasks:
+        raise ConfigError("field 'tasks': needs at least one task, suite name or 'all'")
+
+
+def resolve_tasks(names: Sequence[str], registry: Mapping[str, Any]) -> Tuple[str, ...]:
+    """Expand 'all' and suite names into task names, in registry order; unknown names raise."""
+    order = list(registry)
+    out = []
+    for n in names:
+        if n.lower() == "all":
+            out.extend(order)
+        elif n in SUITES or n.capitalize() in SUITES:
+            suite = n if n in SUITES else n.capitalize()
+            out.extend(t for t in order if getattr(registry[t], "suite", None) == suite)
+        elif n in registry:
+            out.append(n)
+        else:
+            valid = order + list(SUITES) + ["all"]
+            raise ConfigError(f"field 'tasks': unknown task {n!r}{suggest(n, valid)} "
+                              f"(valid: {', '.join(valid)})")
+    seen = set()
+    return tuple(t for t in out if not (t in seen or seen.add(t)))

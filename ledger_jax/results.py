@@ -1,0 +1,274 @@
+"""Sweep outputs: episodes.jsonl (source of truth), results.json, table.md, variance.md, summary.png.
+
+Host code. ``episodes.jsonl`` is appended one flushed+fsynced line per finished episode, so
+an interrupted sweep loses nothing finished and ``--resume`` skips those episodes. The other
+files are derived from it and written atomically (temp file + ``os.replace``), so a kill never
+leaves a half-written results file.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+import warnings
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
+
+SUITE_ORDER = ("Counting", "Permanence", "Reference", "Imitation")
+# Paper table column order (Table 1 of the Ledger paper).
+TASK_ORDER = (
+    "BinFill", "PickXtimes", "SwingXtimes", "StopCube",
+    "VideoUnmask", "ButtonUnmask", "VideoUnmaskSwap", "ButtonUnmaskSwap",
+    "PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder",
+    "MoveCube", "InsertPeg", "PatternLock", "RouteStick",
+)
+SHORT = {
+    "BinFill": "Bin Fill", "PickXtimes": "Pick Xtimes", "SwingXtimes": "Swing Xtimes", "StopCube": "Stop Cube",
+    "VideoUnmask": "Video Umsk", "ButtonUnmask": "Button Umsk", "VideoUnmaskSwap": "Video UmskS",
+    "ButtonUnmaskSwap": "Button UmskS", "PickHighlight": "Pick HighL", "VideoRepick": "Video Repick",
+    "VideoPlaceButton": "Video PlcBtn", "VideoPlaceOrder": "Video PlcOrd", "MoveCube": "Move Cube",
+    "InsertPeg": "Insert Peg", "PatternLock": "Pattern Lock", "RouteStick": "Route Stick",
+}
+
+
+def episode_key(rec: Mapping[str, Any]) -> Tuple[str, str, int, int]:
+    return (rec["task"], rec["split"], int(rec["seed"]), int(rec["index"]))
+
+
+# ----------------------------------------------------------------------------- episodes.jsonl
+def append_episode(path: str, rec: Mapping[str, Any]) -> None:
+    line = json.dumps(rec, sort_keys=True, default=_json_default)
+    with open(path, "a", encoding="utf-8") as f:
+        f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def read_episodes(path: str) -> List[Dict[str, Any]]:
+    """All complete episode records; a torn last line (killed mid-write) is skipped with a warning."""
+    if not os.path.exists(path):
+        return []
+    out, bad = [], 0
+    with open(path, encoding="utf-8") as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                bad += 1
+    if bad:
+        warnings.warn(f"{path}: skipped {bad} unreadable line(s) (an interrupted write); those episodes re-run")
+    # Keep the last record per key (a resumed episode never duplicates a result).
+    dedup: Dict[Tuple, Dict[str, Any]] = {}
+    for r in out:
+        dedup[episode_key(r)] = r
+    return list(dedup.values())
+
+
+def _json_default(o):
+    try:
+        import numpy as np
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def atomic_write(path: str, text: str | bytes) -> None:
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix="." + os.path.basename(path), suffix=".tmp")
+    mode = "wb" if isinstance(text, bytes) else "w"
+    try:
+        with os.fdopen(fd, mode) as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+# ----------------------------------------------------------------------------- aggregation
+def _mean(xs: Sequence[float]) -> float:
+    return float(sum(xs) / len(xs)) if xs else float("nan")
+
+
+def _std(xs: Sequence[float]) -> float:
+    """Population standard deviation over seeds (0 for one seed)."""
+    if len(xs) < 2:
+        return 0.0
+    m = _mean(xs)
+    return float(math.sqrt(sum((x - m) ** 2 for x in xs) / len(xs)))
+
+
+def binomial_stderr(p: float, n: int) -> float:
+    return float(math.sqrt(p * (1 - p) / n)) if n else float("nan")
+
+
+def aggregate(records: Iterable[Mapping[str, Any]], suites: Mapping[str, str],
+              metadata: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """results.json content from episode records. ``suites`` maps task -> suite name."""
+    by_task: Dict[str, List[Mapping[str, Any]]] = {}
+    for r in records:
+        by_task.setdefault(r["task"], []).append(r)
+    ordered = [t for t in TASK_ORDER if t in by_task] + sorted(t for t in by_task if t not in TASK_ORDER)
+    tasks: Dict[str, Any] = {}
+    seeds = sorted({int(r["seed"]) for rs in by_task.values() for r in rs})
+    for t in ordered:
+        rs = by_task[t]
+        n = len(rs)
+        succ = [1.0 if r["status"] == "success" else 0.0 for r in rs]
+        p = _mean(succ)
+        per_seed = {}
+        for s in seeds:
+            ss = [1.0 if r["status"] == "success" else 0.0 for r in rs if int(r["seed"]) == s]
+            if ss:
+                per_seed[str(s)] = {"success_rate": _mean(ss), "episodes": len(ss)}
+        statuses: Dict[str, int] = {}
+        reasons: Dict[str, int] = {}
+        for r in rs:
+            statuses[r["status"]] = statuses.get(r["status"], 0) + 1
+            if r.get("reason"):
+                reasons[r["reason"]] = reasons.get(r["reason"], 0) + 1
+        tasks[t] = {
+            "suite": suites.get(t),
+            "success_rate": p,
+            "episodes": n,
+            "stderr": binomial_stderr(p, n),
+            "per_seed": per_seed,
+            "statuses": statuses,
+            "reasons": reasons,
+            "planner_calls_per_episode": _mean([float(r.get("planner_calls", 0)) for r in rs]),
+            "decisions_per_episode": _mean([float(len(r.get("decisions", []))) for r in rs]),
+            "privileged_episodes": sum(1 for r in rs if r.get("privileged_steps", 0) > 0),
+            "mean_steps": _mean([float(r.get("steps", 0)) for r in rs]),
+        }
+    suite_means = {}
+    for s in SUITE_ORDER:
+        vals = [tasks[t]["success_rate"] for t in tasks if tasks[t]["suite"] == s]
+        if vals:
+            suite_means[s] = _mean(vals)
+    # Per-seed suite means and averages (the paper's seed-variance table).
+    per_seed_suites: Dict[str, Dict[str, float]] = {}
+    for s in seeds:
+        row = {}
+        for suite in SUITE_ORDER:
+            vals = [tasks[t]["per_seed"][str(s)]["success_rate"] for t in tasks
+                    if tasks[t]["suite"] == suite and str(s) in tasks[t]["per_seed"]]
+            if vals:
+                row[suite] = _mean(vals)
+        allv = [tasks[t]["per_seed"][str(s)]["success_rate"] for t in tasks if str(s) in tasks[t]["per_seed"]]
+        row["Avg"] = _mean(allv)
+        per_seed_suites[str(s)] = row
+    n_eps = sum(tasks[t]["episodes"] for t in tasks)
+    total_calls = sum(float(r.get("planner_calls", 0)) for rs in by_task.values() for r in rs)
+    tokens_in = sum(int(r.get("tokens_in", 0)) for rs in by_task.values() for r in rs)
+    tokens_out = sum(int(r.get("tokens_out", 0)) for rs in by_task.values() for r in rs)
+    return {
+        "tasks": tasks,
+        "suites": suite_means,
+        "avg": _mean([tasks[t]["success_rate"] for t in tasks]),
+        "per_seed": per_seed_suites,
+        "episodes": n_eps,
+        "planner_calls_per_episode": (total_calls / n_eps) if n_eps else float("nan"),
+        "tokens": {"in": tokens_in, "out": tokens_out},
+        "metadata": dict(metadata or {}),
+    }
+
+
+# ----------------------------------------------------------------------------- tables
+def _pct(x: Optional[float]) -> str:
+    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}"
+
+
+def main_table(results: Mapping[str, Any], method: str) -> str:
+    """The paper's main-table layout: tasks grouped by suite, suite means, Avg."""
+    tasks = results["tasks"]
+    cols: List[Tuple[str, Optional[float]]] = []
+    header_groups = []
+    for s in SUITE_ORDER:
+        ts = [t for t in TASK_ORDER if t in tasks and tasks[t]["suite"] == s]
+        ts += sorted(t for t in tasks if tasks[t]["suite"] == s and t not in TASK_ORDER)
+        if not ts:
+            continue
+        header_groups.append((s, ts))
+    head1 = "| Method |" + "".join(f" {SHORT.get(t, t)} |" for _, ts in header_groups for t in ts)
+    head1 += "".join(f" {s} |" for s, _ in header_groups) + " Avg |"
+    ncols = head1.count("|") - 1
+    sep = "|" + "---|" * ncols
+    row = f"| {method} |" + "".join(f" {_pct(tasks[t]['success_rate'])} |" for _, ts in header_groups for t in ts)
+    row += "".join(f" {_pct(results['suites'].get(s))} |" for s, _ in header_groups)
+    row += f" {_pct(results['avg'])} |"
+    groups = " · ".join(f"{s}: {', '.join(SHORT.get(t, t) for t in ts)}" for s, ts in header_groups)
+    n = {tasks[t]['episodes'] for t in tasks}
+    return (f"Success rate (%) per task, suite means and Avg (mean over the tasks run). "
+            f"Episodes per task: {', '.join(str(x) for x in sorted(n))}.\n\n"
+            f"Suites: {groups}\n\n{head1}\n{sep}\n{row}\n")
+
+
+def variance_table(results: Mapping[str, Any], method: str) -> str:
+    """Mean ± std over evaluation seeds of each suite mean and of Avg."""
+    per_seed = results.get("per_seed", {})
+    seeds = sorted(per_seed, key=int)
+    cols = [s for s in SUITE_ORDER if any(s in per_seed[k] for k in seeds)] + ["Avg"]
+    head = "| Method | " + " | ".join(cols) + " |"
+    sep = "|" + "---|" * (len(cols) + 1)
+    cells = []
+    for c in cols:
+        vals = [100 * per_seed[k][c] for k in seeds if c in per_seed[k]]
+        cells.append(f"{_mean(vals):.1f} ± {_std(vals):.1f}" if vals else "–")
+    return (f"Mean ± standard deviation over {len(seeds)} evaluation seed(s) ({', '.join(seeds)}) "
+            f"of the suite means and the task average (success %).\n\n{head}\n{sep}\n| {method} | "
+            + " | ".join(cells) + " |\n")
+
+
+def summary_plot(results: Mapping[str, Any], path: str, title: str = "") -> None:
+    """Bar chart of success per task, grouped and coloured by suite."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tasks = results["tasks"]
+    names = [t for s in SUITE_ORDER for t in TASK_ORDER if t in tasks and tasks[t]["suite"] == s]
+    names += [t for t in tasks if t not in names]
+    colours = {"Counting": "#3B82F6", "Permanence": "#0D9488", "Reference": "#D97706", "Imitation": "#7C3AED"}
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(names) + 2), 4))
+    vals = [100 * tasks[t]["success_rate"] for t in names]
+    errs = [100 * tasks[t]["stderr"] for t in names]
+    ax.bar(range(len(names)), vals, yerr=errs, capsize=2,
+           color=[colours.get(tasks[t]["suite"], "grey") for t in names])
+    ax.set_xticks(range(len(names)))
+    ax.set_xticklabels([SHORT.get(t, t) for t in names], rotation=60, ha="right", fontsize=8)
+    ax.set_ylim(0, 105)
+    ax.set_ylabel("success (%)")
+    ax.set_title(title or f"Avg {_pct(results['avg'])}%")
+    from matplotlib.patches import Patch
+    ax.legend(handles=[Patch(color=c, label=s) for s, c in colours.items()
+                       if any(tasks[t]["suite"] == s for t in names)], fontsize=7, loc="upper right")
+    fig.tight_layout()
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, suffix=".png")
+    os.close(fd)
+    fig.savefig(tmp, dpi=110)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def write_all(out_dir: str, records: Sequence[Mapping[str, Any]], suites: Mapping[str, str],
+              metadata: Mapping[str, Any], method: str, plot: bool = True) -> Dict[str, Any]:
+    res = aggregate(records, suites, metadata)
+    atomic_write(os.path.join(out_dir, "results.json"), json.dumps(res, indent=2, sort_keys=False, default=_json_default))
+    if res["tasks"]:
+        atomic_write(os.path.join(out_dir, "table.md"), main_table(res, method))
+        atomic_write(os.path.join(out_dir, "variance.md"), variance_table(res, method))
+        if plot:
+            summary_plot(res, os.path.join(out_dir, "summary.png"), title=f"{method}: Avg {_pct(res['avg'])}%")
+    return res

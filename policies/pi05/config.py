@@ -1,0 +1,123 @@
+"""Configurations of the pi0.5 port (openpi ``Pi0Config(pi05=True)`` and smaller test sizes).
+
+Sizes follow openpi at commit 15a9616 (``gemma.get_config`` variants and the SigLIP So400m/14
+preset); ``tiny`` is the golden data's model (../shared/golden/pi05_tiny.json) and ``small`` is a
+CPU-test model that is faster still (fewer image tokens come from a 56x56 input).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+
+
+@dataclasses.dataclass(frozen=True)
+class GemmaConfig:
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    num_kv_heads: int
+    head_dim: int
+
+
+@dataclasses.dataclass(frozen=True)
+class SiglipConfig:
+    width: int
+    depth: int
+    mlp_dim: int
+    num_heads: int
+    patch: int = 14
+    image_size: int = 224
+
+    @property
+    def grid(self) -> int:
+        return self.image_size // self.patch
+
+    @property
+    def tokens(self) -> int:
+        return self.grid * self.grid
+
+
+@dataclasses.dataclass(frozen=True)
+class ModulatorConfig:
+    """The frame-sampling modulator (paper Eq. 3): N sampled frames, each pooled to pool x pool tokens."""
+    num_frames: int = 32
+    pool: int = 4
+    num_heads: int = 4
+    capacity: int = 512  # frames an episode's frame cache can hold (demonstration + rollout)
+
+
+GEMMA_VARIANTS = {
+    "dummy": GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+    "gemma_300m": GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256),
+    "gemma_2b": GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256),
+}
+
+IMAGE_KEYS = ("base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb")
+
+
+@dataclasses.dataclass(frozen=True)
+class Pi05Config:
+    name: str
+    llm: GemmaConfig
+    expert: GemmaConfig
+    siglip: SiglipConfig
+    vocab_size: int = 257_152
+    action_dim: int = 32
+    action_horizon: int = 50
+    max_token_len: int = 200
+    dtype: str = "bfloat16"  # compute dtype (openpi Pi0Config.dtype); parameters keep their own dtype
+    modulator: ModulatorConfig = ModulatorConfig()
+
+    def __post_init__(self):
+        if self.llm.depth != self.expert.depth:
+            raise ValueError(f"{self.name}: llm.depth {self.llm.depth} != expert.depth {self.expert.depth}")
+        for f in ("head_dim", "num_heads", "num_kv_heads"):
+            if getattr(self.llm, f) != getattr(self.expert, f):
+                raise ValueError(f"{self.name}: llm.{f} must equal expert.{f} (shared attention)")
+        if self.expert.width % self.modulator.num_heads:
+            raise ValueError(f"{self.name}: expert.width must divide by modulator.num_heads")
+        if self.siglip.grid % self.modulator.pool:
+            raise ValueError(f"{self.name}: SigLIP grid {self.siglip.grid} must divide by modulator.pool")
+
+    def replace(self, **kw) -> "Pi05Config":
+        return dataclasses.replace(self, **kw)
+
+
+CONFIGS = {
+    "pi05": Pi05Config(
+        name="pi05",
+        llm=GEMMA_VARIANTS["gemma_2b"],
+        expert=GEMMA_VARIANTS["gemma_300m"],
+        siglip=SiglipConfig(width=1152, depth=27, mlp_dim=4304, num_heads=16),
+    ),
+    "tiny": Pi05Config(
+        name="tiny",
+        llm=GEMMA_VARIANTS["dummy"],
+        expert=GEMMA_VARIANTS["dummy"],
+        siglip=SiglipConfig(width=32, depth=2, mlp_dim=128, num_heads=2),
+        vocab_size=1000,
+        action_horizon=10,
+        max_token_len=24,
+        dtype="float32",
+    ),
+    "small": Pi05Config(
+        name="small",
+        llm=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, image_size=56),
+        vocab_size=1000,
+        action_horizon=20,
+        max_token_len=48,
+        dtype="float32",
+        modulator=ModulatorConfig(num_frames=32, pool=2, num_heads=4, capacity=64),
+    ),
+}
+
+
+def get_config(name: str) -> Pi05Config:
+    """The named config; an unknown name lists the valid ones, closest first."""
+    if name in CONFIGS:
+        return CONFIGS[name]
+    close = difflib.get_close_matches(name, CONFIGS, n=len(CONFIGS), cutoff=0.0)
+    raise KeyError(f"unknown pi05 config {name!r}; valid: {', '.join(close)}")

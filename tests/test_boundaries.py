@@ -1,0 +1,207 @@
+"""Step boundaries from proprioception on noisy synthetic traces (and a NumPy reference)."""
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from ledger_jax.ledger.boundaries import (ARRIVE, GRASP, NONE, PRESS, RELEASE, BoundaryConfig, begin_step,
+                                          boundary_init, boundary_step, detect_events)
+
+CFG = BoundaryConfig(move_speed=0.06, settle_speed=0.02)
+MAX_AP = 0.08
+TOL = 3
+
+
+def synth_trace(seed, n_phases=14, ap_noise=4e-4, tcp_noise=1e-4):
+    """A random but physically ordered sequence of phases with ground-truth events.
+
+    Ground truth: grasp = first sample with the fingers settled on the object; release =
+    first sample in the open regime; press = first sample of the retreat; arrive = first
+    stopped sample after a motion."""
+    rng = np.random.default_rng(seed)
+    ap, tcp, gt = [MAX_AP], [np.array([0.3, 0.0, 0.25])], {k: [] for k in (GRASP, RELEASE, PRESS, ARRIVE)}
+    state = "open"
+
+    def hold(n):
+        for _ in range(n):
+            ap.append(ap[-1])
+            tcp.append(tcp[-1].copy())
+
+    def ramp(to, n):
+        a0 = ap[-1]
+        for k in range(1, n + 1):
+            ap.append(a0 + (to - a0) * k / n)
+            tcp.append(tcp[-1].copy())
+
+    def move(delta, n):
+        p0 = tcp[-1].copy()
+        for k in range(1, n + 1):
+            tcp.append(p0 + delta * k / n)
+            ap.append(ap[-1])
+
+    for _ in range(n_phases):
+        options = {"open": ["move", "grasp", "close"], "hold": ["move", "release"],
+                   "shut": ["move", "press", "open"]}[state]
+        ph = rng.choice(options)
+        if ph == "move":
+            n = int(rng.integers(4, 12))
+            d = rng.normal(0, 1, 3) * [1, 1, 0.3]
+            d *= rng.uniform(0.1, 0.3) * n * CFG.dt / np.linalg.norm(d)     # 0.1-0.3 m/s
+            move(d, n)
+            gt[ARRIVE].append(len(ap))
+            hold(int(rng.integers(8, 12)))              # a pause, so moves never read as presses
+        elif ph == "grasp":
+            w = rng.uniform(0.25, 0.65) * MAX_AP
+            ramp(w, int(rng.integers(3, 7)))
+            gt[GRASP].append(len(ap) - 1)
+            hold(int(rng.integers(5, 9)))
+            state = "hold"
+        elif ph == "release":
+            n = int(rng.integers(2, 6))
+            a0 = ap[-1] / MAX_AP
+            first_open = next(k for k in range(1, n + 1) if a0 + (1 - a0) * k / n > CFG.open_above)
+            gt[RELEASE].append(len(ap) - 1 + first_open)
+            ramp(MAX_AP, n)
+            hold(int(rng.integers(4, 8)))
+            state = "open"
+        elif ph == "close":
+            ramp(0.0, int(rng.integers(2, 5)))
+            hold(int(rng.integers(4, 8)))
+            state = "shut"
+        elif ph == "open":
+            ramp(MAX_AP, int(rng.integers(2, 5)))
+            hold(int(rng.integers(4, 8)))
+            state = "open"
+        elif ph == "press":
+            depth = rng.uniform(0.03, 0.07)
+            n = int(rng.integers(4, 8))
+            move(np.array([0, 0, -depth]), n)
+            hold(1)                                     # at the bottom: the button goes down
+            gt[PRESS].append(len(ap))
+            move(np.array([0, 0, depth]), n)
+            gt[ARRIVE].append(len(ap))
+            hold(int(rng.integers(4, 8)))
+    ap = np.asarray(ap) + rng.normal(0, ap_noise, len(ap))
+    tcp = np.asarray(tcp) + rng.normal(0, tcp_noise, (len(ap), 3))
+    return np.clip(ap, 0, None).astype(np.float32), tcp.astype(np.float32), gt
+
+
+def ref_detect(cfg, ap, tcp):
+    """NumPy reference of the detector (same state machine, plain loop, float64)."""
+    T = len(ap)
+    fired = np.zeros((T, 4), bool)
+    max_ap = max(ap[0], cfg.min_max_aperture)
+    prev_a = ap[0] / max_ap
+
+    def raw_of(a, pa):
+        if a < cfg.shut_below:
+            return 0
+        if a > cfg.open_above:
+            return 2
+        return 1 if abs(a - pa) <= cfg.hold_still else 3
+
+    r0 = raw_of(prev_a, prev_a)
+    regime, cand, cand_n = (1 if r0 == 3 else r0), r0, 0
+    depth, down_t = 0.0, -10 ** 6
+    rise_n, moved, settle_n, prev = 0, False, 0, tcp[0]
+    for t in range(1, T):
+        max_ap = max(max_ap, ap[t])
+        a = ap[t] / max_ap
+        raw = raw_of(a, prev_a)
+        cand_n = cand_n + 1 if raw == cand else 1
+        cand, prev_a = raw, a
+        need = cfg.persist_hold if raw == 1 else cfg.persist
+        if raw != 3 and raw != regime and cand_n >= need:
+            fired[t, GRASP] = raw == 1
+            fired[t, RELEASE] = raw == 2 and regime == 1
+            regime = raw
+        vz = (tcp[t, 2] - prev[2]) / cfg.dt
+        shut = regime == 0
+        down = shut and vz < -cfg.press_speed
+        fresh = shut and t - down_t <= cfg.press_window
+        depth = depth if fresh else 0.0
+        if down:
+            depth -= vz * cfg.dt
+            down_t = t
+        up = fresh and not down and vz > cfg.press_speed and depth >= cfg.press_depth
+        rise_n = rise_n + 1 if up else 0
+        if rise_n >= cfg.press_persist:
+            fired[t, PRESS] = True
+            depth, rise_n = 0.0, 0
+        speed = np.linalg.norm(tcp[t] - prev) / cfg.dt
+        prev = tcp[t]
+        moved = moved or speed > cfg.move_speed
+        settle_n = settle_n + 1 if speed < cfg.settle_speed else 0
+        if moved and settle_n >= cfg.settle_persist:
+            fired[t, ARRIVE] = True
+            moved = False
+    return fired
+
+
+_detect = jax.jit(functools.partial(detect_events, CFG))
+
+
+def match_events(fired, gt):
+    """Every ground-truth event found within TOL steps after it, and nothing else."""
+    for k, truth in gt.items():
+        found = list(np.flatnonzero(fired[:, k]))
+        assert len(found) == len(truth), (k, found, truth)
+        for f, g in zip(found, truth):
+            assert 0 <= f - g <= TOL, (k, f, g)
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 2 ** 31 - 1))
+def test_synthetic_noisy_traces(seed):
+    ap, tcp, gt = synth_trace(seed)
+    fired = np.asarray(_detect(ap, tcp))
+    match_events(fired, gt)
+    np.testing.assert_array_equal(fired, ref_detect(CFG, ap.astype(np.float64), tcp.astype(np.float64)))
+
+
+def test_closing_on_nothing_is_not_a_grasp():
+    """Slow exponential closure through the hold band: the hold filter must reject it."""
+    ap = np.concatenate([np.full(5, MAX_AP), MAX_AP * 0.7 ** np.arange(1, 20)]).astype(np.float32)
+    tcp = np.tile([[0.3, 0.0, 0.2]], (len(ap), 1)).astype(np.float32)
+    fired = np.asarray(_detect(ap, tcp))
+    assert not fired.any()
+
+
+def test_step_waits_for_its_event():
+    """A pick step (grasp) ignores the arrival before the grasp and reports the grasp tick."""
+    ap, tcp, gt = synth_trace(3)
+    s = boundary_init(CFG, ap[0], tcp[0])
+    s = begin_step(s, GRASP)
+    step = jax.jit(functools.partial(boundary_step, CFG))
+    for t in range(1, len(ap)):
+        s, _ = step(s, ap[t], tcp[t])
+    if gt[GRASP]:
+        assert bool(s.done) and 0 <= int(s.done_t) - gt[GRASP][0] <= TOL
+    else:
+        assert not bool(s.done)
+    s2 = begin_step(s, NONE)
+    s2, _ = step(s2, ap[-1], tcp[-1])
+    assert not bool(s2.done)
+
+
+def test_bad_config_names_field():
+    with pytest.raises(ValueError, match="shut_below"):
+        BoundaryConfig(shut_below=0.9, open_above=0.5)
+    with pytest.raises(ValueError, match="persist_hold"):
+        BoundaryConfig(persist_hold=0)
+    with pytest.raises(ValueError, match="aperture/tcp"):
+        detect_events(CFG, np.zeros(5), np.zeros((5, 2)))
+
+
+def test_batched_by_vmap():
+    traces = [synth_trace(s) for s in (1, 2)]
+    T = min(len(t[0]) for t in traces)
+    ap = np.stack([t[0][:T] for t in traces])
+    tcp = np.stack([t[1][:T] for t in traces])
+    fired = np.asarray(jax.vmap(functools.partial(detect_events, CFG))(ap, tcp))
+    for b in range(2):
+        np.testing.assert_array_equal(fired[b], np.asarray(_detect(ap[b], tcp[b])))

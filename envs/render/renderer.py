@@ -1,0 +1,451 @@
+"""JAX ray caster over a scene's primitive geoms: RGB, depth and segmentation for one world.
+
+Design (why it is fast and memory-bounded):
+- Static tables (geom type, size, local pose, body, entity) are read once from the MjModel
+  and grouped by geom type, so each intersection kernel is type-specialised (no select over
+  types per pixel-geom pair).
+- Geoms are moved into the camera frame once per world. Primary rays then start at the origin
+  with static directions ``(x, y, -1)``, so the ray parameter ``t`` *is* MuJoCo-style depth
+  along the optical axis.
+- Culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
+  screen-space bounding rectangle (its local bounding box's 8 corners, projected) is tested
+  against every tile; each tile keeps its ``k_cull`` nearest overlapping geoms of each type
+  (``lax.top_k``). Pixels then test only their tile's candidates. Large geoms (planes, the table:
+  bounding radius > ``dense_radius``) are tested at every pixel. Shadow rays are culled the
+  same way in light space, per tile, from the bounds of the tile's hit points.
+- Tiles are processed in chunks with ``lax.map(batch_size=tile_chunk)``, so live memory is
+  ``tile_chunk * tile**2 * k`` per world, never ``pixels * geoms``.
+If more than ``k_cull`` geoms of one type overlap a tile, the farthest are dropped
+(``overflow`` in ``render_debug`` counts such tiles); the defaults leave headroom for the
+task scenes and the tests check the result against MuJoCo's own renderer.
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Dict, Optional, Sequence, Tuple, Union
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+
+from envs.render import geometry as G
+
+CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A pinhole camera read from the MJCF (static). Looks along its local -z, y up."""
+    name: str
+    cam_id: int
+    body: int
+    pos: np.ndarray    # in the body frame
+    quat: np.ndarray   # in the body frame, (w, x, y, z)
+    fovy: float        # vertical field of view, degrees
+
+
+@dataclasses.dataclass(frozen=True)
+class _Group:
+    gtype: int
+    gids: np.ndarray   # compact geom indices of this type
+    culled: bool       # tested per tile (True) or at every pixel (False)
+
+
+def _source_tables(source):
+    """(mj_model, geom_entity[ngeom], entity_names) from a Scene or a bare MjModel."""
+    if isinstance(source, mujoco.MjModel):
+        m = source
+        ent = m.geom_bodyid.astype(np.int32)  # bare model: one entity per body, 0 = world
+        names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) or f"body{b}" for b in range(m.nbody))
+        return m, ent, names
+    m = getattr(source, "mj_model", None)
+    if not isinstance(m, mujoco.MjModel):
+        raise TypeError(f"Renderer(source): expected a mujoco.MjModel or a Scene with .mj_model, got {type(source).__name__}")
+    ent = np.asarray(getattr(source, "geom_entity"), np.int32)
+    if ent.shape != (m.ngeom,):
+        raise ValueError(f"scene.geom_entity: expected shape ({m.ngeom},), got {ent.shape}")
+    names = tuple(getattr(source, "entity_names", ())) or tuple(f"entity{i}" for i in range(int(ent.max()) + 1))
+    return m, ent, names
+
+
+class Renderer:
+    """Ray-cast renderer for one world; batch worlds with ``jax.vmap`` at the call site.
+
+    ``render(xpos[nbody,3], xquat[nbody,4], geom_rgba[ngeom,4], camera)`` returns
+    ``rgb uint8[H,W,3]``, ``depth f32[H,W]`` (metres along the optical axis, like MuJoCo's depth
+    buffer; ``far`` where nothing is hit) and ``seg int32[H,W]`` (entity ids; 0 where nothing
+    is hit, which is also the table/background entity). Geoms with alpha 0 are invisible;
+    other alphas are drawn opaque. Only geoms in ``groups`` are drawn (MuJoCo's default 0-2).
+    Pixel coordinates: pixel (row v, column u) has its centre at continuous [x, y] = [u, v].
+    """
+
+    def __init__(self, source, width: int = 256, height: int = 256, *, tile: int = 16, k_cull: int = 12,
+                 k_shadow: int = 8, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
+                 shadows: bool = True, ambient: float = 0.35, diffuse: float = 0.65,
+                 light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
+                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24):
+        m, geom_entity, names = _source_tables(source)
+        for field, val in (("width", width), ("height", height), ("tile", tile), ("k_cull", k_cull),
+                           ("k_shadow", k_shadow), ("tile_chunk", tile_chunk)):
+            if int(val) != val or val <= 0:
+                raise ValueError(f"Renderer({field}={val!r}): must be a positive integer")
+        self.mj_model, self.width, self.height, self.tile = m, int(width), int(height), int(tile)
+        self.k_cull, self.k_shadow, self.shadows = int(k_cull), int(k_shadow), bool(shadows)
+        self.ambient, self.diffuse, self.far = float(ambient), float(diffuse), float(far)
+        self.background = np.asarray(background, np.float32)
+        self.tile_chunk = int(tile_chunk)
+        self.entity_names = names
+        self.nentity = max(len(names), int(geom_entity.max()) + 1)
+
+        keep = np.isin(m.geom_group, np.asarray(groups))
+        bad = [i for i in np.nonzero(keep)[0] if m.geom_type[i] not in G.SUPPORTED]
+        if bad:
+            i = bad[0]
+            gname = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, i) or f"geom{i}"
+            raise ValueError(f"geom {gname!r} (id {i}) has type {G.TYPE_NAMES.get(int(m.geom_type[i]))}; the ray "
+                             f"caster supports {', '.join(G.TYPE_NAMES[t] for t in G.SUPPORTED)} (or move it to a "
+                             f"group not in groups={tuple(groups)})")
+        gid = np.nonzero(keep)[0].astype(np.int32)
+        self.geom_ids = gid                                   # compact -> MuJoCo geom id
+        self.g_type = m.geom_type[gid].astype(np.int32)
+        self.g_size = m.geom_size[gid].astype(np.float32)
+        self.g_pos = m.geom_pos[gid].astype(np.float32)
+        self.g_quat = m.geom_quat[gid].astype(np.float32)
+        self.g_body = m.geom_bodyid[gid].astype(np.int32)
+        self.g_entity = geom_entity[gid].astype(np.int32)
+        self.g_half = np.stack([G.bound_half_extents(t, s) for t, s in zip(self.g_type, self.g_size)]
+                               ).astype(np.float32).reshape(-1, 3)
+        self.g_radius = np.linalg.norm(self.g_half, axis=-1).astype(np.float32)
+
+        groups_ = []
+        for t in G.SUPPORTED:
+            for culled in (True, False):
+                sel = (self.g_type == t) & ((self.g_radius <= dense_radius) & (t != G.PLANE) if culled else
+                                            (self.g_radius > dense_radius) | (t == G.PLANE))
+                if sel.any():
+                    groups_.append(_Group(t, np.nonzero(sel)[0].astype(np.int32), culled))
+        self.groups = tuple(groups_)
+
+        self.cameras: Dict[str, Camera] = {}
+        for c in range(m.ncam):
+            name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, c) or f"camera{c}"
+            self.cameras[name] = Camera(name, c, int(m.cam_bodyid[c]), m.cam_pos[c].astype(np.float32),
+                                        m.cam_quat[c].astype(np.float32), float(m.cam_fovy[c]))
+
+        if light_dir is None:
+            light_dir = m.light_dir[0] if m.nlight else (0.3, 0.2, -1.0)
+        ld = np.asarray(light_dir, np.float32)
+        self.to_light = (-ld / np.linalg.norm(ld)).astype(np.float32)   # unit, world, towards the light
+
+        # Static pixel layout: padded to whole tiles, tile-major.
+        self.nty, self.ntx = -(-self.height // tile), -(-self.width // tile)
+        v, u = np.meshgrid(np.arange(self.nty * tile), np.arange(self.ntx * tile), indexing="ij")
+        to_tiles = lambda a: a.reshape(self.nty, tile, self.ntx, tile).transpose(0, 2, 1, 3).reshape(
+            self.nty * self.ntx, tile * tile)
+        self._pix_u, self._pix_v = to_tiles(u).astype(np.float32), to_tiles(v).astype(np.float32)
+        ty, tx = np.meshgrid(np.arange(self.nty), np.arange(self.ntx), indexing="ij")
+        self._tile_rect = np.stack([tx.ravel() * tile, tx.ravel() * tile + tile - 1,
+                                    ty.ravel() * tile, ty.ravel() * tile + tile - 1], -1).astype(np.float32)
+        self._samples = _entity_samples(self, int(samples_per_entity))
+
+    # ------------------------------------------------------------------ cameras
+    def camera(self, camera: Union[str, int, Camera]) -> Camera:
+        if isinstance(camera, Camera):
+            return camera
+        if isinstance(camera, (int, np.integer)):
+            for c in self.cameras.values():
+                if c.cam_id == int(camera):
+                    return c
+            raise ValueError(f"camera id {camera}: model has {len(self.cameras)} cameras")
+        if camera not in self.cameras:
+            valid = list(self.cameras)
+            close = difflib.get_close_matches(str(camera), valid, n=len(valid), cutoff=0.0)
+            raise ValueError(f"unknown camera {camera!r}; valid: {', '.join(close) or '(model has none)'}")
+        return self.cameras[camera]
+
+    def focal(self, camera) -> float:
+        return 0.5 * self.height / np.tan(np.deg2rad(self.camera(camera).fovy) / 2)
+
+    def camera_pose(self, camera, xpos, xquat):
+        """World pose (pos[3], rot[3,3] whose columns are the camera axes) from body poses."""
+        c = self.camera(camera)
+        rb = G.quat_to_mat(xquat[c.body])
+        return xpos[c.body] + rb @ c.pos, rb @ G.quat_to_mat(jnp.asarray(c.quat))
+
+    def _geoms_in(self, frame_pos, frame_rot, xpos, xquat):
+        """Geom centres [G,3] and rotations [G,3,3] (local -> frame) in a frame (pos, rot)."""
+        rb = G.quat_to_mat(xquat[self.g_body])
+        gpos = xpos[self.g_body] + jnp.einsum("gij,gj->gi", rb, self.g_pos)
+        grot = rb @ G.quat_to_mat(jnp.asarray(self.g_quat))
+        c = (gpos - frame_pos) @ frame_rot
+        r = jnp.einsum("ji,gjk->gik", frame_rot, grot)
+        return c, r
+
+    def _visible(self, geom_rgba):
+        if geom_rgba is None:
+            return jnp.ones(len(self.geom_ids), bool)
+        geom_rgba = jnp.asarray(geom_rgba)
+        if geom_rgba.shape != (self.mj_model.ngeom, 4):
+            raise ValueError(f"geom_rgba: expected shape ({self.mj_model.ngeom}, 4), got {geom_rgba.shape}")
+        return geom_rgba[self.geom_ids, 3] > 0
+
+    # ------------------------------------------------------------------ projection
+    def project(self, points, camera, xpos, xquat):
+        """World points [..., 3] -> continuous pixel [x, y] [..., 2] (pixel centres at integers)."""
+        pos, rot = self.camera_pose(camera, xpos, xquat)
+        p = (jnp.asarray(points) - pos) @ rot
+        f = self.focal(camera)
+        z = -p[..., 2]
+        x = (self.width - 1) / 2 + f * p[..., 0] / z
+        y = (self.height - 1) / 2 - f * p[..., 1] / z
+        return jnp.stack([x, y], -1)
+
+    def pixel_ray(self, camera, yx, xpos, xquat):
+        """Ray through pixel ``<y, x>`` ([..., 2], row then column): (origin[..., 3], unit dir[..., 3])."""
+        pos, rot = self.camera_pose(camera, xpos, xquat)
+        yx = jnp.asarray(yx, jnp.float32)
+        f = self.focal(camera)
+        d = jnp.stack([(yx[..., 1] - (self.width - 1) / 2) / f, -(yx[..., 0] - (self.height - 1) / 2) / f,
+                       -jnp.ones_like(yx[..., 0])], -1)
+        d = d @ rot.T
+        d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+        return jnp.broadcast_to(pos, d.shape), d
+
+    # ------------------------------------------------------------------ ray casting
+    def raycast(self, origins, dirs, xpos, xquat, geom_rgba=None):
+        """World rays [..., 3] against every visible geom -> (dist[...] metres, inf on a miss;
+        entity int32[...], -1 on a miss; hit point [..., 3]). Directions are normalised here."""
+        o = jnp.asarray(origins, jnp.float32)
+        d = jnp.asarray(dirs, jnp.float32)
+        d = d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+        shape = jnp.broadcast_shapes(o.shape, d.shape)
+        o, d = jnp.broadcast_to(o, shape).reshape(-1, 3), jnp.broadcast_to(d, shape).reshape(-1, 3)
+        c, r = self._geoms_in(jnp.zeros(3), jnp.eye(3), xpos, xquat)
+        vis = self._visible(geom_rgba)
+        best_t = jnp.full(o.shape[:1], jnp.inf)
+        best_g = jnp.full(o.shape[:1], -1, jnp.int32)
+        for grp in self.groups:
+            gc, gr, gs = c[grp.gids], r[grp.gids], jnp.asarray(self.g_size[grp.gids])
+            ol = jnp.einsum("gji,rgj->rgi", gr, o[:, None] - gc[None])
+            dl = jnp.einsum("gji,rj->rgi", gr, d)
+            t = G.INTERSECT[grp.gtype](ol, dl, gs[None])
+            t = jnp.where(vis[grp.gids][None], t, jnp.inf)
+            k = jnp.argmin(t, -1)
+            tk = jnp.take_along_axis(t, k[:, None], -1)[:, 0]
+            better = tk < best_t
+            best_t = jnp.where(better, tk, best_t)
+            best_g = jnp.where(better, jnp.asarray(grp.gids)[k], best_g)
+        hit = jnp.isfinite(best_t)
+        ent = jnp.where(hit, jnp.asarray(self.g_entity)[jnp.maximum(best_g, 0)], -1)
+        point = o + jnp.where(hit, best_t, 0.0)[:, None] * d
+        return best_t.reshape(shape[:-1]), ent.reshape(shape[:-1]), point.reshape(shape)
+
+    # ------------------------------------------------------------------ visibility
+    def visibility(self, xpos, xquat, entities, camera, geom_rgba=None):
+        """For each entity id in ``entities`` [n]: (frac f32[n], occluder int32[n]).
+
+        ``frac``: fraction of the entity's static sample points (inside its geoms) whose camera ray
+        first hits the entity itself (points outside the image count as unseen). ``occluder``: the
+        entity hit most often in front of the occluded points (arm link or another object), -1 if no
+        point is occluded. One ray per sample point against all geoms; no image is rendered."""
+        entities = jnp.asarray(entities, jnp.int32)
+        body, local, valid = (jnp.asarray(a)[entities] for a in self._samples)   # [n,S], [n,S,3], [n,S]
+        pts = xpos[body] + jnp.einsum("nsij,nsj->nsi", G.quat_to_mat(xquat[body]), local)
+        pos, _ = self.camera_pose(camera, xpos, xquat)
+        xy = self.project(pts, camera, xpos, xquat)
+        z = jnp.einsum("nsi,i->ns", pts - pos, -self.camera_pose(camera, xpos, xquat)[1][:, 2])
+        in_frame = (z > 0) & (xy[..., 0] >= -0.5) & (xy[..., 0] <= self.width - 0.5) & \
+                   (xy[..., 1] >= -0.5) & (xy[..., 1] <= self.height - 0.5) & valid
+        dist, ent, _ = self.raycast(jnp.broadcast_to(pos, pts.shape), pts - pos, xpos, xquat, geom_rgba)
+        seen = in_frame & (ent == entities[:, None])
+        occl = in_frame & ~seen & (ent >= 0) & (dist < jnp.linalg.norm(pts - pos, axis=-1) - 1e-4)
+        nvalid = jnp.maximum(valid.sum(-1), 1)
+        frac = seen.sum(-1) / nvalid
+        votes = jnp.sum(jax.nn.one_hot(jnp.where(occl, ent, -1), self.nentity, dtype=jnp.int32), axis=1)
+        occluder = jnp.where(occl.any(-1), jnp.argmax(votes, -1), -1).astype(jnp.int32)
+        return frac.astype(jnp.float32), occluder
+
+    # ------------------------------------------------------------------ rendering
+    def _screen_bounds(self, c, r, vis, f):
+        corners = c[:, None] + jnp.einsum("gij,gkj->gki", r, CORNERS[None] * self.g_half[:, None])
+        z = -corners[..., 2]
+        near = 1e-3
+        x = (self.width - 1) / 2 + f * corners[..., 0] / jnp.maximum(z, near)
+        y = (self.height - 1) / 2 - f * corners[..., 1] / jnp.maximum(z, near)
+        some_behind = (z < near).any(-1)
+        all_behind = (z < near).all(-1)
+        big = 1e9
+        lo_x = jnp.where(some_behind, -big, x.min(-1))
+        hi_x = jnp.where(some_behind, big, x.max(-1))
+        lo_y = jnp.where(some_behind, -big, y.min(-1))
+        hi_y = jnp.where(some_behind, big, y.max(-1))
+        ok = vis & ~all_behind
+        return jnp.stack([lo_x, hi_x, lo_y, hi_y], -1), ok, z.min(-1)
+
+    def _candidates(self, grp, overlap, score, k):
+        """Per tile up to k candidate geoms of a group: (compact ids [T,k], valid [T,k])."""
+        gids = jnp.asarray(grp.gids)
+        if len(grp.gids) <= k:
+            return jnp.broadcast_to(gids, overlap.shape), overlap
+        vals, loc = jax.lax.top_k(jnp.where(overlap, score, -jnp.inf), k)
+        return gids[loc], vals > -jnp.inf
+
+    def render(self, xpos, xquat, geom_rgba, camera):
+        rgb, depth, seg, _ = self._render(xpos, xquat, geom_rgba, camera)
+        return rgb, depth, seg
+
+    def render_debug(self, xpos, xquat, geom_rgba, camera):
+        """As ``render`` plus the number of (tile, group) pairs whose candidates overflowed ``k_cull``."""
+        return self._render(xpos, xquat, geom_rgba, camera)
+
+    def _render(self, xpos, xquat, geom_rgba, camera):
+        cam = self.camera(camera)
+        f = self.focal(cam)
+        xpos, xquat = jnp.asarray(xpos, jnp.float32), jnp.asarray(xquat, jnp.float32)
+        geom_rgba = jnp.asarray(geom_rgba, jnp.float32)
+        vis = self._visible(geom_rgba)
+        cpos, crot = self.camera_pose(cam, xpos, xquat)
+        c, r = self._geoms_in(cpos, crot, xpos, xquat)
+        bounds, on_screen, near_z = self._screen_bounds(c, r, vis, f)
+        rect = jnp.asarray(self._tile_rect)
+        overlap = ((bounds[None, :, 1] >= rect[:, None, 0] - 0.5) & (bounds[None, :, 0] <= rect[:, None, 1] + 0.5)
+                   & (bounds[None, :, 3] >= rect[:, None, 2] - 0.5) & (bounds[None, :, 2] <= rect[:, None, 3] + 0.5)
+                   & on_screen[None])                                                   # [T, G]
+        ntiles = rect.shape[0]
+        cand, overflow = [], jnp.int32(0)
+        for grp in self.groups:
+            if grp.culled:
+                ov = overlap[:, grp.gids]
+                overflow = overflow + jnp.sum(ov.sum(-1) > self.k_cull)
+                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], self.k_cull))
+            else:
+                cand.append((jnp.broadcast_to(jnp.asarray(grp.gids), (ntiles, len(grp.gids))),
+                             jnp.broadcast_to(vis[grp.gids], (ntiles, len(grp.gids)))))
+        light = crot.T @ jnp.asarray(self.to_light)                      # camera frame, towards light
+        size = jnp.asarray(self.g_size)
+        rgba = geom_rgba[self.geom_ids]
+
+        def tiles_fn(xs):
+            pu, pv, cands = xs
+            d = jnp.stack([(pu - (self.width - 1) / 2) / f, -(pv - (self.height - 1) / 2) / f,
+                           -jnp.ones_like(pu)], -1)                      # [C,P,3]
+            t, g = self._closest(jnp.zeros(3), d, c, r, size, cands, primary=True)
+            hit = jnp.isfinite(t)
+            gi = jnp.maximum(g, 0)
+            p = jnp.where(hit, t, 0.0)[..., None] * d
+            n = jnp.einsum("cpij,cpj->cpi", r[gi], G.local_normal(
+                jnp.asarray(self.g_type)[gi], jnp.einsum("cpji,cpj->cpi", r[gi], p - c[gi]), size[gi]))
+            n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+            n = jnp.where(jnp.sum(n * d, -1, keepdims=True) > 0, -n, n)
+            lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
+            if self.shadows:
+                lam = lam * (1.0 - self._shadowed(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis))
+            col = rgba[gi, :3] * (self.ambient + self.diffuse * lam)[..., None]
+            col = jnp.where(hit[..., None], col, self.background)
+            seg = jnp.where(hit, jnp.asarray(self.g_entity)[gi], 0)
+            return (jnp.clip(jnp.round(col * 255), 0, 255).astype(jnp.uint8),
+                    jnp.where(hit, t, self.far).astype(jnp.float32), seg.astype(jnp.int32))
+
+        xs = (jnp.asarray(self._pix_u), jnp.asarray(self._pix_v), tuple(cand))
+        chunk = max(cs for cs in range(1, min(self.tile_chunk, ntiles) + 1) if ntiles % cs == 0)
+        if chunk == ntiles:
+            rgb, depth, seg = tiles_fn(xs)
+        else:   # sequential over chunks of tiles: bounded live memory
+            xs = jax.tree.map(lambda a: a.reshape((ntiles // chunk, chunk) + a.shape[1:]), xs)
+            rgb, depth, seg = jax.tree.map(lambda a: a.reshape((ntiles,) + a.shape[2:]),
+                                           jax.lax.map(tiles_fn, xs))
+        return (self._untile(rgb), self._untile(depth), self._untile(seg), overflow)
+
+    def _closest(self, origin, d, c, r, size, cands, primary):
+        """Nearest hit over per-tile candidates: d [C,P,3] -> (t [C,P], compact geom id [C,P])."""
+        best_t = jnp.full(d.shape[:2], jnp.inf)
+        best_g = jnp.full(d.shape[:2], -1, jnp.int32)
+        for grp, (idx, valid) in zip(self.groups, cands):
+            rk = r[idx]                                                   # [C,K,3,3]
+            ol = jnp.einsum("ckji,ckj->cki", rk, origin - c[idx])[:, None]  # [C,1,K,3]
+            dl = jnp.einsum("ckji,cpj->cpki", rk, d)                      # [C,P,K,3]
+            t = G.INTERSECT[grp.gtype](ol, dl, size[idx][:, None])
+            t = jnp.where(valid[:, None], t, jnp.inf)
+            k = jnp.argmin(t, -1)
+            tk = jnp.min(t, -1)
+            better = tk < best_t
+            best_t = jnp.where(better, tk, best_t)
+            best_g = jnp.where(better, jnp.take_along_axis(idx, k, -1), best_g)
+        return best_t, best_g
+
+    def _shadowed(self, p, active, light, c, r, size, vis):
+        """1.0 where the ray from p [C,P,3] towards the light hits a culled (small) geom."""
+        a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+        u = jnp.cross(light, a)
+        u = u / jnp.linalg.norm(u)
+        v = jnp.cross(light, u)
+        basis = jnp.stack([u, v, light], -1)                              # [3,3]
+        pp = p @ basis                                                    # [C,P,3]
+        big = 1e9
+        lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [C,3]
+        hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
+        shadow = jnp.zeros(p.shape[:2], bool)
+        for grp in self.groups:
+            if not grp.culled:
+                continue
+            gc = c[grp.gids] @ basis                                      # [Gg,3]
+            rad = jnp.asarray(self.g_radius[grp.gids])
+            ov = ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
+                  & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
+                  & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[grp.gids][None])
+            idx, valid = self._candidates(grp, ov, rad[None], self.k_shadow)
+            rk = r[idx]
+            ol = jnp.einsum("ckji,cpkj->cpki", rk, p[:, :, None] - c[idx][:, None])
+            dl = jnp.einsum("ckji,j->cki", rk, light)[:, None]
+            t = G.INTERSECT[grp.gtype](ol, dl, size[idx][:, None])
+            shadow = shadow | jnp.any(valid[:, None] & jnp.isfinite(t), -1)
+        return jnp.where(active, shadow, False).astype(jnp.float32)
+
+    def _untile(self, a):
+        tile = self.tile
+        a = a.reshape((self.nty, self.ntx, tile, tile) + a.shape[2:])
+        a = jnp.swapaxes(a, 1, 2).reshape((self.nty * tile, self.ntx * tile) + a.shape[4:])
+        return a[: self.height, : self.width]
+
+
+def _entity_samples(rend: Renderer, n: int):
+    """Static per-entity sample points inside its geoms: (body [E,n], local [E,n,3], valid [E,n])."""
+    unit = np.concatenate([np.zeros((1, 3)), 0.6 * CORNERS, 0.8 * np.concatenate([np.eye(3), -np.eye(3)]),
+                           0.45 * CORNERS * np.array([1, 1, 0])], 0)           # 23 points in [-1,1]^3
+    body = np.zeros((rend.nentity, n), np.int32)
+    local = np.zeros((rend.nentity, n, 3), np.float32)
+    valid = np.zeros((rend.nentity, n), bool)
+    for e in range(rend.nentity):
+        pts = []
+        for gi in np.nonzero((rend.g_entity == e) & (rend.g_type != G.PLANE))[0]:
+            half = rend.g_half[gi].copy()
+            if rend.g_type[gi] in (G.SPHERE, G.ELLIPSOID, G.CYLINDER, G.CAPSULE):
+                half[:2] = half[:2] / np.sqrt(2)                 # keep corner points inside round shapes
+            if rend.g_type[gi] in (G.SPHERE, G.ELLIPSOID):
+                half[2] = half[2] / np.sqrt(2)
+            rot = G.quat_to_mat_np(rend.g_quat[gi])
+            for q in unit:
+                pts.append((rend.g_body[gi], rend.g_pos[gi] + rot @ (q * half)))
+        if not pts:
+            continue
+        pick = np.linspace(0, len(pts) - 1, min(n, len(pts))).round().astype(int)
+        for s, i in enumerate(pick):
+            body[e, s], local[e, s] = pts[i]
+            valid[e, s] = True
+    return body, local, valid
+
+
+def mask_centroid_yx(seg, entity):
+    """Mask centroid ``(y, x)`` (RoboMME ``<y, x>`` order, float pixels) of ``entity`` in ``seg``
+    [H, W]; ``entity`` may be an array [n] -> [n, 2]. Returns (-1, -1) for an empty mask."""
+    entity = jnp.asarray(entity, jnp.int32)
+    m = (jnp.asarray(seg)[None] == entity.reshape(-1)[:, None, None]).astype(jnp.float32)
+    ys = jnp.arange(m.shape[1], dtype=jnp.float32)
+    xs = jnp.arange(m.shape[2], dtype=jnp.float32)
+    area = m.sum((1, 2))
+    y = jnp.einsum("nhw,h->n", m, ys) / jnp.maximum(area, 1)
+    x = jnp.einsum("nhw,w->n", m, xs) / jnp.maximum(area, 1)
+    yx = jnp.where((area > 0)[:, None], jnp.stack([y, x], -1), -1.0)
+    return yx.reshape(entity.shape + (2,))

@@ -1,0 +1,172 @@
+"""What the rule planners read out of a parsed prompt: objects, co-location, placements, the
+transcript's event order and press timing (host code, plain Python over the MEMORY dict).
+
+Spatial facts come only from co-location (|p - q| < near_px) of stationary intervals ("rests");
+the transcript is read for event order and counts, never for where things went.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+from envs import vocab
+
+KINDS = ("container", "button", "bin", "target", "peg", "box", "stick", "cube")
+DEFAULT_NEAR_PX = 12.8
+
+
+@dataclasses.dataclass(frozen=True)
+class Rest:
+    start: int
+    end: int
+    pos: Tuple[float, float]
+
+
+@dataclasses.dataclass(frozen=True)
+class Obj:
+    id: str
+    kind: str
+    color: Optional[str]
+    pos: Optional[Tuple[float, float]]
+    covered_since: Optional[int]
+    rests: Tuple[Rest, ...]
+    events: Tuple[Tuple[int, int, str], ...]  # (start, end, kind)
+    description: str
+
+
+def _word_in(word: str, text: str) -> bool:
+    return re.search(rf"\b{re.escape(word)}s?\b", text) is not None
+
+
+def parse_object(o: Dict[str, Any]) -> Obj:
+    desc = str(o.get("description", "")).lower()
+    head = desc.split("(")[0]
+    kind = next((k for k in KINDS if _word_in(k, head)), None) or next((k for k in KINDS if _word_in(k, desc)), "object")
+    color = next((c for c in vocab.COLORS if _word_in(c, head)), None) or \
+        next((c for c in vocab.COLORS if _word_in(c, desc)), None)
+    p = o.get("position")
+    rests = []
+    for r in o.get("rests") or []:
+        try:
+            rests.append(Rest(int(r["t"][0]), int(r["t"][1]), (float(r["position"][0]), float(r["position"][1]))))
+        except (KeyError, TypeError, IndexError, ValueError):
+            continue
+    events = []
+    for e in o.get("events") or []:
+        try:
+            t = e.get("t", [None, None])
+            t = t if isinstance(t, (list, tuple)) else [t, t]
+            events.append((int(t[0]), int(t[-1]) if t[-1] is not None else int(t[0]), str(e.get("kind", "")).lower()))
+        except (TypeError, ValueError, AttributeError):
+            continue
+    cov = o.get("covered_since")
+    return Obj(str(o["id"]), kind, color, (float(p[0]), float(p[1])) if p is not None else None,
+               int(cov) if isinstance(cov, (int, float)) and not isinstance(cov, bool) else None,
+               tuple(sorted(rests, key=lambda r: r.start)), tuple(sorted(events)), desc)
+
+
+def colocated(p: Optional[Sequence[float]], q: Optional[Sequence[float]], near_px: float) -> bool:
+    if p is None or q is None:
+        return False
+    return math.hypot(p[0] - q[0], p[1] - q[1]) < near_px
+
+
+def position_during(o: Obj, start: int, end: int) -> Optional[Tuple[float, float]]:
+    """Where ``o`` stood during [start, end]: its rest overlapping that window most, else its current position."""
+    best, overlap = None, 0
+    for r in o.rests:
+        ov = min(r.end, end) - max(r.start, start) + 1
+        if ov > overlap:
+            best, overlap = r.pos, ov
+    return best if best is not None else o.pos
+
+
+@dataclasses.dataclass(frozen=True)
+class Placement:
+    start: int
+    end: int
+    target: str
+
+
+def placements(cube: Obj, targets: Sequence[Obj], near_px: float, before: Optional[int] = None) -> List[Placement]:
+    """The cube's rests that follow a move (every rest but the first) and are co-located with a target
+    standing there at the same time, in time order; consecutive rests on one target count once."""
+    out: List[Placement] = []
+    for r in cube.rests[1:]:
+        if before is not None and r.start >= before:
+            break
+        hit = [t for t in targets if colocated(r.pos, position_during(t, r.start, r.end), near_px)]
+        if not hit:
+            continue
+        tid = min(hit, key=lambda t: math.dist(r.pos, position_during(t, r.start, r.end))).id
+        if out and out[-1].target == tid:
+            out[-1] = Placement(out[-1].start, r.end, tid)
+        else:
+            out.append(Placement(r.start, r.end, tid))
+    return out
+
+
+def first_move(o: Obj) -> Optional[int]:
+    """Tick at which the object first left a rest (None when it never moved)."""
+    return o.rests[0].end if len(o.rests) >= 2 else None
+
+
+# ----------------------------------------------------------------------------- transcript
+_PRESS_SPLIT = re.compile(r"press timing,? answered separately:?", re.I)
+_VERBS = (
+    ("press", re.compile(r"\b(press|presses|pressed|pressing)\b", re.I)),
+    ("pick", re.compile(r"\b(pick|picks|picked|lift|lifts|lifted|grasp|grasps|grasped|grab|grabs|raise|raises)\b", re.I)),
+    ("place", re.compile(r"\b(place|places|placed|put|puts|set|sets|drop|drops|dropped|lower|lowers|stack|stacks|"
+                         r"release|releases|deposit|deposits)\b", re.I)),
+)
+_NO_PRESS = re.compile(r"\bno (?:press|pressing|button)|\bnot? (?:pressed|press)\b|none of the objects (?:are|is) pressed",
+                       re.I)
+_TICK = re.compile(r"(?:\bt\s*=\s*|\bticks?\s+|\bframes?\s+|\bsteps?\s+|\btime\s+)(\d+)", re.I)
+
+
+@dataclasses.dataclass(frozen=True)
+class Event:
+    kind: str            # pick | place | press
+    letters: Tuple[str, ...]
+    text: str
+
+
+@dataclasses.dataclass(frozen=True)
+class Transcript:
+    events: Tuple[Event, ...]
+    press_paragraph: str
+
+    @property
+    def empty(self) -> bool:
+        return not self.events and not self.press_paragraph
+
+    def press_tick(self) -> Optional[int]:
+        """A tick for the press when the press-timing paragraph states one."""
+        if not self.press_paragraph or _NO_PRESS.search(self.press_paragraph):
+            return None
+        m = _TICK.search(self.press_paragraph)
+        return int(m.group(1)) if m else None
+
+    def has_press(self) -> bool:
+        if self.press_paragraph and _NO_PRESS.search(self.press_paragraph):
+            return False
+        return any(e.kind == "press" for e in self.events) or self.press_tick() is not None
+
+
+def parse_transcript(text: Optional[str]) -> Transcript:
+    """Ordered pick / place / press events with the letters each clause names."""
+    if not text:
+        return Transcript((), "")
+    parts = _PRESS_SPLIT.split(text, maxsplit=1)
+    narrative, press_par = parts[0], (parts[1].strip() if len(parts) > 1 else "")
+    events: List[Event] = []
+    for sentence in re.split(r"(?<=[.;!?])\s+|\n+", narrative):
+        for clause in re.split(r",?\s+(?:and\s+)?then\s+|,\s+and\s+|\s+and\s+(?=[a-z]+s\b)|,\s+(?=[a-z]+s\b)", sentence):
+            hits = sorted((m.start(), kind) for kind, rx in _VERBS for m in [rx.search(clause)] if m)
+            if not hits:
+                continue
+            letters = tuple(ch for grp in re.findall(r"\(([^)]*)\)", clause) for ch in re.findall(r"\b([A-Z])\b", grp))
+            events.append(Event(hits[0][1], letters, clause.strip()))
+    return Transcript(tuple(events), press_par)

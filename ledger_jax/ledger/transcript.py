@@ -1,0 +1,218 @@
+"""# host: the action transcript of a demonstration.
+
+The paper's transcript is written by a video VLM from annotated demonstration frames.
+Here the default captioner writes it from the simulator's event log of the
+demonstration, in the appendix's style: an ordered account of grasps, placements,
+presses and swaps naming objects by description and letter, then a paragraph
+``Press timing, answered separately: ...``. Real transcripts are wrong about identical
+objects; ``error_rate`` reproduces that by confusing an event's object with a
+look-alike (same description when one exists, else any other object).
+
+Event log entries (dicts, ordered by tick): ``{"t": tick, "kind": kind, "obj": letter,
+"onto": letter or None}`` with kind one of :data:`EVENT_KINDS`. Ticks are 1-based like
+the ledger's.
+
+Adapters: anything implementing :class:`Captioner` (``caption(demo) -> str``) can
+replace the default, e.g. a video VLM fed ``demo.frames`` (see :class:`VideoVLMCaptioner`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+from typing import Callable, List, Mapping, Optional, Protocol, Sequence, runtime_checkable
+
+import numpy as np
+
+EVENT_KINDS = ("grasp", "place", "release", "press", "swap", "lift", "lower", "highlight")
+PRESS_HEADER = "Press timing, answered separately:"
+
+
+@dataclasses.dataclass
+class Demonstration:
+    """What a captioner may look at: frames (uint8 [T, H, W, 3], optional), the event log,
+    and the tracked objects {letter: description} (letters as annotated on the frames)."""
+    objects: Mapping[str, str]
+    events: Sequence[Mapping] = ()
+    frames: Optional[np.ndarray] = None
+    fps: float = 20.0
+
+
+@runtime_checkable
+class Captioner(Protocol):
+    """Turns a demonstration into the transcript string stored in the ledger."""
+
+    def caption(self, demo: Demonstration) -> str: ...
+
+
+def _short(desc: str) -> str:
+    """'red cube (small red cube)' -> 'red cube'."""
+    return desc.split("(")[0].strip()
+
+
+def validate_events(events: Sequence[Mapping], objects: Mapping[str, str]) -> List[dict]:
+    """Check and normalise an event log; errors name the bad entry and field."""
+    out, last_t = [], -np.inf
+    for k, e in enumerate(events):
+        for f in ("t", "kind", "obj"):
+            if f not in e:
+                raise ValueError(f"events[{k}]: missing field {f!r}")
+        if e["kind"] not in EVENT_KINDS:
+            close = difflib.get_close_matches(str(e["kind"]), EVENT_KINDS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"events[{k}].kind: unknown {e['kind']!r}{hint} (valid: {', '.join(EVENT_KINDS)})")
+        for f in ("obj", "onto"):
+            v = e.get(f)
+            if v is not None and v not in objects:
+                raise ValueError(f"events[{k}].{f}: {v!r} is not a tracked object ({', '.join(objects)})")
+        if e["t"] < last_t:
+            raise ValueError(f"events[{k}].t: ticks must not decrease ({e['t']} after {last_t})")
+        last_t = e["t"]
+        out.append({"t": int(e["t"]), "kind": e["kind"], "obj": e["obj"], "onto": e.get("onto")})
+    return out
+
+
+def inject_errors(events: Sequence[Mapping], objects: Mapping[str, str], rate: float, seed: int = 0) -> List[dict]:
+    """Replace each event's ``obj``/``onto`` with a look-alike at probability ``rate``.
+
+    A look-alike is another object with the same short description (identical objects);
+    when none exists, any other object. Deterministic for a seed."""
+    if not 0.0 <= rate <= 1.0:
+        raise ValueError(f"error_rate: expected 0..1, got {rate}")
+    rng = np.random.default_rng(seed)
+    letters = list(objects)
+    out = []
+    for e in events:
+        e = dict(e)
+        for f in ("obj", "onto"):
+            v = e.get(f)
+            if v is None or rng.uniform() >= rate:
+                continue
+            twins = [l for l in letters if l != v and _short(objects[l]) == _short(objects[v])]
+            pool = twins or [l for l in letters if l != v]
+            if pool:
+                e[f] = pool[int(rng.integers(len(pool)))]
+        out.append(e)
+    return out
+
+
+def _name(objects, letter):
+    return f"the {_short(objects[letter])} ({letter})"
+
+
+def _clauses(events, objects) -> List[str]:
+    """One clause per action; a grasp and the place/release of the same object join."""
+    out, k = [], 0
+    while k < len(events):
+        e = events[k]
+        o = _name(objects, e["obj"])
+        onto = _name(objects, e["onto"]) if e.get("onto") else None
+        kind = e["kind"]
+        nxt = events[k + 1] if k + 1 < len(events) else None
+        if kind == "grasp":
+            c = f"the robot arm picks up {o}"
+            if nxt is not None and nxt["obj"] == e["obj"] and nxt["kind"] in ("place", "release"):
+                c += " and " + _put("it", nxt, objects)
+                k += 1
+        elif kind in ("place", "release"):
+            c = "the robot arm " + _put(o, e, objects)
+        elif kind == "press":
+            c = f"the robot arm presses {o}"
+        elif kind == "swap":
+            c = f"{o} and {onto} exchange places" if onto else f"{o} moves to a new place"
+        elif kind == "lift":
+            c = f"{o} is lifted"
+        elif kind == "lower":
+            c = f"{o} is lowered" + (f" over {onto}" if onto else "")
+        else:
+            c = f"{o} is highlighted"
+        out.append(c)
+        k += 1
+    return out
+
+
+def _put(o, e, objects) -> str:
+    if e["kind"] == "place" and e.get("onto"):
+        return f"places {o} on top of {_name(objects, e['onto'])}"
+    return f"puts {o} down" + (f" next to {_name(objects, e['onto'])}" if e.get("onto") else "")
+
+
+def narrate(events: Sequence[Mapping], objects: Mapping[str, str]) -> str:
+    """Ordered account + press-timing paragraph (see the module docstring)."""
+    clauses = _clauses(list(events), objects)
+    if not clauses:
+        body = "The demonstration shows no robot actions."
+    else:
+        sents = []
+        for k, c in enumerate(clauses):
+            lead = "" if k == 0 else ("Finally, " if k == len(clauses) - 1 and len(clauses) > 2 else "Then ")
+            sents.append(lead + (c[0].upper() + c[1:] if k == 0 else c) + ".")
+        body = " ".join(sents)
+    return body + "\n\n" + PRESS_HEADER + " " + press_paragraph(events, objects)
+
+
+def press_paragraph(events: Sequence[Mapping], objects: Mapping[str, str]) -> str:
+    presses = [k for k, e in enumerate(events) if e["kind"] == "press"]
+    if not presses:
+        return ("There is no pressing action observed in the video. No object is pressed, and there is no "
+                "placement immediately before or after a press.")
+    out = []
+    for n, k in enumerate(presses):
+        e = events[k]
+        before = next((events[j] for j in range(k - 1, -1, -1) if events[j]["kind"] == "place"), None)
+        after = next((events[j] for j in range(k + 1, len(events)) if events[j]["kind"] == "place"), None)
+        s = f"Press {n + 1}: The {_name(objects, e['obj'])[4:]} is pressed at tick {e['t']}."
+        s += (f" Immediately before it, {_name(objects, before['obj'])} was placed on "
+              f"{_name(objects, before['onto']) if before.get('onto') else 'the table'} (tick {before['t']})."
+              if before else " No placement precedes it.")
+        s += (f" Immediately after it, {_name(objects, after['obj'])} is placed on "
+              f"{_name(objects, after['onto']) if after.get('onto') else 'the table'} (tick {after['t']})."
+              if after else " No placement follows it.")
+        out.append(s)
+    return " ".join(out)
+
+
+@dataclasses.dataclass
+class EventLogCaptioner:
+    """Default captioner: narrates the simulator's event log (frames unused).
+
+    error_rate: probability that an event's object is confused with a look-alike."""
+    error_rate: float = 0.0
+    seed: int = 0
+
+    def caption(self, demo: Demonstration) -> str:
+        events = validate_events(demo.events, demo.objects)
+        if self.error_rate > 0:
+            events = inject_errors(events, demo.objects, self.error_rate, self.seed)
+        return narrate(events, demo.objects)
+
+
+@dataclasses.dataclass
+class VideoVLMCaptioner:
+    """Adapter for a video VLM (e.g. Qwen3-VL): ``generate(frames, prompt) -> text``.
+
+    ``frames`` are the annotated demonstration frames subsampled to ``max_frames``; two
+    questions are asked (the account, then press timing) and joined in the ledger's form."""
+    generate: Callable[[np.ndarray, str], str]
+    max_frames: int = 32
+
+    ACCOUNT = ("The frames show a robot demonstration; tracked objects are marked with letters: {objs}. "
+               "Describe in order what the robot arm grasps, where it places each object, what it presses.")
+    PRESS = ("Which object is pressed, when, and which placement happens immediately before and after "
+             "each press? Tracked objects: {objs}.")
+
+    def caption(self, demo: Demonstration) -> str:
+        if demo.frames is None or len(demo.frames) == 0:
+            raise ValueError("demo.frames: a video captioner needs the demonstration frames")
+        idx = np.linspace(0, len(demo.frames) - 1, min(self.max_frames, len(demo.frames))).round().astype(int)
+        frames = np.asarray(demo.frames)[idx]
+        objs = ", ".join(f"{l} = {_short(d)}" for l, d in demo.objects.items())
+        account = self.generate(frames, self.ACCOUNT.format(objs=objs)).strip()
+        press = self.generate(frames, self.PRESS.format(objs=objs)).strip()
+        return f"{account}\n\n{PRESS_HEADER} {press}"
+
+
+def transcribe(demo: Optional[Demonstration], captioner: Optional[Captioner] = None) -> Optional[str]:
+    """The ledger's ``demonstration`` field: None when the episode has no demonstration."""
+    if demo is None:
+        return None
+    return (captioner or EventLogCaptioner()).caption(demo)

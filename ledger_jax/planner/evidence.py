@@ -116,6 +116,7 @@ def first_move(o: Obj) -> Optional[int]:
 # ----------------------------------------------------------------------------- transcript
 _PRESS_SPLIT = re.compile(r"press timing,? answered separately:?", re.I)
 _VERBS = (
+    ("swap", re.compile(r"\b(exchange places|exchange|exchanges|swap|swaps|swapped|trade places)\b", re.I)),
     ("press", re.compile(r"\b(press|presses|pressed|pressing)\b", re.I)),
     ("pick", re.compile(r"\b(pick|picks|picked|lift|lifts|lifted|grasp|grasps|grasped|grab|grabs|raise|raises)\b", re.I)),
     ("place", re.compile(r"\b(place|places|placed|put|puts|set|sets|drop|drops|dropped|lower|lowers|stack|stacks|"
@@ -128,7 +129,7 @@ _TICK = re.compile(r"(?:\bt\s*=\s*|\bticks?\s+|\bframes?\s+|\bsteps?\s+|\btime\s
 
 @dataclasses.dataclass(frozen=True)
 class Event:
-    kind: str            # pick | place | press
+    kind: str            # pick | place | press | swap
     letters: Tuple[str, ...]
     text: str
 

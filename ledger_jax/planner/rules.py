@@ -209,7 +209,7 @@ def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
         return []
     steps: List[Step] = []
     if not sc.done_of("press"):
-        steps.append(_step("press the first button at <>", button.id))
+        steps.append(_step("press the {which} button at <>", button.id, which="first"))
     lit = sorted((o for o in sc.of_kind("cube") if any("highlight" in e[2] for e in o.events)),
                  key=lambda o: (min(e[0] for e in o.events if "highlight" in e[2]), o.id))
     if not lit:

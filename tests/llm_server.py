@@ -91,6 +91,10 @@ class FakeLLMServer:
         return f"http://127.0.0.1:{self.port}"
 
     def reset(self, *script: Behaviour, default: Optional[Behaviour] = None) -> None:
+        """New script; first lets requests of an earlier test that are still sleeping finish (bounded wait)."""
+        deadline = time.monotonic() + 5.0
+        while self.in_flight and time.monotonic() < deadline:
+            time.sleep(0.02)
         with self._lock:
             self.script = collections.deque(script)
             self.default = default or Behaviour()

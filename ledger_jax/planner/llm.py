@@ -54,7 +54,7 @@ class LLMConfig:
     max_backoff_s: float = 30.0
     max_reprompts: int = 2
     max_tokens: int = 1024
-    temperature: float = 0.0
+    temperature: Optional[float] = None  # None: the server's default (Anthropic's SDK 2.x has no such argument)
     cache_dir: Optional[str] = None
     images: bool = True
 
@@ -258,8 +258,9 @@ class OpenAIPlanner(LLMPlanner):
                                                          {"type": "image_url", "image_url": {"url": url}}]})
             else:
                 msgs.append(dict(m))
+        extra = {} if self.cfg.temperature is None else {"temperature": self.cfg.temperature}
         resp = await client.chat.completions.create(model=self.model, messages=msgs, max_tokens=self.cfg.max_tokens,
-                                                    temperature=self.cfg.temperature)
+                                                    **extra)
         text = resp.choices[0].message.content or ""
         u = resp.usage
         return text, int(getattr(u, "prompt_tokens", 0) or 0), int(getattr(u, "completion_tokens", 0) or 0)
@@ -291,8 +292,9 @@ class AnthropicPlanner(LLMPlanner):
                 msgs.append({"role": "user", "content": [img, {"type": "text", "text": m["content"]}]})
             else:
                 msgs.append(dict(m))
+        extra = {} if self.cfg.temperature is None else {"extra_body": {"temperature": self.cfg.temperature}}
         resp = await client.messages.create(model=self.model, system=system, messages=msgs,
-                                            max_tokens=self.cfg.max_tokens, temperature=self.cfg.temperature)
+                                            max_tokens=self.cfg.max_tokens, **extra)
         text = "".join(b.text for b in resp.content if getattr(b, "type", "") == "text")
         u = resp.usage
         return text, int(getattr(u, "input_tokens", 0) or 0), int(getattr(u, "output_tokens", 0) or 0)

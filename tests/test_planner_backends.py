@@ -1,0 +1,82 @@
+"""Registry, oracle backend, decision-loop names and the one-prompt CLI."""
+import json
+import subprocess
+import sys
+
+import pytest
+
+from llm_server import Behaviour, FakeLLMServer
+from ledger_jax.planner import (DECISION_LOOPS, PLANNERS, Decision, Step, check_decision_loop, make_planner)
+from ledger_jax.planner.__main__ import main
+from test_planner_prompt import APPENDIX_PROMPT
+
+
+def test_registry_names_and_helpful_errors():
+    assert set(PLANNERS) == {"ledger", "tracker-only", "oracle", "openai", "anthropic"}
+    with pytest.raises(KeyError, match=r"unknown planner 'leger'; valid: ledger, "):
+        make_planner("leger")
+    with pytest.raises(KeyError, match=r"valid: tracker-only"):
+        make_planner("tracker_only")
+    with pytest.raises(TypeError, match="takes no options"):
+        make_planner("ledger", model="x")
+
+
+def test_decision_loop_names():
+    assert set(DECISION_LOOPS) == {"once", "redecide", "carry"}
+    assert check_decision_loop("carry") == "carry"
+    with pytest.raises(ValueError, match="closest: 'redecide'"):
+        check_decision_loop("re-decide")
+
+
+def test_oracle_returns_the_ground_truth_steps():
+    gt = [Step("pick", "B", "pick up the container at <> that hides the green cube", "grasp"),
+          {"subgoal": "put down the container", "obj": "B"}]
+    (r,) = make_planner("oracle").decide_batch_sync([Decision(3, APPENDIX_PROMPT, ["A", "B", "C"], None, oracle_steps=gt)])
+    assert r.status == "ok" and r.steps[0] == gt[0]
+    assert (r.steps[1].action, r.steps[1].event) == ("put down", "release")
+    with pytest.raises(ValueError, match="oracle_steps"):
+        make_planner("oracle").decide_batch_sync([Decision(4, APPENDIX_PROMPT, ["A"], None)])
+
+
+def test_decision_errors_name_the_field():
+    import numpy as np
+    with pytest.raises(ValueError, match="prompt"):
+        Decision(0, "", ["A"])
+    with pytest.raises(ValueError, match="image"):
+        Decision(0, "x", ["A"], image=np.zeros((4, 4), np.float32))
+
+
+def test_cli_prints_reply_then_plan_json(tmp_path):
+    f = tmp_path / "prompt.txt"
+    f.write_text(APPENDIX_PROMPT)
+    out = subprocess.run([sys.executable, "-m", "ledger_jax.planner", "--planner", "ledger", "--prompt-file", str(f)],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.strip().splitlines()
+    assert "referents: B" in out.stdout
+    assert json.loads(lines[-1]) == {"steps": [{"action": "pick", "obj": "B",
+                                                "subgoal": "pick up the container at <> that hides the green cube"}]}
+
+
+def test_cli_invalid_plan_exits_non_zero(tmp_path, capsys):
+    f = tmp_path / "prompt.txt"
+    f.write_text(APPENDIX_PROMPT)
+    s = FakeLLMServer(default=Behaviour(reply='{"steps": [{"action": "pick", "obj": "Q", "subgoal": "pick up the first red cube at <>"}]}'))
+    s.start()
+    try:
+        rc = main(["--planner", "openai", "--prompt-file", str(f), "--option", f"base_url={s.openai_url}",
+                   "--option", "api_key=k", "--option", "max_reprompts=1", "--option", "backoff_s=0"])
+    finally:
+        s.stop()
+    cap = capsys.readouterr()
+    assert rc == 1 and "invalid_plan" in cap.err and "'Q' is not a tracked id" in cap.err
+    assert cap.out.count("--- reply") == 2 and len(s.requests) == 2
+
+
+def test_cli_bad_arguments(tmp_path, capsys):
+    assert main(["--planner", "nope", "--prompt-file", "x"]) == 2
+    assert "unknown planner" in capsys.readouterr().err
+    f = tmp_path / "p.txt"
+    f.write_text("hello")
+    assert main(["--prompt-file", str(f)]) == 2
+    assert "MEMORY" in capsys.readouterr().err

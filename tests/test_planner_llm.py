@@ -1,0 +1,159 @@
+"""The openai and anthropic backends through their real SDK clients against a loopback server
+(tests/llm_server.py): valid plans, re-prompts, invalid_plan, 429 retries, timeouts, the cache,
+concurrency and accounting. All traffic goes to 127.0.0.1; every request loop is bounded."""
+import asyncio
+import json
+
+import numpy as np
+import pytest
+
+from llm_server import Behaviour, FakeLLMServer, first_user_text
+from ledger_jax.planner import Accounting, Decision, make_planner, system_message
+from ledger_jax.planner.llm import PlannerConfigError
+from test_planner_prompt import APPENDIX_PROMPT
+
+IDS = ["A", "B", "C"]
+GOOD = [("pick", "B", "pick up the container at <> that hides the green cube")]
+BAD = 'my plan: {"steps": [{"action": "pick", "obj": "B", "subgoal": "grab the green thing"}]}'
+
+
+@pytest.fixture(scope="module")
+def server():
+    s = FakeLLMServer().start()
+    yield s
+    s.stop()
+
+
+@pytest.fixture(params=["openai", "anthropic"])
+def backend(request, server, tmp_path):
+    server.reset()
+
+    def make(**cfg):
+        url = server.openai_url if request.param == "openai" else server.anthropic_url
+        opts = dict(base_url=url, api_key="test-key", model="fake-model", timeout_s=5.0, backoff_s=0.01, temperature=0.0,
+                    max_retries=2, max_reprompts=2)
+        opts.update(cfg)
+        return make_planner(request.param, **opts)
+    make.name = request.param
+    return make
+
+
+def plan_of(r):
+    return [(s.action, s.obj, s.subgoal) for s in r.steps]
+
+
+def decision(i=0, **kw):
+    return Decision(i, APPENDIX_PROMPT, IDS, None, **kw)
+
+
+def test_valid_plan_with_image_and_accounting(backend, server):
+    acc = Accounting()
+    img = np.zeros((8, 8, 3), np.uint8)
+    img[2, 3] = (255, 0, 0)
+    (r,) = backend().decide_batch_sync([decision(image=img, accounting=acc)])
+    assert r.status == "ok" and plan_of(r) == GOOD and r.calls == 1
+    assert r.tokens_in > 0 and r.tokens_out > 0 and r.latency_s > 0
+    assert (acc.decisions, acc.calls, acc.tokens_in) == (1, 1, r.tokens_in)
+    (req,) = server.requests
+    body = req["body"]
+    assert first_user_text(body) == APPENDIX_PROMPT and body["model"] == "fake-model"
+    if backend.name == "openai":
+        assert req["path"] == "/v1/chat/completions"
+        assert body["messages"][0] == {"role": "system", "content": system_message()}
+        url = body["messages"][1]["content"][1]["image_url"]["url"]
+        assert url.startswith("data:image/png;base64,")
+    else:
+        assert req["path"] == "/v1/messages" and body["system"] == system_message()
+        assert body["messages"][0]["content"][0]["source"]["media_type"] == "image/png"
+
+
+def test_invalid_reply_is_reprompted_with_the_error(backend, server):
+    server.reset(Behaviour(reply=BAD))
+    (r,) = backend().decide_batch_sync([decision()])
+    assert r.status == "ok" and plan_of(r) == GOOD and r.calls == 2
+    assert len(r.errors) == 1 and "matches no template" in r.errors[0]
+    msgs = server.requests[1]["body"]["messages"]
+    assert msgs[-2]["role"] == "assistant" and msgs[-2]["content"] == BAD
+    assert msgs[-1]["role"] == "user" and r.errors[0] in msgs[-1]["content"]
+
+
+def test_persistent_invalid_reply_is_invalid_plan(backend, server):
+    server.reset(default=Behaviour(reply=BAD))
+    acc = Accounting()
+    (r,) = backend(max_reprompts=2).decide_batch_sync([decision(accounting=acc)])
+    assert r.status == "invalid_plan" and r.steps == [] and len(r.replies) == 3 and len(r.errors) == 3
+    assert len(server.requests) == 3 and acc.invalid == 3
+
+
+def test_429_is_retried_with_backoff(backend, server):
+    server.reset(Behaviour(status=429), Behaviour(status=503))
+    (r,) = backend(max_retries=2).decide_batch_sync([decision()])
+    assert r.status == "ok" and plan_of(r) == GOOD and r.calls == 3 and len(server.requests) == 3
+
+
+def test_retries_are_bounded(backend, server):
+    server.reset(default=Behaviour(status=429))
+    (r,) = backend(max_retries=1).decide_batch_sync([decision()])
+    assert r.status == "planner_error" and "2 attempt" in r.errors[0] and len(server.requests) == 2
+
+
+def test_non_retryable_error_fails_at_once(backend, server):
+    server.reset(default=Behaviour(status=401))
+    (r,) = backend(max_retries=3).decide_batch_sync([decision()])
+    assert r.status == "planner_error" and len(server.requests) == 1
+
+
+def test_timeout_is_retried(backend, server):
+    server.reset(Behaviour(delay=1.0))
+    (r,) = backend(timeout_s=0.2, max_retries=1).decide_batch_sync([decision()])
+    assert r.status == "ok" and plan_of(r) == GOOD and r.calls == 2 and len(server.requests) == 2
+
+
+def test_cache_hit_makes_no_request(backend, server, tmp_path):
+    planner = backend(cache_dir=str(tmp_path / "cache"))
+    (a,) = planner.decide_batch_sync([decision()])
+    assert len(server.requests) == 1 and a.calls == 1
+    acc = Accounting()
+    (b,) = backend(cache_dir=str(tmp_path / "cache")).decide_batch_sync([decision(accounting=acc)])
+    assert len(server.requests) == 1, "the cached reply must be replayed without a request"
+    assert plan_of(b) == plan_of(a) and b.calls == 0 and b.cache_hits == 1 and acc.cache_hits == 1
+    img = np.ones((4, 4, 3), np.uint8)
+    planner.decide_batch_sync([decision(image=img)])
+    assert len(server.requests) == 2, "a different image is a different cache key"
+
+
+@pytest.mark.parametrize("limit", [8, 3])
+def test_concurrent_decisions_are_in_flight_together(backend, server, limit):
+    server.reset(default=Behaviour(delay=0.4))
+    n = 8
+    rs = backend(max_concurrency=limit).decide_batch_sync([decision(i) for i in range(n)])
+    assert [r.episode_id for r in rs] == list(range(n)) and all(r.status == "ok" for r in rs)
+    assert len(server.requests) == n
+    assert server.max_in_flight == min(n, limit)
+
+
+def test_missing_key_is_a_clear_error_before_any_request(backend, server, monkeypatch):
+    monkeypatch.delenv("OPENAI_API_KEY", raising=False)
+    monkeypatch.delenv("ANTHROPIC_API_KEY", raising=False)
+    p = backend(api_key=None)
+    with pytest.raises(PlannerConfigError, match="OPENAI_API_KEY|ANTHROPIC_API_KEY"):
+        p.check()
+    with pytest.raises(PlannerConfigError):
+        p.decide_batch_sync([decision()])
+    assert server.requests == []
+    monkeypatch.setenv("MY_KEY", "k")
+    backend(api_key=None, api_key_env="MY_KEY").check()
+
+
+def test_bad_options_name_the_field(backend):
+    with pytest.raises(TypeError, match="max_concurrency"):
+        backend(max_concurency=2)
+    with pytest.raises(PlannerConfigError, match="max_concurrency"):
+        backend(max_concurrency=0)
+
+
+def test_async_api_from_a_running_loop(backend, server):
+    async def main():
+        return await backend().decide_batch([decision(0), decision(1)])
+    rs = asyncio.run(main())
+    assert [plan_of(r) for r in rs] == [GOOD, GOOD]

@@ -1,0 +1,540 @@
+"""The closed loop: scenes, tracker, ledger, step boundaries, planner and policy, for B episodes at once.
+
+Device side (pure, single episode, ``vmap`` over the B slots at one edge, one ``jit`` per unit):
+  ``_fresh``  a new episode in a slot: reset, first-frame enumeration of the tracked objects,
+              executor / tracker / boundary-detector states.
+  ``_step``   one 20 Hz control step: the demonstration robot (Video* tasks) or the low-level
+              policy acts -> physics substeps + task live events + checks -> tracker + ledger
+              update -> step-boundary detection. An episode that waits for a decision, or is
+              finished, is frozen (its state is not advanced), so what the planner takes in
+              wall time never changes an episode's outcome.
+  ``chunk``   ``lax.scan`` of ``_step`` over K control steps for all slots (``jit``, donated).
+Host side (between chunks only; labelled ``# host``):
+  decisions for the episodes that reached the start or a confirmed step boundary are built
+  from the ledger (MEMORY JSON) and sent to the planner asynchronously, in one batch per
+  chunk; the other episodes keep stepping. A plan that arrives is applied at the next chunk
+  boundary: its first step's ``<>`` slots are filled with the live track positions then.
+  Finished episodes are recorded and their slot is refilled from the queue (continuous
+  batching), so the device stays full however long episodes are.
+
+Per-episode RNG comes from (task, split, seed, episode index) only: results do not depend
+on the batch size or the order in which episodes run.
+"""
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import dataclasses
+import hashlib
+import threading
+import time
+from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.tasks import base as TB
+from envs.tasks import subgoal as sg
+from envs.vocab import EVENTS
+from ledger_jax.ledger import boundaries as BD
+from ledger_jax.ledger import tracker as TR
+
+EXEC_DONE_FALLBACK = 20      # control steps after the executor finished its step with no boundary event
+MAX_TRACKS = 16
+
+
+# ----------------------------------------------------------------------------- device state
+@struct.dataclass
+class Slot:
+    """One episode slot (batched over B at the edge)."""
+    ep: Any                  # envs.tasks.base.Episode
+    s: Any                   # envs.tasks.env.EnvState
+    est: Any                 # policies.scripted.ExecState
+    trk: TR.TrackState
+    bnd: BD.BoundaryState
+    active: jax.Array        # bool: holds a live episode
+    waiting: jax.Array       # bool: frozen until a decision is applied
+    boundary_t: jax.Array    # int32: ledger tick of the last confirmed boundary
+    demo_i: jax.Array        # int32: next item of the demonstration plan
+    since_done: jax.Array    # int32: steps since the executor finished without a boundary event
+    ref_rgba: jax.Array      # f32[ngeom, 4] colours at enumeration (appearance events)
+    n_fallback: jax.Array    # int32: boundaries confirmed by the executor fallback
+
+
+def planner_kwargs(cfg) -> Dict[str, Any]:
+    """Options for ``make_planner`` from the sweep config (the rule planners take none)."""
+    if cfg.planner not in ("openai", "anthropic"):
+        return {}
+    out = {"max_reprompts": cfg.max_reprompts, "concurrency": cfg.planner_concurrency,
+           "timeout_s": cfg.planner_timeout_s}
+    if cfg.planner_model:
+        out["model"] = cfg.planner_model
+    if cfg.planner_base_url:
+        out["base_url"] = cfg.planner_base_url
+    if cfg.planner_cache:
+        out["cache_dir"] = cfg.planner_cache
+    return out
+
+
+def make_policy(cfg):
+    """The low-level policy named in the config (registry ``policies.POLICIES``)."""
+    from policies import make_policy as mk
+    return mk(cfg.policy, checkpoint=cfg.checkpoint)
+
+
+class _AsyncPlanner:
+    """# host: the planner's asyncio loop on a background thread; ``submit`` returns a Future."""
+
+    def __init__(self, planner):
+        self.planner = planner
+        self.loop = asyncio.new_event_loop()
+        self.thread = threading.Thread(target=self.loop.run_forever, name="planner-loop", daemon=True)
+        self.thread.start()
+
+    def submit(self, decisions) -> concurrent.futures.Future:
+        return asyncio.run_coroutine_threadsafe(self.planner.decide_batch(list(decisions)), self.loop)
+
+    def close(self):
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self.thread.join(timeout=5)
+        self.loop.close()
+
+
+@dataclasses.dataclass
+class _Episode:
+    """# host: book-keeping of one running episode."""
+    seed: int
+    index: int
+    instruction: str
+    letters: List[str]
+    descriptions: List[str]
+    track_slots: List[int]
+    transcript: Optional[str] = None
+    demo_rows: Optional[Dict[str, list]] = None
+    completed: List[Any] = dataclasses.field(default_factory=list)
+    plan: List[Any] = dataclasses.field(default_factory=list)       # remaining steps after the current one
+    current: Any = None                                              # the step being executed
+    decisions: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
+    accounting: Any = None
+    pending: Optional[concurrent.futures.Future] = None
+    deferred: bool = False
+    end_reason: Optional[str] = None
+    started: float = 0.0
+
+
+class TaskRunner:
+    """Runs episodes of one task through the closed loop (device chunks + host decisions)."""
+
+    def __init__(self, task, cfg, planner, policy, env=None):
+        import envs
+        from policies.scripted import Executor
+        self.task, self.cfg = task, cfg
+        self.env = env if env is not None else envs.make(task.name, backend=cfg.backend)
+        self.scene = self.env.scene
+        self.policy = policy
+        self.ex = Executor(self.env)
+        self.tcfg = TR.TrackerConfig()
+        self.tracker = TR.SimTracker.from_scene(self.scene, self.tcfg, n_tracks=min(MAX_TRACKS, self.scene.nobj))
+        self.bcfg = BD.BoundaryConfig()
+        self.planner = planner
+        self.mode = cfg.decision_loop
+        self.B = cfg.batch
+        self.K = cfg.chunk
+        self._jit_chunk = jax.jit(self._chunk, donate_argnums=0)
+        self._jit_refill = jax.jit(self._refill, donate_argnums=0)
+        self._jit_begin = jax.jit(self._begin, donate_argnums=0)
+        self._jit_stop = jax.jit(self._stop, donate_argnums=0)
+        self._jit_oracle = jax.jit(jax.vmap(self.env.oracle))
+        self._jit_episodes = jax.jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
+
+    # ------------------------------------------------------------------ device (single episode)
+    def _observe(self, s, ref_rgba):
+        return TR.observe(self.env.renderer, self.scene, s.phys.xpos, s.phys.xquat, s.rgba, ref_rgba,
+                          near_px=self.tcfg.near_px)
+
+    def _fresh(self, ep, cand, key) -> Slot:
+        s = self.env.reset(ep)
+        est = self.ex.init(s)
+        ref = s.rgba
+        o0 = self._observe(s, ref)
+        track_obj = TR.enumerate_tracks(cand, o0.frac, self.tracker.n_tracks, self.tcfg.found_above)
+        trk = self.tracker.step(self.tracker.init(track_obj, key), o0)
+        bnd = BD.boundary_init(self.bcfg, s.obs.grip, s.obs.tcp_pos)
+        z = jnp.int32(0)
+        return Slot(ep=ep, s=s, est=est, trk=trk, bnd=bnd, active=jnp.bool_(True),
+                    waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, ref_rgba=ref, n_fallback=z)
+
+    def _step(self, sl: Slot):
+        env, ex, task = self.env, self.ex, self.task
+        s, est, ep = sl.s, sl.est, sl.ep
+        in_demo = s.task.in_demo
+        demo_i = sl.demo_i
+        if task.has_demo:
+            plan, count = task.demo_plan(ep)
+            take = in_demo & est.done & (demo_i < count)
+            nxt = jax.tree.map(lambda p: p[jnp.minimum(demo_i, plan.tid.shape[0] - 1)], plan)
+            est = jax.tree.map(lambda a, b: jnp.where(take, a, b), ex.begin(est, nxt, s), est)
+            demo_i = demo_i + take.astype(jnp.int32)
+        else:
+            count = jnp.int32(0)
+        action, est = ex.act(est, s, ep)
+        s2 = env.step(ep, s, action)
+        if task.has_demo:
+            over = in_demo & (((demo_i >= count) & est.done & task.demo_finished(ep, s2.task, s2.obs))
+                              | (s2.task.demo_t >= task.demo_steps))
+            s2 = jax.tree.map(lambda a, b: jnp.where(over, a, b), env.end_demo(ep, s2), s2)
+        else:
+            over = jnp.bool_(False)
+        trk = self.tracker.step(sl.trk, self._observe(s2, sl.ref_rgba))
+        bnd, _ = BD.boundary_step(self.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
+        rollout = ~in_demo
+        since = jnp.where(rollout & est.done & ~bnd.done, sl.since_done + 1, 0)
+        by_event = rollout & bnd.done & est.done
+        by_fallback = rollout & (since >= EXEC_DONE_FALLBACK)
+        boundary = by_event | by_fallback
+        new = sl.replace(s=s2, est=est, trk=trk, bnd=bnd, demo_i=demo_i, since_done=since,
+                         waiting=over | boundary,
+                         boundary_t=jnp.where(boundary, trk.t, sl.boundary_t),
+                         n_fallback=sl.n_fallback + (by_fallback & ~by_event))
+        frozen = ~sl.active | sl.waiting | (s.task.status != TB.RUNNING)
+        out = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), sl, new)
+        o = s.obs
+        rec = dict(in_demo=in_demo & ~frozen, q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos,
+                   obj_quat=o.obj_quat, grasped=o.grasped, button_depth=o.button_depth)
+        return out, rec
+
+    # ------------------------------------------------------------------ device (batched units)
+    def _chunk(self, slots: Slot):
+        step = jax.vmap(self._step)
+        return jax.lax.scan(lambda c, _: step(c), slots, None, length=self.K)
+
+    def _refill(self, slots: Slot, mask, eps, cands, keys):
+        new = jax.vmap(self._fresh)(eps, cands, keys)
+        return jax.tree.map(lambda a, b: jnp.where(_bcast(mask, a), a, b), new, slots)
+
+    def _begin(self, slots: Slot, mask, subs, events):
+        def one(sl, sub, ev):
+            est = self.ex.begin(sl.est, sub, sl.s, sl.ep)
+            bnd = BD.begin_step(sl.bnd, ev)
+            return sl.replace(est=est, bnd=bnd, waiting=jnp.bool_(False), since_done=jnp.int32(0))
+        new = jax.vmap(one)(slots, subs, events)
+        return jax.tree.map(lambda a, b: jnp.where(_bcast(mask, a), a, b), new, slots)
+
+    def _stop(self, slots: Slot, mask):
+        return slots.replace(active=slots.active & ~mask)
+
+    # ------------------------------------------------------------------ host
+    def run(self, queue: Sequence[Tuple[int, int]], on_done: Callable[[Dict[str, Any]], None]) -> None:
+        """# host: run every (seed, index) in ``queue``; ``on_done(record)`` per finished episode."""
+        queue = list(queue)
+        if not queue:
+            return
+        self.B = B = min(self.B, len(queue))
+        aplanner = _AsyncPlanner(self.planner)
+        self.slots = self._init_slots(B, queue[0])
+        host: List[Optional[_Episode]] = [None] * B
+        qi = self._fill(host, queue, 0, list(range(B)))
+        try:
+            while any(h is not None for h in host):
+                self._apply_ready(host)
+                st = jax.device_get((self.slots.active, self.slots.waiting, self.slots.s.task.status))
+                finished = [i for i in range(B) if host[i] is not None and
+                            (st[2][i] != TB.RUNNING or host[i].end_reason is not None)]
+                if finished:
+                    self._finish(host, finished, on_done)
+                    qi = self._fill(host, queue, qi, finished)
+                    continue
+                started = self._request_decisions(host, aplanner, st)
+                runnable = st[0] & ~st[1] & (st[2] == TB.RUNNING)
+                if not runnable.any():
+                    if not started:
+                        self._wait_any(host)
+                    continue
+                self.slots, rec = self._jit_chunk(self.slots)
+                self._collect_demo(host, rec)
+        finally:
+            aplanner.close()
+
+    # -- slots
+    def _init_slots(self, B, first):
+        seeds = jnp.full((B,), first[0], jnp.int32)
+        idx = jnp.full((B,), first[1], jnp.int32)
+        eps = self._jit_episodes(seeds, idx)
+        cands = jnp.zeros((B, self.scene.nobj), bool)
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+        slots = jax.jit(jax.vmap(self._fresh))(eps, cands, keys)
+        return slots.replace(active=jnp.zeros((B,), bool), waiting=jnp.zeros((B,), bool))
+
+    def _fill(self, host, queue, qi, free) -> int:
+        """# host: put the next queued episodes into the ``free`` slots; returns the new queue position."""
+        from ledger_jax.planner import Accounting
+        B = self.B
+        take = list(free)[: max(0, len(queue) - qi)]
+        if not take:
+            return qi
+        seeds = np.zeros(B, np.int32)
+        idx = np.zeros(B, np.int32)
+        mask = np.zeros(B, bool)
+        for j, i in enumerate(take):
+            seeds[i], idx[i] = queue[qi + j]
+            mask[i] = True
+        eps = self._jit_episodes(jnp.asarray(seeds), jnp.asarray(idx))
+        eps_np = jax.device_get(eps)
+        cands = np.zeros((B, self.scene.nobj), bool)
+        infos = {}
+        for i in take:
+            ep_i = jax.tree.map(lambda x: x[i], eps_np)
+            tracked = self.task.tracked(ep_i)
+            for t in tracked:
+                cands[i, t.slot] = True
+            infos[i] = (ep_i, {t.slot: t.description for t in tracked})
+        keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 7919), i))(
+            jnp.asarray(seeds), jnp.asarray(idx))
+        self.slots = self._jit_refill(self.slots, jnp.asarray(mask), eps, jnp.asarray(cands), keys)
+        track_obj = np.asarray(jax.device_get(self.slots.trk.obj))
+        for i in take:
+            ep_i, desc = infos[i]
+            ts = [int(o) for o in track_obj[i] if o >= 0]
+            host[i] = _Episode(seed=int(seeds[i]), index=int(idx[i]), instruction=self.task.instruction(ep_i),
+                               letters=TR.SimTracker.letters(len(ts)), descriptions=[desc[o] for o in ts],
+                               track_slots=ts, demo_rows={} if self.task.has_demo else None,
+                               accounting=Accounting(), started=time.time())
+        return qi + len(take)
+
+    def _collect_demo(self, host, rec):
+        """# host: keep the demonstration's per-step observations (for the transcript)."""
+        in_demo = np.asarray(jax.device_get(rec["in_demo"]))  # [K, B]
+        rows = [i for i in range(self.B) if host[i] is not None and host[i].demo_rows is not None
+                and in_demo[:, i].any()]
+        if rows:
+            part = jax.device_get({k: v[:, np.asarray(rows)] for k, v in rec.items()})
+            for j, i in enumerate(rows):
+                m = part["in_demo"][:, j]
+                for k, v in part.items():
+                    if k != "in_demo":
+                        host[i].demo_rows.setdefault(k, []).append(v[:, j][m])
+        # Transcripts for demonstrations that just ended (the episode now waits for its first decision).
+        st = jax.device_get((self.slots.s.task.in_demo, self.slots.waiting))
+        for i in range(self.B):
+            h = host[i]
+            if h is not None and h.demo_rows is not None and h.transcript is None and not st[0][i] and st[1][i]:
+                h.transcript = self._transcript(h)
+
+    def _transcript(self, h: _Episode) -> str:
+        from envs.tasks.demo import DemoRecord, demo_events
+        from ledger_jax.ledger.transcript import Demonstration, transcribe
+        rows = {k: np.concatenate(v, 0) for k, v in h.demo_rows.items()}
+        T = len(rows.get("grip", []))
+        ep = self._episode_np(h)
+        rec = DemoRecord(valid=np.ones(T, bool), length=np.int32(T), front=np.zeros((0,), np.uint8),
+                         wrist=np.zeros((0,), np.uint8), front_seg=np.zeros((0,), np.int32), **rows)
+        events = demo_events(self.task, ep, rec)
+        letter = {s: l for s, l in zip(h.track_slots, h.letters)}
+        ev = []
+        for e in events:
+            if e.get("obj") not in letter:
+                continue
+            onto = e.get("onto")
+            ev.append({**e, "t": int(e["t"]) + 1, "obj": letter[e["obj"]],
+                       "onto": letter.get(onto) if onto is not None else None})
+        h.demo_rows = None
+        return transcribe(Demonstration(objects=dict(zip(h.letters, h.descriptions)), events=ev))
+
+    def _episode_np(self, h: _Episode):
+        return jax.device_get(jax.tree.map(lambda x: x[0], self._jit_episodes(
+            jnp.asarray([h.seed], jnp.int32), jnp.asarray([h.index], jnp.int32))))
+
+    # -- decisions
+    def _request_decisions(self, host, aplanner, st) -> bool:
+        """# host: start a decision for every waiting episode that has none in flight. True if any started."""
+        from ledger_jax.planner import Decision, Step, build_prompt
+        waiting = [i for i in range(self.B) if host[i] is not None and st[0][i] and st[1][i]
+                   and st[2][i] == TB.RUNNING and host[i].pending is None and host[i].end_reason is None]
+        if not waiting:
+            return False
+        slots = self.slots
+        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t))
+        # A completed step is recorded once per boundary.
+        for i in waiting:
+            h = host[i]
+            if h.current is not None:
+                from ledger_jax.planner import Completed
+                h.completed.append(Completed(h.current, int(view[2][i])))
+                h.current = None
+        # Steps that need no planner call: a carried 'once' plan, or a deferral.
+        decide = []
+        for i in waiting:
+            h = host[i]
+            if h.deferred or (self.mode == "once" and h.decisions):
+                h.pending = _done_future(None)
+            else:
+                decide.append(i)
+        if not decide:
+            return True
+        oracle = None
+        if self.cfg.planner == "oracle":
+            subs, objs = jax.device_get(self._jit_oracle(slots.ep, slots.s))
+            oracle = (subs, objs)
+        decisions = []
+        for i in decide:
+            h = host[i]
+            trk_i = jax.tree.map(lambda x: x[i], view[0])
+            memory = self.tracker.memory(trk_i, h.descriptions, h.transcript)
+            held = np.nonzero(view[1][i])[0]
+            letter = {s: l for s, l in zip(h.track_slots, h.letters)}
+            gripper = letter.get(int(held[0])) if len(held) else None
+            remaining = h.plan if self.mode == "carry" else None
+            if not h.decisions:
+                remaining = None
+            prompt = build_prompt(memory, h.completed, remaining, gripper, h.instruction)
+            oracle_steps = None
+            if oracle is not None:
+                sub_i = jax.tree.map(lambda x: x[i], oracle[0])
+                text = sg.sentence(sub_i)
+                tid = int(sub_i.tid)
+                if tid >= 0:
+                    from envs import vocab
+                    t = vocab.TEMPLATES[tid]
+                    objs = [letter.get(int(o)) for o in oracle[1][i] if int(o) >= 0]
+                    oracle_steps = [Step(t.action, ",".join(o for o in objs if o) or None, text, t.event)]
+                else:
+                    oracle_steps = []
+            d = Decision(episode_id=i, prompt=prompt, tracked_ids=h.letters, gripper=gripper,
+                         oracle_steps=oracle_steps, accounting=h.accounting)
+            h.decisions.append({"tick": int(view[2][i]) if h.completed else int(trk_i.t),
+                                "prompt_sha": hashlib.sha256(prompt.encode()).hexdigest()[:16]})
+            decisions.append(d)
+        fut = aplanner.submit(decisions)
+        for j, i in enumerate(decide):
+            host[i].pending = _index_future(fut, j)
+        return True
+
+    def _wait_any(self, host):
+        futs = [h.pending for h in host if h is not None and h.pending is not None]
+        if futs:
+            concurrent.futures.wait(futs, return_when=concurrent.futures.FIRST_COMPLETED, timeout=600)
+
+    def _apply_ready(self, host):
+        """# host: apply every plan that has arrived: fill the first step from the live tracks."""
+        from ledger_jax.planner import fill_step
+        ready = [i for i in range(self.B) if host[i] is not None and host[i].pending is not None
+                 and host[i].pending.done()]
+        if not ready:
+            return
+        pos = np.asarray(jax.device_get(self.slots.trk.position))
+        mask = np.zeros(self.B, bool)
+        subs = [sg._np(sg.empty()) for _ in range(self.B)]
+        events = np.full(self.B, EVENTS.index("none"), np.int32)
+        stop = np.zeros(self.B, bool)
+        for i in ready:
+            h = host[i]
+            fut, h.pending = h.pending, None
+            try:
+                res = fut.result()
+            except Exception as e:  # noqa: BLE001 - a planner crash ends this episode, not the sweep
+                h.end_reason = "planner_error"
+                h.decisions[-1].update({"status": "planner_error", "errors": [f"{type(e).__name__}: {e}"]})
+                stop[i] = True
+                continue
+            if res is not None:                       # a planner call (None: carried 'once' plan / deferral)
+                h.decisions[-1].update({"status": res.status, "reply": res.replies[-1] if res.replies else "",
+                                        "replies": len(res.replies), "errors": res.errors,
+                                        "plan": [s.to_json() for s in res.steps]})
+                if not res.ok:
+                    h.end_reason = res.status
+                    stop[i] = True
+                    continue
+                h.plan = list(res.steps)
+                if not res.steps:
+                    h.deferred = True
+            step = h.plan.pop(0) if (h.plan and not h.deferred) else None
+            if step is None:
+                h.deferred = True
+                sentence = ""
+                event = "none"
+            else:
+                positions = {l: pos[i, k] for k, l in enumerate(h.letters)}
+                try:
+                    sentence = fill_step(step, positions)
+                    sub = sg.encode(sentence)
+                except Exception as e:  # noqa: BLE001 - an unfillable step is an invalid plan
+                    h.end_reason = "invalid_plan"
+                    h.decisions[-1].setdefault("errors", []).append(f"fill: {e}")
+                    stop[i] = True
+                    continue
+                subs[i] = sub
+                event = step.event
+                h.current = step
+            if step is None:
+                subs[i] = sg._np(sg.empty())
+            if res is not None or step is not None:
+                h.decisions[-1].setdefault("subgoal", sentence)
+            mask[i] = True
+            events[i] = EVENTS.index(event)
+        if stop.any():
+            self.slots = self._jit_stop(self.slots, jnp.asarray(stop))
+        if mask.any():
+            sub_b = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *subs)
+            self.slots = self._jit_begin(self.slots, jnp.asarray(mask), sub_b, jnp.asarray(events))
+
+    # -- results
+    def _finish(self, host, idx, on_done):
+        """# host: record finished episodes and free their slots."""
+        slots = self.slots
+        st = jax.device_get((slots.s.task.status, slots.s.task.reason, slots.s.task.t, slots.s.task.demo_t,
+                             slots.est.n_privileged, slots.n_fallback, slots.ep.difficulty))
+        reasons = self.task.reasons
+        for i in idx:
+            h = host[i]
+            status = int(st[0][i])
+            if h.end_reason is not None:
+                status_name, reason = "fail", h.end_reason
+            else:
+                status_name = TB.STATUS_NAMES[status]
+                reason = reasons[int(st[1][i])] if int(st[1][i]) < len(reasons) else str(int(st[1][i]))
+            acc = h.accounting
+            on_done({
+                "task": self.task.name, "suite": self.task.suite, "split": self.cfg.split, "seed": h.seed,
+                "index": h.index, "difficulty": TB.DIFFICULTIES[int(st[6][i])], "status": status_name,
+                "reason": reason, "steps": int(st[2][i]), "demo_steps": int(st[3][i]),
+                "instruction": h.instruction, "planner": self.cfg.planner, "policy": self.cfg.policy,
+                "decision_loop": self.mode, "decisions": h.decisions, "planner_calls": acc.calls,
+                "cache_hits": acc.cache_hits, "tokens_in": acc.tokens_in, "tokens_out": acc.tokens_out,
+                "planner_latency_s": round(acc.latency_s, 4), "invalid_replies": acc.invalid,
+                "privileged_steps": int(st[4][i]), "fallback_boundaries": int(st[5][i]),
+                "completed": [{"subgoal": c.step.subgoal, "obj": c.step.obj, "t": c.t} for c in h.completed],
+                "wall_s": round(time.time() - h.started, 3),
+            })
+            host[i] = None
+        mask = np.zeros(self.B, bool)
+        mask[idx] = True
+        self.slots = self._jit_stop(slots, jnp.asarray(mask))
+
+
+def _bcast(mask, leaf):
+    return mask.reshape(mask.shape + (1,) * (leaf.ndim - 1))
+
+
+def _done_future(value) -> concurrent.futures.Future:
+    f = concurrent.futures.Future()
+    f.set_result(value)
+    return f
+
+
+def _index_future(fut: concurrent.futures.Future, j: int) -> concurrent.futures.Future:
+    out = concurrent.futures.Future()
+
+    def cb(f):
+        try:
+            out.set_result(f.result()[j])
+        except Exception as e:  # noqa: BLE001
+            out.set_exception(e)
+    fut.add_done_callback(cb)
+    return out
+
+
+def run_task(task, cfg, planner, policy, queue, on_done, env=None) -> None:
+    """# host: run the (seed, index) episodes of ``queue`` for one task."""
+    TaskRunner(task, cfg, planner, policy, env=env).run(queue, on_done)

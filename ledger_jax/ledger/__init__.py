@@ -12,3 +12,11 @@ from ledger_jax.ledger.intervals import (Intervals, RestState, rest_init, rest_u
 from ledger_jax.ledger.queries import (colocated, covered_by, first_target, last_target, n_placements,
                                        nth_target, placed_onto, placement_counts, placement_rests,
                                        rest_targets)
+from ledger_jax.ledger.boundaries import (BoundaryConfig, BoundaryState, begin_step, boundary_init, boundary_step,
+                                          detect_events)
+from ledger_jax.ledger.memory import memory_dict, memory_text
+from ledger_jax.ledger.tracker import (APPEARANCE_KINDS, FaultModel, HostGate, SegmentationTracker, SimTracker,
+                                       TrackerConfig, TrackObs, TrackState, describe, enumerate_tracks, observe,
+                                       tracker_init, tracker_step, tracker_view)
+from ledger_jax.ledger.transcript import (Captioner, Demonstration, EventLogCaptioner, VideoVLMCaptioner,
+                                          transcribe)

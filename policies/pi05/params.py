@@ -122,6 +122,7 @@ def init_params(cfg: Pi05Config, key: jax.Array, *, dtype=jnp.float32, modulator
 
     Not openpi's exact initialisers (a port never needs to reproduce them): matrices are
     normal(0, 1/sqrt(fan_in)), norms and the adaRMS / modulator ``film`` layers start as in openpi.
+    A ``jax.random.key(seed, impl="rbg")`` key compiles far faster than threefry for ~100 leaves.
     """
     specs = param_specs(cfg, modulator=modulator)
     keys = jax.random.split(key, len(specs))
@@ -134,6 +135,20 @@ def init_params(cfg: Pi05Config, key: jax.Array, *, dtype=jnp.float32, modulator
         else:
             std = {"normal": 1.0 / math.sqrt(fan_in), "embed": 1.0, "pos": 1.0 / math.sqrt(fan_in)}[kind]
             flat[path] = (std * jax.random.normal(k, shape, jnp.float32)).astype(dtype)
+    return unflatten(flat)
+
+
+def init_params_numpy(cfg: Pi05Config, seed: int = 0, *, dtype=np.float32, modulator: bool = False) -> dict:
+    """``init_params``' distributions drawn on the host with NumPy: no XLA compile (CPU tests)."""
+    rng = np.random.default_rng(seed)
+    flat = {}
+    for path, (shape, kind, fan_in) in param_specs(cfg, modulator=modulator).items():
+        if kind in ("zeros", "ones"):
+            flat[path] = np.full(shape, 1.0 if kind == "ones" else 0.0, np.float32)
+        else:
+            std = 1.0 if kind == "embed" else 1.0 / math.sqrt(fan_in)
+            flat[path] = (std * rng.standard_normal(shape, dtype=np.float32))
+        flat[path] = jnp.asarray(flat[path].astype(dtype))
     return unflatten(flat)
 
 

@@ -4,7 +4,8 @@ protocols, for driving the planner's SDK clients in tests (no traffic leaves the
 By default it answers with the ``ledger`` rule planner's reply to the prompt it received (the first
 user message). A script of per-request behaviours overrides that, in order:
 ``Behaviour(reply="text")`` a scripted (e.g. invalid) reply, ``Behaviour(status=429)`` an error
-status, ``Behaviour(delay=0.5)`` a delay before answering. It records every request body and the
+status, ``Behaviour(delay=0.5)`` a delay before answering, ``Behaviour(hold=k)`` no answer until k requests
+are in flight together (bounded wait). It records every request body and the
 largest number of requests it had in flight at once.
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ class Behaviour:
     reply: Optional[str] = None   # None: the ledger planner's reply to the received prompt
     status: int = 200
     delay: float = 0.0
+    hold: int = 0       # no answer (up to HOLD_S) before this many requests were in flight at once
 
 
 def _text(content) -> str:
@@ -41,6 +43,9 @@ def first_user_text(body: dict) -> str:
     return ""
 
 
+HOLD_S = 5.0
+
+
 class FakeLLMServer:
     def __init__(self, default: Optional[Behaviour] = None):
         self.default = default or Behaviour()
@@ -48,7 +53,7 @@ class FakeLLMServer:
         self.requests: List[dict] = []
         self.in_flight = 0
         self.max_in_flight = 0
-        self._lock = threading.Lock()
+        self._lock = threading.Condition()
         self._httpd: Optional[ThreadingHTTPServer] = None
         self._thread: Optional[threading.Thread] = None
 
@@ -110,6 +115,17 @@ class FakeLLMServer:
             b = self.script.popleft() if self.script else self.default
             self.in_flight += 1
             self.max_in_flight = max(self.max_in_flight, self.in_flight)
+            self._lock.notify_all()
+            if b.hold:
+                self._lock.wait_for(lambda: self.max_in_flight >= b.hold, timeout=HOLD_S)
+        answered = False
+
+        def done():  # leave the in-flight count before the client can see the answer
+            nonlocal answered
+            if not answered:
+                answered = True
+                with self._lock:
+                    self.in_flight -= 1
         try:
             if b.delay:
                 time.sleep(b.delay)
@@ -118,6 +134,7 @@ class FakeLLMServer:
                 err = ({"type": "error", "error": {"type": "rate_limit_error" if b.status == 429 else "api_error",
                                                    "message": f"scripted {b.status}"}} if anthropic else
                        {"error": {"message": f"scripted {b.status}", "type": "scripted", "code": b.status}})
+                done()
                 self._send(h, b.status, err, {"retry-after": "0"})
                 return
             text = b.reply
@@ -138,12 +155,12 @@ class FakeLLMServer:
                         "choices": [{"index": 0, "message": {"role": "assistant", "content": text},
                                      "finish_reason": "stop"}],
                         "usage": {"prompt_tokens": tin, "completion_tokens": tout, "total_tokens": tin + tout}}
+            done()
             self._send(h, 200, resp)
         except (BrokenPipeError, ConnectionResetError):
             pass
         finally:
-            with self._lock:
-                self.in_flight -= 1
+            done()
 
     @staticmethod
     def _send(h: BaseHTTPRequestHandler, status: int, obj: dict, headers: Optional[dict] = None) -> None:

@@ -122,10 +122,11 @@ def test_cache_hit_makes_no_request(backend, server, tmp_path):
     assert len(server.requests) == 2, "a different image is a different cache key"
 
 
-@pytest.mark.parametrize("limit", [8, 3])
-def test_concurrent_decisions_are_in_flight_together(backend, server, limit):
-    server.reset(default=Behaviour(delay=0.4))
-    n = 8
+@pytest.mark.parametrize("n,limit", [(8, 8), (6, 3)])
+def test_concurrent_decisions_are_in_flight_together(backend, server, n, limit):
+    # the server answers only once `limit` requests are in flight: N decisions take about
+    # N / limit call latencies, and never more than `limit` requests overlap
+    server.reset(default=Behaviour(hold=limit))
     rs = backend(max_concurrency=limit).decide_batch_sync([decision(i) for i in range(n)])
     assert [r.episode_id for r in rs] == list(range(n)) and all(r.status == "ok" for r in rs)
     assert len(server.requests) == n
@@ -157,3 +158,15 @@ def test_async_api_from_a_running_loop(backend, server):
         return await backend().decide_batch([decision(0), decision(1)])
     rs = asyncio.run(main())
     assert [plan_of(r) for r in rs] == [GOOD, GOOD]
+
+
+def test_overlapping_batches_share_one_concurrency_limit(backend, server):
+    server.reset(default=Behaviour(hold=2))
+    planner = backend(max_concurrency=2)
+
+    async def main():
+        return await asyncio.gather(planner.decide_batch([decision(0), decision(1)]),
+                                    planner.decide_batch([decision(2), decision(3)]))
+    a, b = asyncio.run(main())
+    assert all(r.status == "ok" for r in a + b) and len(server.requests) == 4
+    assert server.max_in_flight == 2

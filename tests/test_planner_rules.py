@@ -322,3 +322,53 @@ def test_batch_of_mixed_decisions_in_one_call():
     rs = make_planner("ledger").decide_batch_sync(ds)
     assert [r.episode_id for r in rs] == [0, 1, 2]
     assert [r.status for r in rs] == ["ok", "ok", "planner_error"] and "MEMORY" in rs[2].errors[0]
+
+
+# Every instruction of the paper's table (colours/counts varied) on random memories: the rule
+# planners always produce a plan that passes the strict validator (never invalid_plan).
+PAPER_INSTRUCTIONS = [BIN_INSTR, PX_INSTR, SWAP_INSTR, HL_INSTR, REPICK_INSTR,
+                      "put one red cube into the bin, then press the button to stop",
+                      "watch the video carefully, then pick up the container hiding the green cube",
+                      "first press the button, then pick up the container hiding the red cube",
+                      "first press both buttons on the table, then pick up the container hiding the blue cube, finally "
+                      "pick up another container hiding the green cube",
+                      "watch the video carefully, then place the green cube on the target right after the button was pressed",
+                      "watch the video carefully, then place the red cube on the first target it was previously placed on",
+                      "press the button to stop the cube just as it reaches the target for the fourth time"]
+
+
+def _random_memory(draw, st):
+    kinds = ["red cube (small red cube)", "green cube (small green cube)", "blue cube (small blue cube)", TARGET,
+             BUTTON, "bin (board with a hole)", "container (grey container)"]
+    n = draw(st.integers(1, 7))
+    xy = st.tuples(st.floats(0, 256, allow_nan=False), st.floats(0, 256, allow_nan=False))
+    objs = []
+    for k in range(n):
+        rests, t = [], 1
+        for _ in range(draw(st.integers(0, 3))):
+            s = t + draw(st.integers(0, 30))
+            e = s + draw(st.integers(0, 40))
+            rests.append(((s, e), draw(xy)))
+            t = e + 1
+        ev = [((10, 100), "highlighted")] if draw(st.booleans()) else None
+        objs.append(obj("ABCDEFG"[k], draw(st.sampled_from(kinds)), draw(xy), rests,
+                        covered=draw(st.one_of(st.none(), st.integers(1, 50))), events=ev))
+    demo = draw(st.sampled_from([None, PB_DEMO, REPICK_DEMO, PO_DEMO]))
+    return mem(*objs, demo=demo)
+
+
+def test_rule_plans_always_validate():
+    from hypothesis import given, settings, strategies as st
+
+    @settings(max_examples=80, deadline=None)
+    @given(st.data())
+    def run(data):
+        m = _random_memory(data.draw, st)
+        ids = [o["id"] for o in m["objects"]]
+        instr = data.draw(st.sampled_from(PAPER_INSTRUCTIONS))
+        held = data.draw(st.one_of(st.none(), st.sampled_from(ids)))
+        prompt = build_prompt(m, [], None, held, instr)
+        for name in ("ledger", "tracker-only"):
+            (r,) = make_planner(name).decide_batch_sync([Decision(0, prompt, ids, held)])
+            assert r.status == "ok", (r.errors, r.replies)
+    run()

@@ -53,6 +53,8 @@ class RulePlanner(Planner):
             text = self.reply(d.prompt)
         except PromptError as e:
             return _finish(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"prompt: {e}"]))
+        except (ValueError, TypeError, KeyError, IndexError) as e:  # a memory field of an unexpected type
+            return _finish(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"{self.name}: {type(e).__name__}: {e}"]))
         try:
             steps = validate(text, d.tracked_ids, d.gripper)
         except PlanError as e:

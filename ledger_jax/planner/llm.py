@@ -122,6 +122,15 @@ class LLMPlanner(Planner):
         self.cfg.check()
         self.model = self.cfg.model or os.environ.get(self.model_env) or self.default_model
         self.cache = DiskCache(self.cfg.cache_dir) if self.cfg.cache_dir else None
+        self._sem: Optional[asyncio.Semaphore] = None
+        self._sem_loop = None
+
+    def _semaphore(self) -> asyncio.Semaphore:
+        """One limit per planner and event loop, shared by overlapping ``decide_batch`` calls."""
+        loop = asyncio.get_running_loop()
+        if self._sem is None or self._sem_loop is not loop:
+            self._sem, self._sem_loop = asyncio.Semaphore(int(self.cfg.max_concurrency)), loop
+        return self._sem
 
     # -- configuration
     def api_key(self) -> Optional[str]:
@@ -149,7 +158,7 @@ class LLMPlanner(Planner):
     # -- the decision loop
     async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
         self.check()
-        sem = asyncio.Semaphore(int(self.cfg.max_concurrency))
+        sem = self._semaphore()
         async with self._client() as client:
             return list(await asyncio.gather(*(self._decide(client, sem, d) for d in decisions)))
 

@@ -6,7 +6,11 @@ import pytest
 from ledger_jax.planner import Completed, Decision, Step, build_prompt, make_planner, parse_prompt
 from ledger_jax.planner.evidence import parse_transcript
 
+from envs import vocab as _vocab
+
 BUTTON = "button (red button)"
+# a press that does not end the task, on a lone button (the tasks' vocabulary extension when present)
+LONE_PRESS = "press the button at <>" if "press the button at <>" in _vocab.TEMPLATE_BY_TEXT else "press the first button at <>"
 TARGET = "target (purple target)"
 
 
@@ -145,7 +149,7 @@ def test_button_unmask_plans_the_press_then_the_revealed_cube():
     containers = [obj(i, "container (grey container)", p, [((1, 50), p)]) for i, p in (("A", (80, 120)), ("B", (120, 120)))]
     instr = "first press the button, then pick up the container hiding the red cube"
     before = mem(*containers, obj("C", BUTTON, (200, 130)))
-    assert decide("ledger", before, instr) == [S("press", "C", "press the first button at <>")]
+    assert decide("ledger", before, instr) == [S("press", "C", LONE_PRESS)]
     after = mem(*containers, obj("C", BUTTON, (200, 130)), cube("D", "red", (120, 121), covered=140),
                 cube("E", "blue", (80, 119), covered=140))
     comp = [done("press", "C", "press the first button at <>", 90)]
@@ -174,7 +178,7 @@ HL_INSTR = ("first press the button, then pick up all cubes that have been highl
 def test_pick_highlight_press_then_highlighted_cubes():
     plain = mem(cube("A", "red", (60, 150)), cube("B", "green", (90, 150)), cube("C", "blue", (120, 150)),
                 obj("D", BUTTON, (200, 120)))
-    assert decide("ledger", plain, HL_INSTR) == [S("press", "D", "press the first button at <>")]
+    assert decide("ledger", plain, HL_INSTR) == [S("press", "D", LONE_PRESS)]
     lit = mem(cube("A", "red", (60, 150), events=[((12, 100), "highlighted")]), cube("B", "green", (90, 150)),
               cube("C", "blue", (120, 150), events=[((10, 100), "highlighted")]), obj("D", BUTTON, (200, 120)))
     comp = [done("press", "D", "press the first button at <>", 120)]

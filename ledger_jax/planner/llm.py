@@ -111,7 +111,14 @@ class LLMPlanner(Planner):
     default_model = ""
     model_env = ""
 
+    ALIASES = {"concurrency": "max_concurrency"}
+
     def __init__(self, **cfg: Any):
+        for a, f in self.ALIASES.items():
+            if a in cfg:
+                if f in cfg:
+                    raise TypeError(f"planner {self.name!r}: give {f!r} or its alias {a!r}, not both")
+                cfg[f] = cfg.pop(a)
         fields = {f.name for f in dataclasses.fields(LLMConfig)}
         bad = [k for k in cfg if k not in fields]
         if bad:

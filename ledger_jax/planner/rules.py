@@ -93,6 +93,14 @@ def _order(cands: Sequence[ev.Obj], prefer: Sequence[str]) -> List[ev.Obj]:
     return sorted(cands, key=lambda o: (rank.get(o.id, len(rank)), o.id))
 
 
+def _press(button: str, k: int, n_buttons: int) -> Step:
+    """A press that does not end the task: ``press the button at <>`` for a lone button when the
+    vocabulary has it (the tasks' extension), else ``press the {first|second} button at <>``."""
+    if n_buttons == 1 and "press the button at <>" in vocab.TEMPLATE_BY_TEXT:
+        return _step("press the button at <>", button)
+    return _step("press the {which} button at <>", button, which=("first", "second")[min(k, 1)])
+
+
 def _button(sc: Scene) -> Optional[ev.Obj]:
     b = sc.of_kind("button")
     if not b:
@@ -114,7 +122,7 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
             break
         if b.id in pressed:
             continue
-        steps.append(_step("press the {which} button at <>", b.id, which=("first", "second")[min(n_done, 1)]))
+        steps.append(_press(b.id, n_done, n_press))
         n_done += 1
     if n_done < n_press:
         sc.note(f"the instruction needs {n_press} button press(es) but only {len(buttons)} button(s) are tracked")
@@ -209,7 +217,7 @@ def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
         return []
     steps: List[Step] = []
     if not sc.done_of("press"):
-        steps.append(_step("press the {which} button at <>", button.id, which="first"))
+        steps.append(_press(button.id, 0, 1))
     lit = sorted((o for o in sc.of_kind("cube") if any("highlight" in e[2] for e in o.events)),
                  key=lambda o: (min(e[0] for e in o.events if "highlight" in e[2]), o.id))
     if not lit:

@@ -18,11 +18,10 @@ harness must do in each mode:
 - ``carry`` (default): as ``redecide``, and the prompt also shows the rest of
   the previous plan (``remaining=previous_plan[1:]``).
 
-In every mode an empty plan means: from now on the policy acts from its own
-memory with the empty subgoal (the harness stops asking until the next
-boundary, and in ``once`` mode for good). A result with status
-``invalid_plan`` or ``planner_error`` ends the episode as failed with that reason;
-it is never executed.
+In every mode an accepted empty plan hands the rest of the episode to the
+policy's own memory (the paper's empty subgoal): the harness stops asking. A
+result with status ``invalid_plan`` or ``planner_error`` ends the episode as
+failed with that reason; it is never executed.
 """
 from __future__ import annotations
 

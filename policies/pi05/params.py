@@ -59,7 +59,7 @@ def _llm_specs(cfg: Pi05Config) -> Dict[str, Spec]:
     out = {"embedder/input_embedding": ((cfg.vocab_size, cfg.llm.width), "embed", 1),
            "final_norm/scale": ((cfg.llm.width,), "zeros", 1)}
     e = cfg.expert
-    out["final_norm_1/Dense_0/kernel"] = ((e.width, 3 * e.width), "zeros", 1)
+    out["final_norm_1/Dense_0/kernel"] = ((e.width, 3 * e.width), "normal", e.width)
     out["final_norm_1/Dense_0/bias"] = ((3 * e.width,), "zeros", 1)
     for i, g in enumerate((cfg.llm, cfg.expert)):
         sfx = "" if i == 0 else f"_{i}"
@@ -72,8 +72,8 @@ def _llm_specs(cfg: Pi05Config) -> Dict[str, Spec]:
         for norm in ("pre_attention_norm", "pre_ffw_norm"):
             if i == 0:
                 out[f"layers/{norm}/scale"] = ((L, D), "zeros", 1)
-            else:  # adaRMS: Dense(cond -> 3*width), zero-initialised as in openpi
-                out[f"layers/{norm}{sfx}/Dense_0/kernel"] = ((L, D, 3 * D), "zeros", 1)
+            else:  # adaRMS: Dense(cond -> 3*width); random here (openpi zero-inits: gates 0, expert inert)
+                out[f"layers/{norm}{sfx}/Dense_0/kernel"] = ((L, D, 3 * D), "normal", D)
                 out[f"layers/{norm}{sfx}/Dense_0/bias"] = ((L, 3 * D), "zeros", 1)
     return {"PaliGemma/llm/" + k: v for k, v in out.items()}
 
@@ -121,7 +121,8 @@ def init_params(cfg: Pi05Config, key: jax.Array, *, dtype=jnp.float32, modulator
     """Random parameters as a nested dict (jit it to allocate directly on device in ``dtype``).
 
     Not openpi's exact initialisers (a port never needs to reproduce them): matrices are
-    normal(0, 1/sqrt(fan_in)), norms and the adaRMS / modulator ``film`` layers start as in openpi.
+    normal(0, 1/sqrt(fan_in)), norms start as in openpi, the adaRMS Dense layers are random (openpi's
+    zeros would gate every action-expert layer shut) and the modulator's ``film`` is zero.
     A ``jax.random.key(seed, impl="rbg")`` key compiles far faster than threefry for ~100 leaves.
     """
     specs = param_specs(cfg, modulator=modulator)

@@ -69,7 +69,7 @@ def test_segmentation_and_depth_match_mujoco_renderer(demo, cam):
 def test_top_k_culling_matches_all_candidates(demo):
     """k_cull smaller than the number of boxes forces the top_k path; result must not change."""
     scene, xpos, xquat, _, _, frames = demo
-    small = Renderer(scene, 256, 256, k_cull=5, k_shadow=3)
+    small = Renderer(scene, 256, 256, k_cull=3, k_shadow=2)
     rgb, depth, seg, overflow = map(np.asarray, jax.jit(lambda p, q, c: small.render_debug(p, q, c, "front"))(
         xpos, xquat, scene.geom_rgba))
     assert int(overflow) == 0

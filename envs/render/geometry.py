@@ -49,10 +49,14 @@ def _first_positive(t0, t1):
     return jnp.where(t0 > T_MIN, t0, jnp.where(t1 > T_MIN, t1, INF))
 
 
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
 def _sphere_t(o, d, r):
-    a = jnp.sum(d * d, -1)
-    b = jnp.sum(o * d, -1)
-    c = jnp.sum(o * o, -1) - r * r
+    a = _dot(d, d)
+    b = _dot(o, d)
+    c = _dot(o, o) - r * r
     disc = b * b - a * c
     s = jnp.sqrt(jnp.maximum(disc, 0.0))
     t = _first_positive((-b - s) / a, (-b + s) / a)
@@ -61,98 +65,104 @@ def _sphere_t(o, d, r):
 
 def _lateral_t(o, d, r, h):
     """Infinite z-cylinder of radius r, clipped to |z| <= h (no caps)."""
-    a = d[..., 0] ** 2 + d[..., 1] ** 2
-    b = o[..., 0] * d[..., 0] + o[..., 1] * d[..., 1]
-    c = o[..., 0] ** 2 + o[..., 1] ** 2 - r * r
+    a = d[0] * d[0] + d[1] * d[1]
+    b = o[0] * d[0] + o[1] * d[1]
+    c = o[0] * o[0] + o[1] * o[1] - r * r
     disc = b * b - a * c
     s = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.where(a > 1e-20, a, 1.0)
+    ok_a = (disc >= 0) & (a > 1e-20)
+    inv_a = 1.0 / jnp.where(a > 1e-20, a, 1.0)
     out = INF
-    for t in ((-b + s) / a_safe, (-b - s) / a_safe):
-        z = o[..., 2] + t * d[..., 2]
-        ok = (disc >= 0) & (a > 1e-20) & (t > T_MIN) & (jnp.abs(z) <= h)
-        out = jnp.where(ok, t, out)
+    for t in ((-b + s) * inv_a, (-b - s) * inv_a):
+        z = o[2] + t * d[2]
+        out = jnp.where(ok_a & (t > T_MIN) & (jnp.abs(z) <= h), t, out)
     return out
 
 
 def sphere(o, d, size):
-    return _sphere_t(o, d, size[..., 0])
+    return _sphere_t(o, d, size[0])
 
 
 def ellipsoid(o, d, size):
-    return _sphere_t(o / size, d / size, 1.0)
+    return _sphere_t(tuple(o[i] / size[i] for i in range(3)), tuple(d[i] / size[i] for i in range(3)), 1.0)
 
 
 def capsule(o, d, size):
-    r, h = size[..., 0], size[..., 1]
-    cap = jnp.stack([jnp.zeros_like(h), jnp.zeros_like(h), h], -1)
+    r, h = size[0], size[1]
     t = _lateral_t(o, d, r, h)
-    t = jnp.minimum(t, _sphere_t(o - cap, d, r))
-    return jnp.minimum(t, _sphere_t(o + cap, d, r))
+    t = jnp.minimum(t, _sphere_t((o[0], o[1], o[2] - h), d, r))
+    return jnp.minimum(t, _sphere_t((o[0], o[1], o[2] + h), d, r))
+
+
+def _safe(x):
+    return jnp.where(jnp.abs(x) > 1e-20, x, 1e-20)
 
 
 def cylinder(o, d, size):
-    r, h = size[..., 0], size[..., 1]
+    r, h = size[0], size[1]
     t = _lateral_t(o, d, r, h)
-    dz = jnp.where(jnp.abs(d[..., 2]) > 1e-20, d[..., 2], 1e-20)
+    inv_dz = 1.0 / _safe(d[2])
     for zc in (h, -h):
-        tc = (zc - o[..., 2]) / dz
-        x = o[..., 0] + tc * d[..., 0]
-        y = o[..., 1] + tc * d[..., 1]
-        ok = (tc > T_MIN) & (x * x + y * y <= r * r)
-        t = jnp.minimum(t, jnp.where(ok, tc, INF))
+        tc = (zc - o[2]) * inv_dz
+        x = o[0] + tc * d[0]
+        y = o[1] + tc * d[1]
+        t = jnp.minimum(t, jnp.where((tc > T_MIN) & (x * x + y * y <= r * r), tc, INF))
     return t
 
 
 def box(o, d, size):
-    dd = jnp.where(jnp.abs(d) > 1e-20, d, 1e-20)
-    inv = 1.0 / dd
-    t1 = (-size - o) * inv
-    t2 = (size - o) * inv
-    tnear = jnp.max(jnp.minimum(t1, t2), -1)
-    tfar = jnp.min(jnp.maximum(t1, t2), -1)
-    t = _first_positive(tnear, tfar)
-    return jnp.where(tnear <= tfar, t, INF)
+    tnear, tfar = -INF, INF
+    for i in range(3):
+        inv = 1.0 / _safe(d[i])
+        t1 = (-size[i] - o[i]) * inv
+        t2 = (size[i] - o[i]) * inv
+        tnear = jnp.maximum(tnear, jnp.minimum(t1, t2))
+        tfar = jnp.minimum(tfar, jnp.maximum(t1, t2))
+    return jnp.where(tnear <= tfar, _first_positive(tnear, tfar), INF)
 
 
 def plane(o, d, size):
     """One-sided (visible from local +z, like MuJoCo), finite where size > 0."""
-    dz = jnp.where(jnp.abs(d[..., 2]) > 1e-20, d[..., 2], 1e-20)
-    t = -o[..., 2] / dz
-    x = o[..., 0] + t * d[..., 0]
-    y = o[..., 1] + t * d[..., 1]
-    inside_x = (size[..., 0] <= 0) | (jnp.abs(x) <= size[..., 0])
-    inside_y = (size[..., 1] <= 0) | (jnp.abs(y) <= size[..., 1])
-    ok = (o[..., 2] > 0) & (t > T_MIN) & inside_x & inside_y
-    return jnp.where(ok, t, INF)
+    t = -o[2] / _safe(d[2])
+    x = o[0] + t * d[0]
+    y = o[1] + t * d[1]
+    inside_x = (size[0] <= 0) | (jnp.abs(x) <= size[0])
+    inside_y = (size[1] <= 0) | (jnp.abs(y) <= size[1])
+    return jnp.where((o[2] > 0) & (t > T_MIN) & inside_x & inside_y, t, INF)
 
 
-INTERSECT = {PLANE: plane, SPHERE: sphere, CAPSULE: capsule, ELLIPSOID: ellipsoid,
-             CYLINDER: cylinder, BOX: box}
+_INTERSECT = {PLANE: plane, SPHERE: sphere, CAPSULE: capsule, ELLIPSOID: ellipsoid,
+              CYLINDER: cylinder, BOX: box}
+
+
+def intersect(gtype: int, o, d, size):
+    """Ray parameter of the first hit for a static geom type; o, d, size are [..., 3] arrays
+    (split into components here so every op stays elementwise and XLA fuses the whole test)."""
+    comp = lambda a: tuple(a[..., i] for i in range(3))  # noqa: E731
+    return _INTERSECT[gtype](comp(o), comp(d), comp(size))
 
 
 def local_normal(gtype, p, size):
     """Outward normal at local hit point ``p`` for per-ray geom types ``gtype`` (not normalised)."""
+    px, py, pz = p[..., 0], p[..., 1], p[..., 2]
     r, h = size[..., 0], size[..., 1]
-    zero = jnp.zeros_like(r)
-    n_plane = jnp.stack([zero, zero, jnp.ones_like(r)], -1)
-    n_sphere = p
-    n_ell = p / jnp.maximum(size * size, 1e-12)
-    n_caps = p - jnp.stack([zero, zero, jnp.clip(p[..., 2], -h, h)], -1)
-    rho = jnp.sqrt(p[..., 0] ** 2 + p[..., 1] ** 2)
-    on_cap = jnp.abs(h - jnp.abs(p[..., 2])) < jnp.abs(r - rho)
-    n_cyl = jnp.where(on_cap[..., None], jnp.stack([zero, zero, jnp.sign(p[..., 2])], -1),
-                      jnp.stack([p[..., 0], p[..., 1], zero], -1))
-    rel = jnp.abs(p) / jnp.maximum(size, 1e-9)
-    axis = jnp.argmax(rel, -1)
-    n_box = jnp.where(jnp.arange(3) == axis[..., None], jnp.sign(p), 0.0)
-    gtype = gtype[..., None]
-    n = jnp.where(gtype == PLANE, n_plane,
-        jnp.where(gtype == SPHERE, n_sphere,
-        jnp.where(gtype == ELLIPSOID, n_ell,
-        jnp.where(gtype == CAPSULE, n_caps,
-        jnp.where(gtype == CYLINDER, n_cyl, n_box)))))
-    return n
+    zero, one = jnp.zeros_like(px), jnp.ones_like(px)
+    rho2 = px * px + py * py
+    # cylinder: cap if the point is closer to a cap plane than to the side wall
+    on_cap = jnp.abs(h - jnp.abs(pz)) < jnp.abs(r - jnp.sqrt(rho2))
+    ax, ay, az = (jnp.abs(p[..., i]) / jnp.maximum(size[..., i], 1e-9) for i in range(3))
+    bx = (ax >= ay) & (ax >= az)
+    by = ~bx & (ay >= az)
+    bz = ~bx & ~by
+    s2 = jnp.maximum(size * size, 1e-12)
+    cz = pz - jnp.clip(pz, -h, h)
+    sel = lambda plane_, sph, ell, cap, cyl, bx_: jnp.where(  # noqa: E731
+        gtype == PLANE, plane_, jnp.where(gtype == SPHERE, sph, jnp.where(gtype == ELLIPSOID, ell, jnp.where(
+            gtype == CAPSULE, cap, jnp.where(gtype == CYLINDER, cyl, bx_)))))
+    nx = sel(zero, px, px / s2[..., 0], px, jnp.where(on_cap, zero, px), jnp.where(bx, jnp.sign(px), zero))
+    ny = sel(zero, py, py / s2[..., 1], py, jnp.where(on_cap, zero, py), jnp.where(by, jnp.sign(py), zero))
+    nz = sel(one, pz, pz / s2[..., 2], cz, jnp.where(on_cap, jnp.sign(pz), zero), jnp.where(bz, jnp.sign(pz), zero))
+    return jnp.stack([nx, ny, nz], -1)
 
 
 def bound_half_extents(gtype: int, size) -> np.ndarray:
@@ -170,3 +180,27 @@ def bound_half_extents(gtype: int, size) -> np.ndarray:
         big = 1e3
         return np.array([size[0] if size[0] > 0 else big, size[1] if size[1] > 0 else big, 0.0])
     raise ValueError(f"unsupported geom type {TYPE_NAMES.get(gtype, gtype)}")
+
+
+def mv(rot, v):
+    """``rot @ v`` for [..., 3, 3] x [..., 3], written elementwise so XLA fuses it into the
+    surrounding per-pixel kernel (a dot_general with batch dims would be materialised)."""
+    return rot[..., :, 0] * v[..., 0:1] + rot[..., :, 1] * v[..., 1:2] + rot[..., :, 2] * v[..., 2:3]
+
+
+def mtv(rot, v):
+    """``rot.T @ v`` (world/camera -> local), elementwise like ``mv``."""
+    return rot[..., 0, :] * v[..., 0:1] + rot[..., 1, :] * v[..., 1:2] + rot[..., 2, :] * v[..., 2:3]
+
+
+def min_and_argmin(t):
+    """(min, argmin) over the last axis in one variadic reduce (fusable with its producer)."""
+    import jax.lax as lax
+    idx = lax.broadcasted_iota(jnp.int32, t.shape, t.ndim - 1)
+
+    def pick(a, b):
+        (ta, ia), (tb, ib) = a, b
+        take_b = (tb < ta) | ((tb == ta) & (ib < ia))
+        return jnp.where(take_b, tb, ta), jnp.where(take_b, ib, ia)
+
+    return lax.reduce((t, idx), (jnp.array(jnp.inf, t.dtype), jnp.int32(2 ** 30)), pick, (t.ndim - 1,))

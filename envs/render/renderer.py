@@ -8,14 +8,14 @@ Design (why it is fast and memory-bounded):
   with static directions ``(x, y, -1)``, so the ray parameter ``t`` *is* MuJoCo-style depth
   along the optical axis.
 - Culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
-  screen-space bounding rectangle (its local bounding box's 8 corners, projected) is tested
-  against every tile; each tile keeps its ``k_cull`` nearest overlapping geoms of each type
-  (``lax.top_k``). Pixels then test only their tile's candidates. Large geoms (planes, the table:
+  screen-space bounding rectangle (its local bounding box clipped to the near plane, projected)
+  is tested against every tile; each tile keeps its ``k_cull[type]`` nearest overlapping geoms of
+  each type (``lax.top_k``). Pixels then test only their tile's candidates. Large geoms (planes, the table:
   bounding radius > ``dense_radius``) are tested at every pixel. Shadow rays are culled the
   same way in light space, per tile, from the bounds of the tile's hit points.
 - Tiles are processed in chunks with ``lax.map(batch_size=tile_chunk)``, so live memory is
   ``tile_chunk * tile**2 * k`` per world, never ``pixels * geoms``.
-If more than ``k_cull`` geoms of one type overlap a tile, the farthest are dropped
+If more than ``k_cull[type]`` geoms of one type overlap a tile, the farthest are dropped
 (``overflow`` in ``render_debug`` counts such tiles); the defaults leave headroom for the
 task scenes and the tests check the result against MuJoCo's own renderer.
 """
@@ -33,6 +33,7 @@ import numpy as np
 from envs.render import geometry as G
 
 CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32)
+EDGES = np.array([(i, i | bit) for bit in (1, 2, 4) for i in range(8) if not i & bit], np.int32)   # 12 box edges
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,18 +82,19 @@ class Renderer:
     Pixel coordinates: pixel (row v, column u) has its centre at continuous [x, y] = [u, v].
     """
 
-    def __init__(self, source, width: int = 256, height: int = 256, *, tile: int = 16, k_cull: int = 12,
-                 k_shadow: int = 8, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
+    def __init__(self, source, width: int = 256, height: int = 256, *, tile: int = 8,
+                 k_cull: Union[int, Dict[str, int], None] = None, k_shadow: int = 4, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
                  shadows: bool = True, ambient: float = 0.35, diffuse: float = 0.65,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24):
         m, geom_entity, names = _source_tables(source)
-        for field, val in (("width", width), ("height", height), ("tile", tile), ("k_cull", k_cull),
-                           ("k_shadow", k_shadow), ("tile_chunk", tile_chunk)):
+        k_cull = _k_per_type(k_cull)
+        for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
+                           ("tile_chunk", tile_chunk), *((f"k_cull[{t!r}]", v) for t, v in k_cull.items())):
             if int(val) != val or val <= 0:
                 raise ValueError(f"Renderer({field}={val!r}): must be a positive integer")
         self.mj_model, self.width, self.height, self.tile = m, int(width), int(height), int(tile)
-        self.k_cull, self.k_shadow, self.shadows = int(k_cull), int(k_shadow), bool(shadows)
+        self.k_cull, self.k_shadow, self.shadows = k_cull, int(k_shadow), bool(shadows)
         self.ambient, self.diffuse, self.far = float(ambient), float(diffuse), float(far)
         self.background = np.asarray(background, np.float32)
         self.tile_chunk = int(tile_chunk)
@@ -228,12 +230,11 @@ class Renderer:
         best_g = jnp.full(o.shape[:1], -1, jnp.int32)
         for grp in self.groups:
             gc, gr, gs = c[grp.gids], r[grp.gids], jnp.asarray(self.g_size[grp.gids])
-            ol = jnp.einsum("gji,rgj->rgi", gr, o[:, None] - gc[None])
-            dl = jnp.einsum("gji,rj->rgi", gr, d)
-            t = G.INTERSECT[grp.gtype](ol, dl, gs[None])
+            ol = G.mtv(gr[None], o[:, None] - gc[None])                   # [R,Gg,3]
+            dl = G.mtv(gr[None], d[:, None])
+            t = G.intersect(grp.gtype, ol, dl, gs[None])
             t = jnp.where(vis[grp.gids][None], t, jnp.inf)
-            k = jnp.argmin(t, -1)
-            tk = jnp.take_along_axis(t, k[:, None], -1)[:, 0]
+            tk, k = G.min_and_argmin(t)
             better = tk < best_t
             best_t = jnp.where(better, tk, best_t)
             best_g = jnp.where(better, jnp.asarray(grp.gids)[k], best_g)
@@ -269,20 +270,24 @@ class Renderer:
 
     # ------------------------------------------------------------------ rendering
     def _screen_bounds(self, c, r, vis, f):
-        corners = c[:, None] + jnp.einsum("gij,gkj->gki", r, CORNERS[None] * self.g_half[:, None])
-        z = -corners[..., 2]
+        """Per geom: pixel rect [G,4] (x_lo, x_hi, y_lo, y_hi) of its local bounding box clipped to
+        the near plane (corners in front plus edge/near-plane crossings), on-screen flag, nearest depth."""
+        corners = c[:, None] + G.mv(r[:, None], CORNERS[None] * self.g_half[:, None])     # [G,8,3]
         near = 1e-3
-        x = (self.width - 1) / 2 + f * corners[..., 0] / jnp.maximum(z, near)
-        y = (self.height - 1) / 2 - f * corners[..., 1] / jnp.maximum(z, near)
-        some_behind = (z < near).any(-1)
-        all_behind = (z < near).all(-1)
+        z = -corners[..., 2]
+        a, b = corners[:, EDGES[:, 0]], corners[:, EDGES[:, 1]]                           # [G,12,3]
+        za, zb = z[:, EDGES[:, 0]], z[:, EDGES[:, 1]]
+        cross = (za - near) * (zb - near) < 0
+        s = jnp.clip((za - near) / jnp.where(cross, za - zb, 1.0), 0.0, 1.0)
+        pts = jnp.concatenate([corners, a + s[..., None] * (b - a)], 1)                   # [G,20,3]
+        ok = jnp.concatenate([z >= near, cross], 1)
+        zp = jnp.maximum(-pts[..., 2], near)
+        x = (self.width - 1) / 2 + f * pts[..., 0] / zp
+        y = (self.height - 1) / 2 - f * pts[..., 1] / zp
         big = 1e9
-        lo_x = jnp.where(some_behind, -big, x.min(-1))
-        hi_x = jnp.where(some_behind, big, x.max(-1))
-        lo_y = jnp.where(some_behind, -big, y.min(-1))
-        hi_y = jnp.where(some_behind, big, y.max(-1))
-        ok = vis & ~all_behind
-        return jnp.stack([lo_x, hi_x, lo_y, hi_y], -1), ok, z.min(-1)
+        lo_x, hi_x = jnp.min(jnp.where(ok, x, big), -1), jnp.max(jnp.where(ok, x, -big), -1)
+        lo_y, hi_y = jnp.min(jnp.where(ok, y, big), -1), jnp.max(jnp.where(ok, y, -big), -1)
+        return jnp.stack([lo_x, hi_x, lo_y, hi_y], -1), vis & ok.any(-1), z.min(-1)
 
     def _candidates(self, grp, overlap, score, k):
         """Per tile up to k candidate geoms of a group: (compact ids [T,k], valid [T,k])."""
@@ -318,8 +323,9 @@ class Renderer:
         for grp in self.groups:
             if grp.culled:
                 ov = overlap[:, grp.gids]
-                overflow = overflow + jnp.sum(ov.sum(-1) > self.k_cull)
-                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], self.k_cull))
+                k = self.k_cull[G.TYPE_NAMES[grp.gtype]]
+                overflow = overflow + jnp.sum(ov.sum(-1) > k)
+                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], k))
             else:
                 cand.append((jnp.broadcast_to(jnp.asarray(grp.gids), (ntiles, len(grp.gids))),
                              jnp.broadcast_to(vis[grp.gids], (ntiles, len(grp.gids)))))
@@ -335,8 +341,8 @@ class Renderer:
             hit = jnp.isfinite(t)
             gi = jnp.maximum(g, 0)
             p = jnp.where(hit, t, 0.0)[..., None] * d
-            n = jnp.einsum("cpij,cpj->cpi", r[gi], G.local_normal(
-                jnp.asarray(self.g_type)[gi], jnp.einsum("cpji,cpj->cpi", r[gi], p - c[gi]), size[gi]))
+            rg = r[gi]
+            n = G.mv(rg, G.local_normal(jnp.asarray(self.g_type)[gi], G.mtv(rg, p - c[gi]), size[gi]))
             n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
             n = jnp.where(jnp.sum(n * d, -1, keepdims=True) > 0, -n, n)
             lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
@@ -364,12 +370,11 @@ class Renderer:
         best_g = jnp.full(d.shape[:2], -1, jnp.int32)
         for grp, (idx, valid) in zip(self.groups, cands):
             rk = r[idx]                                                   # [C,K,3,3]
-            ol = jnp.einsum("ckji,ckj->cki", rk, origin - c[idx])[:, None]  # [C,1,K,3]
-            dl = jnp.einsum("ckji,cpj->cpki", rk, d)                      # [C,P,K,3]
-            t = G.INTERSECT[grp.gtype](ol, dl, size[idx][:, None])
+            ol = G.mtv(rk, origin - c[idx])[:, None]                     # [C,1,K,3]
+            dl = G.mtv(rk[:, None], d[:, :, None])                        # [C,P,K,3], fused
+            t = G.intersect(grp.gtype, ol, dl, size[idx][:, None])
             t = jnp.where(valid[:, None], t, jnp.inf)
-            k = jnp.argmin(t, -1)
-            tk = jnp.min(t, -1)
+            tk, k = G.min_and_argmin(t)
             better = tk < best_t
             best_t = jnp.where(better, tk, best_t)
             best_g = jnp.where(better, jnp.take_along_axis(idx, k, -1), best_g)
@@ -397,9 +402,9 @@ class Renderer:
                   & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[grp.gids][None])
             idx, valid = self._candidates(grp, ov, rad[None], self.k_shadow)
             rk = r[idx]
-            ol = jnp.einsum("ckji,cpkj->cpki", rk, p[:, :, None] - c[idx][:, None])
-            dl = jnp.einsum("ckji,j->cki", rk, light)[:, None]
-            t = G.INTERSECT[grp.gtype](ol, dl, size[idx][:, None])
+            ol = G.mtv(rk[:, None], p[:, :, None] - c[idx][:, None])      # [C,P,K,3], fused
+            dl = G.mtv(rk, jnp.broadcast_to(light, rk.shape[:-1]))[:, None]
+            t = G.intersect(grp.gtype, ol, dl, size[idx][:, None])
             shadow = shadow | jnp.any(valid[:, None] & jnp.isfinite(t), -1)
         return jnp.where(active, shadow, False).astype(jnp.float32)
 
@@ -408,6 +413,22 @@ class Renderer:
         a = a.reshape((self.nty, self.ntx, tile, tile) + a.shape[2:])
         a = jnp.swapaxes(a, 1, 2).reshape((self.nty * tile, self.ntx * tile) + a.shape[4:])
         return a[: self.height, : self.width]
+
+
+DEFAULT_K_CULL = {"box": 8, "capsule": 6, "cylinder": 4, "sphere": 4, "ellipsoid": 4}
+
+
+def _k_per_type(k_cull) -> Dict[str, int]:
+    """Candidate capacity per culled geom type from None (defaults), an int (all types) or a dict."""
+    if k_cull is None:
+        return dict(DEFAULT_K_CULL)
+    if isinstance(k_cull, (int, np.integer)):
+        return {t: int(k_cull) for t in DEFAULT_K_CULL}
+    bad = [t for t in k_cull if t not in DEFAULT_K_CULL]
+    if bad:
+        close = difflib.get_close_matches(bad[0], list(DEFAULT_K_CULL), n=len(DEFAULT_K_CULL), cutoff=0.0)
+        raise ValueError(f"k_cull: unknown geom type {bad[0]!r} (valid: {', '.join(close)})")
+    return {**DEFAULT_K_CULL, **{t: int(v) for t, v in k_cull.items()}}
 
 
 def _entity_samples(rend: Renderer, n: int):

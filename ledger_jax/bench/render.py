@@ -1,0 +1,135 @@
+"""Renderer throughput: ``python -m ledger_jax.bench render --backend {cpu,mjx} --worlds N --res 256 [--json]``.
+
+Times one jitted ``vmap`` over N worlds of ``Renderer.render`` producing RGB + segmentation
+(depth is dropped, so XLA prunes its output) on task-like scenes: every object slot of the scene
+placed on the table in a jittered grid, a different layout per world, the arm at home. Poses come
+from C MuJoCo forward kinematics on the host; only the render is timed.
+``--backend cpu`` runs JAX on the CPU; ``mjx`` on the accelerator (errors if there is none).
+Prints a human summary, and with ``--json`` one JSON object as the last line.
+"""
+from __future__ import annotations
+
+import argparse
+import difflib
+import json
+import time
+
+import numpy as np
+
+# Object library scene of the benchmark when no task is named (capacities like the larger tasks).
+LIBRARY = dict(cube=6, container=3, button=1, target=2, bin=1, peg=1, box_hole=1)
+
+
+def _scene(name: str):  # host
+    """(scene, qpos-poser) for ``library`` (envs.scene), ``demo`` (renderer's own MJCF) or a task."""
+    if name == "demo":
+        from envs.render.demo_scene import demo_scene
+        return demo_scene()
+    from envs.scene import SceneSpec, build_scene
+    if name == "library":
+        return build_scene(SceneSpec(**LIBRARY))
+    from envs import TASKS
+    if name not in TASKS:
+        valid = ["library", "demo", *TASKS]
+        close = difflib.get_close_matches(name, valid, n=len(valid), cutoff=0.0)
+        raise SystemExit(f"error: --scene {name!r} unknown (valid: {', '.join(close)})")
+    return TASKS[name].scene
+
+
+def world_poses(scene, worlds: int, seed: int = 0):  # host
+    """xpos [N,nbody,3], xquat [N,nbody,4]: object slots in a jittered grid on the table."""
+    import mujoco
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    rng = np.random.default_rng(seed)
+    xpos = np.zeros((worlds, m.nbody, 3), np.float32)
+    xquat = np.zeros((worlds, m.nbody, 4), np.float32)
+    has_slots = hasattr(scene, "obj_qpos_adr")
+    if has_slots:
+        from envs.scene import default_state, place_objects
+        qpos0, mp0, mq0 = default_state(scene)
+        n = scene.nobj
+        cols = int(np.ceil(np.sqrt(n)))
+        grid = np.array([[-0.25 + 0.5 * (i // cols) / max(cols - 1, 1), -0.3 + 0.6 * (i % cols) / max(cols - 1, 1)]
+                         for i in range(n)], np.float32)
+    for w in range(worlds):
+        mujoco.mj_resetData(m, d)
+        if has_slots:
+            xy = grid + rng.uniform(-0.02, 0.02, grid.shape)
+            pos = np.concatenate([xy, scene.obj_rest_z[:, None]], -1).astype(np.float32)
+            yaw = rng.uniform(-np.pi, np.pi, n)
+            quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1).astype(np.float32)
+            qpos, mp, mq = map(np.asarray, place_objects(scene, qpos0, mp0, mq0, pos, quat, np.ones(n, bool)))
+            d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mp, mq
+        mujoco.mj_forward(m, d)
+        xpos[w], xquat[w] = d.xpos, d.xquat
+    return xpos, xquat
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m ledger_jax.bench render", description=__doc__.split("\n")[0])
+    ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
+    ap.add_argument("--worlds", type=int, default=8)
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--scene", default="library", help="library | demo | a task name from envs.TASKS")
+    ap.add_argument("--camera", default="front")
+    ap.add_argument("--iters", type=int, default=5)
+    ap.add_argument("--tile", type=int, default=8)
+    ap.add_argument("--k-cull", type=int, default=None, help="candidates per tile for every geom type "
+                    "(default: the renderer's per-type capacities)")
+    ap.add_argument("--k-shadow", type=int, default=4)
+    ap.add_argument("--tile-chunk", type=int, default=64)
+    ap.add_argument("--no-shadows", action="store_true")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+
+    import jax
+    from envs.render import Renderer
+
+    if args.backend == "cpu":
+        device = jax.devices("cpu")[0]
+    else:
+        accel = [dev for dev in jax.devices() if dev.platform != "cpu"]
+        if not accel:
+            raise SystemExit("error: --backend mjx needs an accelerator; jax sees only "
+                             f"{[str(dev) for dev in jax.devices()]}")
+        device = accel[0]
+    scene = _scene(args.scene)
+    rend = Renderer(scene, args.res, args.res, tile=args.tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
+                    tile_chunk=args.tile_chunk, shadows=not args.no_shadows)
+    rend.camera(args.camera)  # validates the name
+    xpos, xquat = world_poses(scene, args.worlds)
+    rgba = np.broadcast_to(np.asarray(scene.geom_rgba, np.float32), (args.worlds,) + scene.geom_rgba.shape)
+    xpos, xquat, rgba = (jax.device_put(np.ascontiguousarray(a), device) for a in (xpos, xquat, rgba))
+
+    def one(p, q, c):
+        rgb, _, seg, overflow = rend.render_debug(p, q, c, args.camera)
+        return rgb, seg, overflow
+
+    fn = jax.jit(jax.vmap(one))   # runs where its inputs live (device_put above)
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(xpos, xquat, rgba))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(args.iters):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(xpos, xquat, rgba))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    fps = args.worlds / best
+    result = {
+        "bench": "render", "backend": args.backend, "device": str(device),
+        "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
+        "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
+        "shadows": not args.no_shadows, "tile": args.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
+        "tile_chunk": args.tile_chunk, "first_call_s": round(compile_s, 3),
+        "step_s_best": round(best, 6), "step_s_median": round(float(np.median(times)), 6),
+        "frames_per_s": round(fps, 1), "pixels_per_s": round(fps * args.res * args.res, 1),
+        "overflow_tiles_max": int(np.max(np.asarray(out[2]))),
+    }
+    print(f"render[{args.backend}:{result['device_kind']}] {args.scene}/{args.camera} {args.worlds} worlds "
+          f"{args.res}x{args.res}: {fps:,.0f} frames/s, {fps * args.res ** 2 / 1e9:.3f} Gpx/s "
+          f"(first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)")
+    if args.json:
+        print(json.dumps(result))
+    return 0

@@ -1,0 +1,135 @@
+"""Object library: one MJCF body per object slot, built from primitives.
+
+Every object is one body named ``obj{i}`` whose origin is its *resting reference point*:
+free objects (cube, container, peg) have a free joint and rest with origin z = ``REST_Z[kind]``;
+fixed objects (button, target, bin, box_hole, stick) are mocap bodies (pose per world in
+``mocap_pos``/``mocap_quat``, so layouts vary without recompiling) with origin on the table.
+
+Geoms with ``group`` 0..2 are drawn by the renderer; group 3 geoms are collision-only
+(e.g. the box inside the round button cap, since MJX has no box-cylinder collider).
+Contact bits: see ``franka.py``.  Sizes (metres):
+
+* cube: 4 cm box, density 1000 (64 g).
+* container: upside-down open-bottom box, inner half-width 0.032 (covers a cube with 1.2 cm
+  clearance), inner height 0.055, 3 mm walls + top plate, and a 2.4 cm square knob on top
+  (grip the knob to lift the container off the cube).
+* button: square base 7 cm, round cap r 2 cm on a vertical slide joint with a spring
+  (stiffness 300 N/m, 2 N preload-free); press depth = the slide joint's qpos (0..12 mm).
+* target: flat disc r 5 cm, 1 mm thick, visual only (cubes rest on the table through it).
+* bin: board with a square hole: 2 cm high frame, outer half 0.1, hole half 0.06.
+* peg: 2 x 5 cm two-tone bar (2 geoms), 2 cm square section, axis along local x.
+* box_hole: tunnel along local y (a peg is inserted from the left or the right side):
+  outer 8 cm x 8 cm x 6 cm, square hole of half 0.016 centred at z = 0.03.
+* stick: upright capsule r 1 cm, 12 cm tall.
+"""
+
+KINDS = ("cube", "container", "button", "target", "bin", "peg", "box_hole", "stick")
+FREE_KINDS = ("cube", "container", "peg")
+
+CUBE_HALF = 0.02
+CONTAINER_INNER, CONTAINER_WALL, CONTAINER_HEIGHT = 0.032, 0.003, 0.055
+BUTTON_BASE_HALF, BUTTON_BASE_H, BUTTON_CAP_R, BUTTON_CAP_H = 0.035, 0.015, 0.02, 0.012
+BUTTON_TRAVEL, BUTTON_STIFFNESS = 0.012, 300.0
+TARGET_R = 0.05
+BIN_OUTER, BIN_HOLE, BIN_H = 0.1, 0.06, 0.02
+PEG_HALF_LEN, PEG_HALF = 0.05, 0.01
+BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE = 0.04, 0.06, 0.016
+STICK_R, STICK_H = 0.01, 0.12
+
+REST_Z = {
+    "cube": CUBE_HALF, "container": 0.0, "button": 0.0, "target": 0.0, "bin": 0.0,
+    "peg": PEG_HALF, "box_hole": 0.0, "stick": 0.0,
+}
+DEFAULT_RGBA = {
+    "cube": (0.85, 0.15, 0.15, 1.0), "container": (0.55, 0.4, 0.25, 1.0),
+    "button": (0.8, 0.1, 0.1, 1.0), "target": (0.55, 0.2, 0.7, 1.0),
+    "bin": (0.45, 0.45, 0.5, 1.0), "peg": (0.9, 0.6, 0.1, 1.0),
+    "box_hole": (0.3, 0.5, 0.8, 1.0), "stick": (0.35, 0.25, 0.15, 1.0),
+}
+PEG_SECOND_RGBA = (0.15, 0.35, 0.85, 1.0)
+BUTTON_BASE_RGBA = (0.3, 0.3, 0.3, 1.0)
+
+_FREE = 'contype="4" conaffinity="7" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
+_FIXED = 'contype="8" conaffinity="6" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
+_CAP = 'contype="8" conaffinity="2" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
+_VIS = 'contype="0" conaffinity="0"'
+
+
+def _rgba(c):
+    return " ".join(f"{v:g}" for v in c)
+
+
+def _box(name, size, pos, rgba, col, extra=""):
+    return (f'<geom name="{name}" type="box" size="{size[0]:g} {size[1]:g} {size[2]:g}" '
+            f'pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}" rgba="{_rgba(rgba)}" {col} {extra}/>')
+
+
+def object_xml(i: int, kind: str, pos) -> str:
+    """MJCF ``<body>`` of object slot ``i`` of ``kind``, placed at ``pos`` (x, y, z)."""
+    n = f"obj{i}"
+    c = DEFAULT_RGBA[kind]
+    p = f'pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}"'
+    if kind == "cube":
+        h = CUBE_HALF
+        geom = _box(n + "_box", (h, h, h), (0, 0, 0), c, _FREE, 'density="1000"')
+        return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{geom}</body>'
+    if kind == "container":
+        a, t, hgt = CONTAINER_INNER, CONTAINER_WALL, CONTAINER_HEIGHT
+        o = a + t
+        walls = [
+            _box(f"{n}_wall_px", (t, o, hgt / 2), (a + t, 0, hgt / 2), c, _FREE, 'density="300"'),
+            _box(f"{n}_wall_nx", (t, o, hgt / 2), (-a - t, 0, hgt / 2), c, _FREE, 'density="300"'),
+            _box(f"{n}_wall_py", (a, t, hgt / 2), (0, a + t, hgt / 2), c, _FREE, 'density="300"'),
+            _box(f"{n}_wall_ny", (a, t, hgt / 2), (0, -a - t, hgt / 2), c, _FREE, 'density="300"'),
+            _box(f"{n}_top", (o, o, t), (0, 0, hgt + t), c, _FREE, 'density="300"'),
+            _box(f"{n}_knob", (0.012, 0.012, 0.015), (0, 0, hgt + 2 * t + 0.015), c, _FREE, 'density="300"'),
+        ]
+        return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{"".join(walls)}</body>'
+    if kind == "button":
+        b, bh, r, ch = BUTTON_BASE_HALF, BUTTON_BASE_H, BUTTON_CAP_R, BUTTON_CAP_H
+        cap_z = bh + ch / 2
+        return (f'<body name="{n}" {p} mocap="true">'
+                f'{_box(n + "_base", (b, b, bh / 2), (0, 0, bh / 2), BUTTON_BASE_RGBA, _FIXED)}'
+                f'<body name="{n}_cap" pos="0 0 {cap_z:g}" gravcomp="1">'
+                f'<inertial mass="0.02" pos="0 0 0" diaginertia="2e-6 2e-6 2e-6"/>'
+                f'<joint name="{n}_press" type="slide" axis="0 0 -1" range="0 {BUTTON_TRAVEL:g}" '
+                f'stiffness="{BUTTON_STIFFNESS:g}" springref="0" damping="2" armature="0.01"/>'
+                f'<geom name="{n}_cap" type="cylinder" size="{r:g} {ch / 2:g}" rgba="{_rgba(c)}" {_VIS}/>'
+                f'<geom name="{n}_cap_col" type="box" size="{0.8 * r:g} {0.8 * r:g} {ch / 2:g}" group="3" '
+                f'rgba="{_rgba(c)}" {_CAP}/>'
+                f'</body></body>')
+    if kind == "target":
+        return (f'<body name="{n}" {p} mocap="true"><geom name="{n}_disc" type="cylinder" '
+                f'size="{TARGET_R:g} 0.0005" pos="0 0 0.0005" rgba="{_rgba(c)}" {_VIS}/></body>')
+    if kind == "bin":
+        o, hole, h = BIN_OUTER, BIN_HOLE, BIN_H
+        w = (o - hole) / 2
+        parts = [
+            _box(f"{n}_px", (w, o, h / 2), (hole + w, 0, h / 2), c, _FIXED),
+            _box(f"{n}_nx", (w, o, h / 2), (-hole - w, 0, h / 2), c, _FIXED),
+            _box(f"{n}_py", (hole, w, h / 2), (0, hole + w, h / 2), c, _FIXED),
+            _box(f"{n}_ny", (hole, w, h / 2), (0, -hole - w, h / 2), c, _FIXED),
+        ]
+        return f'<body name="{n}" {p} mocap="true">{"".join(parts)}</body>'
+    if kind == "peg":
+        L, h = PEG_HALF_LEN, PEG_HALF
+        head = _box(n + "_head", (L / 2, h, h), (L / 2, 0, 0), c, _FREE, 'density="600"')
+        tail = _box(n + "_tail", (L / 2, h, h), (-L / 2, 0, 0), PEG_SECOND_RGBA, _FREE, 'density="600"')
+        return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{head}{tail}</body>'
+    if kind == "box_hole":
+        o, H, a = BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE
+        zc = H / 2
+        side = (o - a) / 2
+        bottom = zc - a
+        top = H - (zc + a)
+        parts = [
+            _box(f"{n}_bottom", (o, o, bottom / 2), (0, 0, bottom / 2), c, _FIXED),
+            _box(f"{n}_top", (o, o, top / 2), (0, 0, H - top / 2), c, _FIXED),
+            _box(f"{n}_px", (side, o, a), (a + side, 0, zc), c, _FIXED),
+            _box(f"{n}_nx", (side, o, a), (-a - side, 0, zc), c, _FIXED),
+        ]
+        return f'<body name="{n}" {p} mocap="true">{"".join(parts)}</body>'
+    if kind == "stick":
+        return (f'<body name="{n}" {p} mocap="true"><geom name="{n}_rod" type="capsule" '
+                f'fromto="0 0 0 0 0 {STICK_H:g}" size="{STICK_R:g}" rgba="{_rgba(c)}" {_FIXED}/></body>')
+    raise ValueError(f"kind: unknown object kind {kind!r} (valid: {', '.join(KINDS)})")

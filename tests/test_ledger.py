@@ -103,28 +103,29 @@ def test_intervals_match_numpy_and_streaming(track):
 
 
 def test_edge_cases():
+    """Padded to the shared compiled shape (T=40, still 1.5, min_len 3, R=4) where possible."""
     # never visible
-    iv = stationary_intervals(np.zeros((5, 2)), np.zeros(5, bool), still_px=1.0, min_len=1, max_intervals=2)
+    iv = _whole(*_pad(np.zeros((5, 2), np.float32), np.zeros(5, bool)))
     assert int(iv.count) == 0 and np.all(np.asarray(iv.start) == -1)
-    # one frame
-    iv = stationary_intervals(np.array([[3.0, 4.0]]), np.ones(1, bool), still_px=1.0, min_len=1, max_intervals=2)
+    # one frame, a literal T = 1 track
+    one = functools.partial(stationary_intervals, still_px=1.0, max_intervals=2)
+    iv = one(np.array([[3.0, 4.0]]), np.ones(1, bool), min_len=1)
     assert (int(iv.count), int(iv.start[0]), int(iv.end[0])) == (1, 0, 0)
     np.testing.assert_allclose(np.asarray(iv.mean[0]), [3.0, 4.0], atol=1e-3)
-    iv = stationary_intervals(np.array([[3.0, 4.0]]), np.ones(1, bool), still_px=1.0, min_len=2, max_intervals=2)
-    assert int(iv.count) == 0
-    # still all episode
+    assert int(_whole(*_pad(np.array([[3.0, 4.0]], np.float32), np.ones(1, bool))).count) == 0
+    # still all episode (long)
     p = np.tile([[120.25, 93.5]], (1500, 1)).astype(np.float32)
     iv = stationary_intervals(p, np.ones(1500, bool), still_px=1.0, min_len=5, max_intervals=3)
     assert (int(iv.count), int(iv.start[0]), int(iv.end[0])) == (1, 0, 1499)
     np.testing.assert_allclose(np.asarray(iv.mean[0]), [120.25, 93.5], atol=1e-3)
     # overflow: count exceeds capacity, first R kept in order of start
-    p = np.repeat(np.arange(6, dtype=np.float32)[:, None] * 10, 3, axis=0)[:, [0, 0]]
-    iv = stationary_intervals(p, np.ones(18, bool), still_px=1.0, min_len=3, max_intervals=4)
+    p = np.repeat(np.arange(6, dtype=np.float32) * 10, 3)[:, None].repeat(2, 1)
+    iv = _whole(*_pad(p, np.ones(18, bool)))
     assert int(iv.count) == 6 and list(np.asarray(iv.start)) == [0, 3, 6, 9]
     # exactly still_px apart links; just over does not
-    p = np.array([[0, 0], [1.0, 0], [2.0, 0], [3.01, 0]], np.float32)
-    iv = stationary_intervals(p, np.ones(4, bool), still_px=1.0, min_len=1, max_intervals=3)
-    assert list(np.asarray(iv.end)) == [2, 3, -1]
+    p = np.array([[0, 0], [1.5, 0], [3.0, 0], [4.51, 0], [4.51, 0], [4.51, 0]], np.float32)
+    iv = _whole(*_pad(p, np.ones(6, bool)))
+    assert list(np.asarray(iv.end)) == [2, 5, -1, -1]
 
 
 def test_batched_leading_axes_match_per_track():
@@ -167,19 +168,24 @@ def _ivs(rests, R=4):
                      count=jnp.asarray([len(r) for r in rests], jnp.int32))
 
 
+_counts = jax.jit(placement_counts)
+
+
 def test_placements_place_order_scenario():
     """A cube (0) placed on target 1, then target 3, then target 1 again; target 2 never."""
     t1, t2, t3 = (50.0, 50.0), (100.0, 50.0), (150.0, 50.0)
     cube = [(0, 9, (20.0, 80.0)), (20, 29, (51.0, 49.0)), (40, 49, (149.0, 52.0)), (60, 99, (52.0, 50.0))]
     rests = [cube, [(0, 99, t1)], [(0, 99, t2)], [(0, 99, t3)]]
     iv = _ivs(rests)
-    counts = np.asarray(placement_counts(iv, 5.0))
+    counts = np.asarray(_counts(iv, 5.0))
     np.testing.assert_array_equal(counts, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 5.0))
     assert counts[0, 1] == 2 and counts[0, 3] == 1 and counts[0, 2] == 0
     ref = iv.mean[:, 0]
     cand = jnp.array([False, True, True, True])
     cube_iv = jax.tree_util.tree_map(lambda a: a[0], iv)
-    assert [int(nth_target(cube_iv, ref, cand, 5.0, n)) for n in (0, 1, 2, 3, -1, -2, -4)] == [1, 3, 1, -1, 1, 3, -1]
+    nth = jax.jit(jax.vmap(nth_target, in_axes=(None, None, None, None, 0)))
+    got = nth(cube_iv, ref, cand, 5.0, jnp.array([0, 1, 2, 3, -1, -2, -4]))
+    assert np.asarray(got).tolist() == [1, 3, 1, -1, 1, 3, -1]
 
 
 @settings(max_examples=25, deadline=None)
@@ -191,14 +197,14 @@ def test_placement_counts_random(seed):
         k = rng.integers(0, 5)
         starts = np.sort(rng.choice(100, k, replace=False))
         rests.append([(int(s), int(s) + 3, rng.integers(0, 4, 2) * 6.0) for s in starts])
-    got = np.asarray(placement_counts(_ivs(rests, R=4), 7.0))
+    got = np.asarray(_counts(_ivs(rests, R=4), 7.0))
     np.testing.assert_array_equal(got, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 7.0))
 
 
 def test_covered_by():
     pos = np.array([[10, 10], [11, 10], [80, 80], [10, 12]], np.float32)
     cov = np.array([5, -1, 7, -1])
-    got = np.asarray(covered_by(cov, pos, 4.0))
+    got = np.asarray(jax.jit(covered_by)(cov, pos, 4.0))
     want = np.zeros((4, 4), bool)
     want[0, 1] = want[0, 3] = True         # 0 covered, 1 and 3 sit on it; 2 covered but nothing there
     np.testing.assert_array_equal(got, want)

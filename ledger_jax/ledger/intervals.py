@@ -71,43 +71,92 @@ def stationary_intervals(positions, valid, *, still_px: float, min_len: int, max
 
     positions float[..., T, 2], valid bool[..., T]; jittable (the keyword arguments are
     static: bind them with functools.partial before ``jit``), static output shapes.
-    """
+    All tracks are processed together (no per-track ``vmap``): see :func:`_intervals`."""
     positions = jnp.asarray(positions)
     valid = jnp.asarray(valid, bool)
     _check(positions, valid, still_px, min_len, max_intervals)
     lead = valid.shape[:-1]
     T = valid.shape[-1]
-    flat_p = positions.reshape((-1, T, 2))
-    flat_v = valid.reshape((-1, T))
-    out = jax.vmap(lambda p, v: _intervals_1(p, v, float(still_px), min_len, max_intervals))(flat_p, flat_v)
+    out = _intervals_jit(positions.reshape((-1, T, 2)), valid.reshape((-1, T)), float(still_px), min_len, max_intervals)
     return jax.tree_util.tree_map(lambda a: a.reshape(lead + a.shape[1:]), out)
 
 
-def _intervals_1(p, v, still_px, min_len, R) -> Intervals:
-    """One track: p float[T, 2], v bool[T]. Only forward scans and R binary searches."""
-    T = v.shape[0]
+def _to_blocks(x, L, fill):
+    """[C, M, T] -> [L, C, M, nb] with frame t = b * L + l (padded with ``fill``)."""
+    C, M, T = x.shape
+    nb = -(-T // L)
+    x = jnp.pad(x, ((0, 0), (0, 0), (0, nb * L - T)), constant_values=fill)
+    return x.reshape(C, M, nb, L).transpose(3, 0, 1, 2)
+
+
+class _Blocked:
+    """Inclusive scan along time of block-layout arrays [L, C, M, nb] (see :func:`_to_blocks`).
+
+    A ``lax.scan`` over the L frames of every block at once, then one over the nb block
+    totals: both loops are ~sqrt(T) long and each step works on M * nb elements, which
+    keeps a GPU busy and a CPU vectorised (a log-depth associative scan would make about
+    2 log2(T) passes over the whole array instead)."""
+
+    def __init__(self, xb, op, identity):
+        L, C, M, nb = xb.shape
+        ident = jnp.full((C, M, nb), identity, xb.dtype)
+        _, inner = jax.lax.scan(lambda c, v: (op(c, v), op(c, v)), ident, xb)
+        tot = jnp.moveaxis(inner[-1], -1, 0)                                       # [nb, C, M]
+        _, excl = jax.lax.scan(lambda c, v: (op(c, v), c), jnp.full((C, M), identity, xb.dtype), tot)
+        self.inner, self.excl, self.op, self.L = inner, jnp.moveaxis(excl, 0, -1), op, L   # excl [C, M, nb]
+
+    def full(self):
+        """The scan in block layout [L, C, M, nb]."""
+        return self.op(self.inner, self.excl[None])
+
+    def at(self, t):
+        """Values at frames t int32[M, K] -> [C, M, K]."""
+        l, b = t % self.L, t // self.L
+        m = jnp.arange(t.shape[0])[:, None]
+        return self.op(self.inner[l, :, m, b].transpose(2, 0, 1), self.excl[:, m, b])
+
+
+def _intervals(p, v, still_px, min_len, R) -> Intervals:
+    """All tracks at once: p float[M, T, 2], v bool[M, T]."""
+    M, T = v.shape
+    L = max(1, int(round(T ** 0.5)))
     t = jnp.arange(T, dtype=jnp.int32)
-    step = jnp.sum(jnp.square(p[1:] - p[:-1]), axis=-1)
-    linked = jnp.concatenate([jnp.zeros(1, bool), v[1:] & v[:-1] & (step <= still_px * still_px)])
+    step = jnp.sum(jnp.square(p[:, 1:] - p[:, :-1]), axis=-1)
+    linked = jnp.concatenate([jnp.zeros((M, 1), bool), v[:, 1:] & v[:, :-1] & (step <= still_px * still_px)], 1)
     is_start = v & ~linked
-    is_end = v & ~jnp.concatenate([linked[1:], jnp.zeros(1, bool)])
-    run_start = jax.lax.cummax(jnp.where(is_start, t, -1))
-    q_end = is_end & (t - run_start + 1 >= min_len)
-    cs = jnp.cumsum(q_end.astype(jnp.int32))
-    count = cs[-1]
+    is_end = v & ~jnp.concatenate([linked[:, 1:], jnp.zeros((M, 1), bool)], 1)
+    rs = _Blocked(_to_blocks(jnp.where(is_start, t, -1)[None], L, -1), jnp.maximum, -1)
+    nb = rs.inner.shape[-1]
+    t_blk = (jnp.arange(nb)[None, :] * L + jnp.arange(L)[:, None])[:, None, None, :]   # [L, 1, 1, nb]
+    q_end = _to_blocks(is_end[None], L, False) & (t_blk - rs.full() + 1 >= min_len)     # [L, 1, M, nb]
+    # cumulative count of qualifying ends, int32 prefix sums of quantised positions
+    qp = jnp.where(v[..., None], _quantise(p), 0)                                        # [M, T, 2]
+    qp_blk = _to_blocks(jnp.moveaxis(qp, -1, 0), L, 0)                                   # [L, 2, M, nb]
+    sums = _Blocked(jnp.concatenate([q_end.astype(jnp.int32), qp_blk], axis=1), jnp.add, 0)
+    count = sums.at(jnp.full((M, 1), T - 1, jnp.int32))[0, :, 0]
+    # slot r ends at the first frame where the count reaches r + 1 (binary search over time)
     slots = jnp.arange(R, dtype=jnp.int32)
-    e = jnp.searchsorted(cs, slots + 1, side="left").astype(jnp.int32)   # T where slot unused
-    used = slots < count
-    e_safe = jnp.minimum(e, T - 1)
-    s = run_start[e_safe]
-    # int32 prefix sums of quantised positions (wrap-around keeps differences exact)
-    P = jnp.cumsum(jnp.where(v[:, None], _quantise(p), 0), axis=0)
-    P0 = jnp.concatenate([jnp.zeros((1, 2), jnp.int32), P], axis=0)           # P0[k] = sum of frames < k
-    total = P0[e_safe + 1] - P0[jnp.maximum(s, 0)]
-    n = (e_safe - s + 1).astype(jnp.float32)
-    mean = total.astype(jnp.float32) / (n[:, None] * QUANT)
-    return Intervals(start=jnp.where(used, s, -1), end=jnp.where(used, e_safe, -1),
-                     mean=jnp.where(used[:, None], mean, 0.0), count=count)
+    lo = jnp.zeros((M, R), jnp.int32)
+    hi = jnp.full((M, R), T, jnp.int32)
+    for _ in range(max(1, int(T).bit_length())):
+        mid = (lo + hi) // 2
+        c = sums.at(jnp.minimum(mid, T - 1))[0]
+        go_right = c < slots[None] + 1
+        lo = jnp.where(go_right & (lo < hi), mid + 1, lo)
+        hi = jnp.where(go_right | (lo >= hi), hi, mid)
+    e = jnp.minimum(lo, T - 1)
+    used = slots[None] < count[:, None]
+    s = jnp.maximum(rs.at(e)[0], 0)
+    upto = sums.at(e)[1:]                                                    # [2, M, R] sums of frames <= e
+    before = jnp.where(s > 0, sums.at(jnp.maximum(s - 1, 0))[1:], 0)
+    total = jnp.moveaxis(upto - before, 0, -1)                               # [M, R, 2]
+    n = (e - s + 1).astype(jnp.float32)
+    mean = total.astype(jnp.float32) / (n[..., None] * QUANT)
+    return Intervals(start=jnp.where(used, s, -1), end=jnp.where(used, e, -1),
+                     mean=jnp.where(used[..., None], mean, 0.0), count=count)
+
+
+_intervals_jit = jax.jit(_intervals, static_argnums=(2, 3, 4))
 
 
 # --- streaming form -------------------------------------------------------------------

@@ -13,6 +13,8 @@ Conventions
 Extension (documented): TASKS.md lists ``put down the container`` only; the
 cube tasks that put a cube down between picks (PickHighlight, VideoRepick,
 SwingXtimes) use ``put down the cube``, added here with the same semantics.
+The single-button press that is not "to stop" (ButtonUnmask, PickHighlight) uses
+``press the button at <>`` (appended last, so earlier template ids are unchanged).
 """
 from __future__ import annotations
 
@@ -81,6 +83,7 @@ _T = [
     ("insert the peg from the {side} side at <>", "insert", "release"),
     ("move {direction}", "move", "arrive"),
     ("move to the nearest {side} target by circling around the stick {winding}", "route", "arrive"),
+    ("press the button at <>", "press", "press"),
 ]
 TEMPLATES: Tuple[Template, ...] = tuple(Template(i, t, a, e) for i, (t, a, e) in enumerate(_T))
 TEMPLATE_BY_TEXT = {t.text: t for t in TEMPLATES}

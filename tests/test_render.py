@@ -11,19 +11,36 @@ import numpy as np
 import pytest
 
 from envs.render import Renderer, annotate, mask_centroid_yx, write_mp4
+from envs.render import geometry as G
 from envs.render.demo_scene import demo_poses, demo_scene
 
 CAMERAS = ("front", "wrist")
 
 
+def _frames(rend, xpos, xquat, rgba, cams):
+    return {cam: tuple(np.asarray(a) for a in jax.jit(lambda p, q, c, cam=cam: rend.render_debug(p, q, c, cam))(
+        xpos, xquat, rgba)) for cam in cams}
+
+
 @pytest.fixture(scope="module")
 def demo():
+    """The renderer's own MJCF: every primitive type, a hidden cube, an alpha-0 highlight patch."""
     scene = demo_scene()
     xpos, xquat, data = demo_poses(scene)
     rend = Renderer(scene, 256, 256)
-    frames = {cam: tuple(np.asarray(a) for a in jax.jit(lambda p, q, c, cam=cam: rend.render_debug(p, q, c, cam))(
-        xpos, xquat, scene.geom_rgba)) for cam in CAMERAS}
-    return scene, xpos, xquat, data, rend, frames
+    return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, ("front",))
+
+
+@pytest.fixture(scope="module")
+def library():
+    """envs.scene's Franka scene with every object-library kind placed on the table."""
+    scene_mod = pytest.importorskip("envs.scene")
+    from ledger_jax.bench.render import LIBRARY, forward, library_states
+    scene = scene_mod.build_scene(scene_mod.SceneSpec(**LIBRARY, stick=1))
+    data = forward(scene, *library_states(scene, 1, seed=1)[0])
+    xpos, xquat = data.xpos.astype(np.float32), data.xquat.astype(np.float32)
+    rend = Renderer(scene, 256, 256)
+    return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
 def mujoco_seg_depth(scene, data, cam, size=256):
@@ -32,13 +49,15 @@ def mujoco_seg_depth(scene, data, cam, size=256):
         mr = mujoco.Renderer(scene.mj_model, size, size)
     except Exception as e:  # pragma: no cover - depends on the machine's GL libraries
         pytest.skip(f"mujoco.Renderer unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {e}")
+    opt = mujoco.MjvOption()
+    opt.sitegroup[:] = 0          # sites (e.g. the TCP marker) are not geoms; the ray caster skips them
     try:
         mr.enable_segmentation_rendering()
-        mr.update_scene(data, cam)
+        mr.update_scene(data, cam, scene_option=opt)
         ms = mr.render().copy()
         mr.disable_segmentation_rendering()
         mr.enable_depth_rendering()
-        mr.update_scene(data, cam)
+        mr.update_scene(data, cam, scene_option=opt)
         md = mr.render().copy()
     finally:
         mr.close()
@@ -47,11 +66,13 @@ def mujoco_seg_depth(scene, data, cam, size=256):
     return seg, md, is_geom
 
 
-@pytest.mark.parametrize("cam", CAMERAS)
-def test_segmentation_and_depth_match_mujoco_renderer(demo, cam):
-    scene, xpos, xquat, data, rend, frames = demo
+@pytest.mark.parametrize("which,cam", [("library", "front"), ("library", "wrist"), ("demo", "front")])
+def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
+    scene, xpos, xquat, data, rend, frames = request.getfixturevalue(which)
     rgb, depth, seg, overflow = frames[cam]
     assert int(overflow) == 0
+    # the scene has more geoms of some type than the per-tile capacity, so top_k culling is exercised
+    assert any(g.culled and len(g.gids) > rend.k_cull[G.TYPE_NAMES[g.gtype]] for g in rend.groups)
     mseg, mdepth, is_geom = mujoco_seg_depth(scene, data, cam)
     ents = [e for e in np.unique(mseg) if e > 0 and (mseg == e).sum() >= 50]
     assert len(ents) >= 7, ents
@@ -64,35 +85,27 @@ def test_segmentation_and_depth_match_mujoco_renderer(demo, cam):
     assert agree.mean() > 0.99
     assert (err <= 0.002).mean() >= 0.999, np.percentile(err, [50, 99, 99.9])
     assert rgb.dtype == np.uint8 and rgb.shape == (256, 256, 3) and seg.dtype == np.int32
+    # shading: lit table brighter than shadowed table, both darker than the base colour
+    table = (seg == 0) & is_geom
+    lum = rgb.mean(-1)[table]
+    assert lum.max() - lum.min() > 40
 
 
-def test_top_k_culling_matches_all_candidates(demo):
-    """k_cull smaller than the number of boxes forces the top_k path; result must not change."""
-    scene, xpos, xquat, _, _, frames = demo
-    small = Renderer(scene, 256, 256, k_cull=3, k_shadow=2)
-    rgb, depth, seg, overflow = map(np.asarray, jax.jit(lambda p, q, c: small.render_debug(p, q, c, "front"))(
-        xpos, xquat, scene.geom_rgba))
-    assert int(overflow) == 0
-    np.testing.assert_array_equal(seg, frames["front"][2])
-    np.testing.assert_allclose(depth, frames["front"][1], atol=1e-5)
-    assert np.mean(np.abs(rgb.astype(int) - frames["front"][0])) < 0.5
-
-
-def test_vmap_worlds_and_hidden_geoms(demo):
-    """Two worlds in one vmap: the alpha-0 highlight patch appears only where its alpha is 1."""
-    scene, xpos, xquat, *_ = demo
-    rend = Renderer(scene, 64, 64)
-    patch = scene.entity_names.index("patch")
+def test_vmap_worlds_and_hidden_geoms(library):
+    """Two worlds in one vmap; world 1 hides one cube (alpha 0): it vanishes from its frame only."""
+    scene, xpos, xquat, _, rend, frames = library
+    cube = int(scene.obj_entity[0])
     rgba = np.stack([scene.geom_rgba, scene.geom_rgba])
-    rgba[1, scene.geom_entity == patch, 3] = 1.0
+    rgba[1, scene.geom_entity == cube, 3] = 0.0
     batch = jax.jit(jax.vmap(lambda p, q, c: rend.render(p, q, c, "front")))
     rgb, depth, seg = map(np.asarray, batch(np.stack([xpos, xpos]), np.stack([xquat, xquat]), rgba))
-    single = [np.asarray(a) for a in jax.jit(lambda p, q, c: rend.render(p, q, c, "front"))(xpos, xquat, rgba[1])]
-    assert not (seg[0] == patch).any() and (seg[1] == patch).sum() >= 1
-    np.testing.assert_array_equal(seg[1], single[2])
-    np.testing.assert_array_equal(rgb[1], single[0])
-    red = scene.entity_names.index("cube_red")
-    assert (seg[0] == red).sum() > (seg[1] == red).sum()   # the patch covers part of the red cube's top
+    np.testing.assert_array_equal(seg[0], frames["front"][2])
+    np.testing.assert_array_equal(rgb[0], frames["front"][0])
+    np.testing.assert_allclose(depth[0], frames["front"][1], atol=1e-6)
+    assert (seg[0] == cube).sum() >= 50 and not (seg[1] == cube).any()
+    gone = seg[0] == cube
+    assert (seg[1][gone] == 0).mean() > 0.9           # the table shows through where the cube was
+    np.testing.assert_array_equal(seg[1][~gone], seg[0][~gone])
 
 
 @pytest.mark.parametrize("cam", CAMERAS)
@@ -112,22 +125,26 @@ def test_project_and_pixel_ray_against_numpy_camera(demo, cam):
     np.testing.assert_allclose(d, u, atol=1e-5)
 
 
-def test_raycast_matches_mj_ray(demo):
-    scene, xpos, xquat, data, rend, _ = demo
-    m = scene.mj_model
+GROUPS_012 = np.array([1, 1, 1, 0, 0, 0], np.uint8)   # the geom groups the renderer draws
+
+
+def test_raycast_matches_mj_ray(library):
+    scene, xpos, xquat, data, rend, _ = library
     rng = np.random.default_rng(1)
-    yx = rng.uniform(0, 255, (200, 2))
+    yx = rng.uniform(0, 255, (300, 2))
     o, d = map(np.asarray, rend.pixel_ray("front", yx, xpos, xquat))
-    dist, ent, point = map(np.asarray, rend.raycast(o, d, xpos, xquat, scene.geom_rgba))
+    dist, ent, point = map(np.asarray, jax.jit(lambda o, d, p, q, c: rend.raycast(o, d, p, q, c))(
+        o, d, xpos, xquat, scene.geom_rgba))
     geomid = np.zeros(1, np.int32)
     for i in range(len(yx)):
-        ref = mujoco.mj_ray(m, data, o[i].astype(np.float64), d[i].astype(np.float64), None, 1, -1, geomid)
+        ref = mujoco.mj_ray(scene.mj_model, data, o[i].astype(np.float64), d[i].astype(np.float64), GROUPS_012, 1,
+                            -1, geomid)
         ref_ent = scene.geom_entity[geomid[0]] if ref >= 0 else -1
         assert ent[i] == ref_ent, (i, yx[i], ent[i], ref_ent)
         if ref >= 0:
             assert abs(dist[i] - ref) < 1e-4, (i, dist[i], ref)
             np.testing.assert_allclose(point[i], o[i] + ref * d[i], atol=2e-4)
-    assert (ent >= 1).sum() >= 5   # some rays hit the arm or objects, not only the table
+    assert (ent >= 1).sum() >= 20   # many rays hit the arm or objects, not only the table
 
 
 def test_mask_centroid_and_projection_of_sphere(demo):
@@ -159,7 +176,8 @@ def test_visibility_matches_mj_ray_reference(demo):
         for s in np.nonzero(valid[e])[0]:
             p = data.xpos[body[e, s]] + data.xmat[body[e, s]].reshape(3, 3) @ local[e, s]
             vec = p - cpos
-            dist = mujoco.mj_ray(scene.mj_model, data, cpos, vec / np.linalg.norm(vec), None, 1, -1, geomid)
+            dist = mujoco.mj_ray(scene.mj_model, data, cpos, vec / np.linalg.norm(vec), GROUPS_012, 1, -1,
+                                geomid)
             hit = scene.geom_entity[geomid[0]] if dist >= 0 else -1
             visible_geom = dist < 0 or scene.geom_rgba[geomid[0], 3] > 0
             assert visible_geom or names[e] == "patch"

@@ -36,34 +36,43 @@ def _scene(name: str):  # host
     return TASKS[name].scene
 
 
-def world_poses(scene, worlds: int, seed: int = 0):  # host
-    """xpos [N,nbody,3], xquat [N,nbody,4]: object slots in a jittered grid on the table."""
-    import mujoco
+def library_states(scene, worlds: int, seed: int = 0):  # host
+    """Per world (qpos, mocap_pos, mocap_quat): every object slot placed in a jittered grid on the
+    table (random yaw), arm at home. Scenes without object slots keep their model defaults."""
     m = scene.mj_model
-    d = mujoco.MjData(m)
     rng = np.random.default_rng(seed)
-    xpos = np.zeros((worlds, m.nbody, 3), np.float32)
-    xquat = np.zeros((worlds, m.nbody, 4), np.float32)
-    has_slots = hasattr(scene, "obj_qpos_adr")
-    if has_slots:
-        from envs.scene import default_state, place_objects
-        qpos0, mp0, mq0 = default_state(scene)
-        n = scene.nobj
-        cols = int(np.ceil(np.sqrt(n)))
-        grid = np.array([[-0.25 + 0.5 * (i // cols) / max(cols - 1, 1), -0.3 + 0.6 * (i % cols) / max(cols - 1, 1)]
-                         for i in range(n)], np.float32)
-    for w in range(worlds):
-        mujoco.mj_resetData(m, d)
-        if has_slots:
-            xy = grid + rng.uniform(-0.02, 0.02, grid.shape)
-            pos = np.concatenate([xy, scene.obj_rest_z[:, None]], -1).astype(np.float32)
-            yaw = rng.uniform(-np.pi, np.pi, n)
-            quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1).astype(np.float32)
-            qpos, mp, mq = map(np.asarray, place_objects(scene, qpos0, mp0, mq0, pos, quat, np.ones(n, bool)))
-            d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mp, mq
-        mujoco.mj_forward(m, d)
-        xpos[w], xquat[w] = d.xpos, d.xquat
-    return xpos, xquat
+    if not hasattr(scene, "obj_qpos_adr"):
+        return [(m.qpos0.copy(), m.body_pos[m.body_mocapid >= 0].copy(),
+                 m.body_quat[m.body_mocapid >= 0].copy())] * worlds
+    from envs.scene import default_state, place_objects
+    qpos0, mp0, mq0 = default_state(scene)
+    n = scene.nobj
+    cols = int(np.ceil(np.sqrt(n)))
+    grid = np.array([[-0.25 + 0.5 * (i // cols) / max(cols - 1, 1), -0.3 + 0.6 * (i % cols) / max(cols - 1, 1)]
+                     for i in range(n)], np.float32)
+    out = []
+    for _ in range(worlds):
+        xy = grid + rng.uniform(-0.02, 0.02, grid.shape)
+        pos = np.concatenate([xy, scene.obj_rest_z[:, None]], -1).astype(np.float32)
+        yaw = rng.uniform(-np.pi, np.pi, n)
+        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1).astype(np.float32)
+        out.append(tuple(map(np.asarray, place_objects(scene, qpos0, mp0, mq0, pos, quat, np.ones(n, bool)))))
+    return out
+
+
+def forward(scene, qpos, mocap_pos, mocap_quat):  # host
+    """C MuJoCo forward kinematics -> MjData (xpos, xquat, cameras) of one world."""
+    import mujoco
+    d = mujoco.MjData(scene.mj_model)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mocap_pos, mocap_quat
+    mujoco.mj_forward(scene.mj_model, d)
+    return d
+
+
+def world_poses(scene, worlds: int, seed: int = 0):  # host
+    """xpos [N,nbody,3], xquat [N,nbody,4] of ``library_states``."""
+    ds = [forward(scene, *st) for st in library_states(scene, worlds, seed)]
+    return (np.stack([d.xpos for d in ds]).astype(np.float32), np.stack([d.xquat for d in ds]).astype(np.float32))
 
 
 def main(argv=None) -> int:

@@ -140,9 +140,8 @@ def test_prefix_outputs_on_valid_positions(port_f32, golden, name):
 
 
 def test_suffix_positions_cached(golden):
-    pm = golden["outputs/prefix_mask"]
-    want = pm.sum(-1)[:, None] + np.arange(1, golden["outputs/suffix_mask"].shape[1] + 1) - 1
-    np.testing.assert_array_equal(want, golden["outputs/suffix_positions_cached"])
+    got = M.suffix_positions(jnp.asarray(golden["outputs/prefix_mask"]), jnp.asarray(golden["outputs/suffix_mask"]))
+    np.testing.assert_array_equal(np.asarray(got), golden["outputs/suffix_positions_cached"])
 
 
 @pytest.mark.parametrize("name", ["prefix_tokens", "suffix_tokens", "adarms_cond", "v_t", "loss",

@@ -80,6 +80,18 @@ def test_missing_and_extra_parameters(tmp_path, small_params):
 def test_not_a_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         load_params(tmp_path / "nope", get_config("small"))
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "x.txt").write_text("hello")
+    with pytest.raises(CheckpointError, match="junk"):
+        load_params(tmp_path / "junk", get_config("small"))
+
+
+def test_corrupted_array_data(tmp_path, small_params):
+    import shutil
+    save_params(tmp_path / "p", small_params)
+    shutil.rmtree(tmp_path / "p" / "ocdbt.process_0" / "d")  # the array data; metadata stays
+    with pytest.raises(CheckpointError, match="could not be read"):
+        load_params(tmp_path / "p", get_config("small"))
 
 
 def _stats():

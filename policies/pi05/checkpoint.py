@@ -28,8 +28,11 @@ class CheckpointError(ValueError):
 def _tree_metadata(path: str):
     import orbax.checkpoint as ocp  # host-only dependency, imported on use
 
-    with ocp.PyTreeCheckpointer() as ckptr:
-        md = ckptr.metadata(path)
+    try:
+        with ocp.PyTreeCheckpointer() as ckptr:
+            md = ckptr.metadata(path)
+    except Exception as e:  # orbax raises several types for unreadable metadata
+        raise CheckpointError(f"{path}: not a readable orbax checkpoint ({type(e).__name__}: {e})") from e
     md = getattr(md, "item_metadata", md)
     md = getattr(md, "tree", md)
     if not isinstance(md, dict) or "params" not in md:
@@ -79,8 +82,11 @@ def load_params(path: str | os.PathLike, cfg: Pi05Config, *, dtype=None, modulat
 
     item = {"params": md["params"]}
     restore_args = jax.tree.map(lambda _: ocp.ArrayRestoreArgs(restore_type=np.ndarray), item)
-    with ocp.PyTreeCheckpointer() as ckptr:
-        restored = ckptr.restore(path, ocp.args.PyTreeRestore(item=item, restore_args=restore_args))["params"]
+    try:
+        with ocp.PyTreeCheckpointer() as ckptr:
+            restored = ckptr.restore(path, ocp.args.PyTreeRestore(item=item, restore_args=restore_args))["params"]
+    except Exception as e:
+        raise CheckpointError(f"{path}: array data could not be read ({type(e).__name__}: {e})") from e
     flat = {k: v for k, v in _strip_value(flatten(restored)).items() if k in want}
     # cast on the host (numpy / ml_dtypes), then one transfer per leaf: no per-shape XLA converts
     out = {k: jnp.asarray(np.asarray(v) if dtype is None else np.asarray(v).astype(dtype)) for k, v in flat.items()}

@@ -313,13 +313,18 @@ def fill_kv_cache(params, obs, cfg: Pi05Config, dtype, image_tokens=None):
     return po, kv, pm
 
 
+def suffix_positions(prefix_mask, suffix_mask):
+    """RoPE positions of the suffix after a cached prefix: valid prefix count + cumsum - 1."""
+    return jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
+
+
 def cached_velocity(params, kv_cache, prefix_mask, x_t, time, cfg: Pi05Config, dtype, mod=None):
     """One denoising evaluation: the suffix attends to [cached prefix | suffix]."""
     st, sm, sar, cond = embed_suffix(params, x_t, time, cfg)
     suffix_attn = make_attn_mask(sm, sar)
     prefix_attn = jnp.broadcast_to(prefix_mask[:, None, :], (st.shape[0], st.shape[1], prefix_mask.shape[1]))
     full = jnp.concatenate([prefix_attn, suffix_attn], axis=-1)
-    positions = jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(sm, axis=-1) - 1
+    positions = suffix_positions(prefix_mask, sm)
     (_, so), _ = gemma(params["PaliGemma"]["llm"], [None, st], positions, full, [None, cond],
                        cfg=cfg, dtype=dtype, kv_cache=kv_cache, mod=mod)
     return linear_f32(so[:, -x_t.shape[1]:], params["action_out_proj"])

@@ -57,6 +57,7 @@ class Pi05Policy:
     num_steps: int = 10
     use_modulator: bool = True
     buckets: Tuple[int, ...] = BUCKETS
+    delta_joints: bool = False  # checkpoint trained on joint deltas: add the state back (openpi AbsoluteActions)
 
     def __post_init__(self):
         if self.cfg.action_horizon != CHUNK:
@@ -139,7 +140,11 @@ class Pi05Policy:
             raise ValueError(f"state: expected [B, {ROBOT_DIM}] (7 joints + gripper), got {state.shape}")
         norm_state = self.norm_stats.normalize("state", state)
         tokens, mask = self.tokenizer.tokenize_batch(instructions, subgoals, norm_state)
-        return self.act_tokens(memory, front, wrist, tokens, mask, key)
+        actions, memory = self.act_tokens(memory, front, wrist, tokens, mask, key)
+        if self.delta_joints:  # host: openpi AbsoluteActions over the 7 joints, gripper stays absolute
+            actions = actions.copy()
+            actions[..., :7] += state[:, None, :7]
+        return actions, memory
 
     def act_tokens(self, memory, front, wrist, tokens, token_mask, key):
         """``act`` with prompts already tokenised: tokens int32 [B, max_token_len], mask bool."""

@@ -196,14 +196,15 @@ def test_pick_highlight_press_then_highlighted_cubes():
 
 REPICK_INSTR = ("watch the video carefully, then repeatedly pick up and put down the same block that was previously "
                 "picked up for three times, finally put it down and press the button to stop")
-# B was picked first (its first rest ends at t=30); A and C were swapped later. The transcript
+# B was picked first (its first rest ends at t=30; it is put down in place); A and C were swapped later. The transcript
 # (as the ledger's captioner writes it, with an identity error) names A: the rests contradict it.
 REPICK_DEMO = ("The robot arm picks up the red cube (A) and puts it down. Then the red cube (A) and the red cube (C) "
                "exchange places.\n\nPress timing, answered separately: There is no pressing action observed in the "
                "video. No object is pressed, and there is no placement immediately before or after a press.")
 REPICK_MEM = mem(cube("A", "red", (140, 150), [((1, 100), (60, 150)), ((131, 200), (140, 150))]),
                  cube("B", "red", (100, 152), [((1, 30), (100, 150)), ((80, 200), (100, 152))]),
-                 cube("C", "red", (60, 150), [((1, 100), (140, 150)), ((131, 200), (60, 150))]),
+                 # C: a 2-tick occlusion blip at t=20 (the arm passing), back at the same place: not a move
+                 cube("C", "red", (60, 150), [((1, 20), (140, 150)), ((23, 100), (140, 151)), ((131, 200), (60, 150))]),
                  obj("D", BUTTON, (200, 120)), demo=REPICK_DEMO)
 
 

@@ -108,9 +108,14 @@ def placements(cube: Obj, targets: Sequence[Obj], near_px: float, before: Option
     return out
 
 
-def first_move(o: Obj) -> Optional[int]:
-    """Tick at which the object first left a rest (None when it never moved)."""
-    return o.rests[0].end if len(o.rests) >= 2 else None
+def first_move(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8) -> Optional[int]:
+    """Tick at which the object was first handled: the end of the first rest after which it rests
+    elsewhere, or is away for at least ``min_gap`` ticks (a short occlusion blip by the passing arm,
+    back at the same place, is not a move). None when it never moved."""
+    for a, b in zip(o.rests, o.rests[1:]):
+        if not colocated(a.pos, b.pos, near_px) or b.start - a.end >= min_gap:
+            return a.end
+    return None
 
 
 # ----------------------------------------------------------------------------- transcript

@@ -244,7 +244,7 @@ def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
 def _demo_pick(sc: Scene, cands: Sequence[ev.Obj]) -> Optional[ev.Obj]:
     """The cube picked in the demonstration: the first candidate to leave its rest; the transcript
     (first pick naming a candidate) is used only when the rests are silent."""
-    movers = [(ev.first_move(o), o.id, o) for o in cands if ev.first_move(o) is not None]
+    movers = [(ev.first_move(o, sc.near_px), o.id, o) for o in cands if ev.first_move(o, sc.near_px) is not None]
     said = next((l for e in sc.transcript.events if e.kind == "pick" for l in e.letters
                  if l in {o.id for o in cands}), None)
     if sc.history and movers:

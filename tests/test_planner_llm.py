@@ -170,3 +170,12 @@ def test_overlapping_batches_share_one_concurrency_limit(backend, server):
     a, b = asyncio.run(main())
     assert all(r.status == "ok" for r in a + b) and len(server.requests) == 4
     assert server.max_in_flight == 2
+
+
+def test_openai_max_completion_tokens_field(server):
+    server.reset()
+    p = make_planner("openai", base_url=server.openai_url, api_key="k", model="m", max_tokens=77,
+                     max_tokens_field="max_completion_tokens")
+    (r,) = p.decide_batch_sync([decision()])
+    body = server.requests[0]["body"]
+    assert r.ok and body["max_completion_tokens"] == 77 and "max_tokens" not in body

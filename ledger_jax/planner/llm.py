@@ -54,6 +54,7 @@ class LLMConfig:
     max_backoff_s: float = 30.0
     max_reprompts: int = 2
     max_tokens: int = 1024
+    max_tokens_field: str = "max_tokens"  # openai: "max_completion_tokens" for models that require it
     temperature: Optional[float] = None  # None: the server's default (Anthropic's SDK 2.x has no such argument)
     cache_dir: Optional[str] = None
     images: bool = True
@@ -64,6 +65,9 @@ class LLMConfig:
         for f in ("max_retries", "max_reprompts"):
             if int(getattr(self, f)) < 0:
                 raise PlannerConfigError(f"{f}={getattr(self, f)!r} must be >= 0")
+        if self.max_tokens_field not in ("max_tokens", "max_completion_tokens"):
+            raise PlannerConfigError(f"max_tokens_field={self.max_tokens_field!r} must be 'max_tokens' or "
+                                     "'max_completion_tokens'")
         if not float(self.timeout_s) > 0:
             raise PlannerConfigError(f"timeout_s={self.timeout_s!r} must be positive")
         for f in ("backoff_s", "max_backoff_s"):
@@ -275,8 +279,8 @@ class OpenAIPlanner(LLMPlanner):
             else:
                 msgs.append(dict(m))
         extra = {} if self.cfg.temperature is None else {"temperature": self.cfg.temperature}
-        resp = await client.chat.completions.create(model=self.model, messages=msgs, max_tokens=self.cfg.max_tokens,
-                                                    **extra)
+        extra[self.cfg.max_tokens_field] = self.cfg.max_tokens
+        resp = await client.chat.completions.create(model=self.model, messages=msgs, **extra)
         text = resp.choices[0].message.content or ""
         u = resp.usage
         return text, int(getattr(u, "prompt_tokens", 0) or 0), int(getattr(u, "completion_tokens", 0) or 0)

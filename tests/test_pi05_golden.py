@@ -153,3 +153,14 @@ def test_bf16_outputs_loose(port_bf16, golden, name):
 def test_check_can_fail(port_f32, golden):
     """The comparison is sensitive: one Euler step fewer is far outside the tolerance."""
     assert rel_err(port_f32["sample_actions_1"], golden["outputs/sample_actions_10"]) > 100 * F32_TOL
+
+
+def test_shapes_cli_prints_openpi_tree(shared_dir, capsys):
+    from policies.pi05.__main__ import main
+    assert main(["shapes", "--config", "pi05"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("\n") == 1
+    with open(os.path.join(shared_dir, "golden", "pi05_param_shapes.json")) as f:
+        assert json.loads(out) == json.load(f)["flat"]
+    assert main(["shapes", "--config", "pi0"]) == 2
+    assert "valid: pi05" in capsys.readouterr().err

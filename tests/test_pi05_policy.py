@@ -152,3 +152,33 @@ def test_act_with_strings_and_capacity_error(modulated, inputs):
     full = MOD.FrameMemory(mem.frames, jnp.full((2,), pol.cfg.modulator.capacity, jnp.int32))
     with pytest.raises(ValueError, match="capacity"):
         pol.act(full, inputs["front"][:2], inputs["wrist"][:2], state, ["a", "b"], ["", ""], jax.random.key(0))
+
+
+def test_from_checkpoint_end_to_end(tmp_path, modulated, inputs):
+    """openpi layout on disk (base tree, no modulator) + norm stats + tokenizer -> actions in robot units."""
+    import json
+    import sentencepiece as spm
+    from policies.pi05 import save_params
+    base_tree = {k: v for k, v in modulated.params.items() if k != MODULATOR_KEY}
+    save_params(tmp_path / "params", base_tree, nnx_value=True)
+    q01 = np.linspace(-2, 0, ROBOT_DIM)
+    stats = {"state": {"mean": [0] * 8, "std": [1] * 8, "q01": q01.tolist(), "q99": (q01 + 3).tolist()},
+             "actions": {"mean": [0] * 8, "std": [1] * 8, "q01": q01.tolist(), "q99": (q01 + 0.5).tolist()}}
+    (tmp_path / "assets" / "robomme").mkdir(parents=True)
+    (tmp_path / "assets" / "robomme" / "norm_stats.json").write_text(json.dumps({"norm_stats": stats}))
+    buf = io.BytesIO()
+    text = ["Task: stop the cube when it passes the target; Current Subgoal: press the button 0 1 2 3 4 5 6 7 8 9"] * 40
+    spm.SentencePieceTrainer.train(sentence_iterator=iter(text), model_writer=buf, vocab_size=40,
+                                   character_coverage=1.0)
+    (tmp_path / "tok.model").write_bytes(buf.getvalue())
+    pol = Pi05Policy.from_checkpoint(str(tmp_path / "params"), config="small", tokenizer_path=str(tmp_path / "tok.model"),
+                                     norm_stats_path=str(tmp_path / "assets" / "robomme"), dtype="float32",
+                                     buckets=BUCKETS)
+    assert not np.any(np.asarray(pol.params[MODULATOR_KEY]["layers"]["film"]["kernel"]))
+    state = np.random.default_rng(0).uniform(-1, 1, (2, ROBOT_DIM)).astype(np.float32)
+    actions, _ = pol.act(pol.init_memory(2), inputs["front"][:2], inputs["wrist"][:2], state,
+                         ["pick the cube"] * 2, ["", "pick the cube"], jax.random.key(0))
+    assert actions.shape == (2, CHUNK, ROBOT_DIM) and np.isfinite(actions).all()
+    # the model's output in [-1, 1]-ish units comes back through the quantile map of the actions stats
+    raw = (actions - q01) / (0.5 + 1e-6) * 2 - 1
+    assert np.abs(raw).max() < 50 and not np.allclose(actions, raw)

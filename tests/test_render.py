@@ -228,3 +228,31 @@ def test_bad_input_errors(demo):
         '<worldbody><geom name="tet" type="mesh" mesh="t"/></worldbody></mujoco>')
     with pytest.raises(ValueError, match="geom 'tet'.*mesh"):
         Renderer(m)
+
+
+def test_every_primitive_matches_mj_ray(demo):
+    """Rays from random points around the demo scene aimed at random points inside each geom:
+    distance and entity against MuJoCo's analytic ray casts (plane, sphere, capsule, ellipsoid,
+    cylinder, box)."""
+    scene, xpos, xquat, data, rend, _ = demo
+    m = scene.mj_model
+    rng = np.random.default_rng(3)
+    n = 40
+    gids = np.repeat(np.arange(m.ngeom), n)
+    target = data.geom_xpos[gids] + rng.uniform(-0.5, 0.5, (len(gids), 3)) * m.geom_size[gids].min(-1, keepdims=True)
+    direction = rng.normal(size=(len(gids), 3))
+    direction[:, 2] = -np.abs(direction[:, 2])          # from above, so planes are hit from their front
+    direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+    origin = target - 1.5 * direction
+    dist, ent, _ = map(np.asarray, jax.jit(lambda o, d, p, q, c: rend.raycast(o, d, p, q, c))(
+        origin, direction, xpos, xquat, scene.geom_rgba))     # like mj_ray, skips alpha-0 geoms
+    geomid = np.zeros(1, np.int32)
+    types_hit = set()
+    for i in range(len(gids)):
+        ref = mujoco.mj_ray(m, data, origin[i], direction[i], GROUPS_012, 1, -1, geomid)
+        assert (ref >= 0) == np.isfinite(dist[i]), (i, ref, dist[i])
+        if ref >= 0:
+            assert ent[i] == scene.geom_entity[geomid[0]], (i, m.geom_type[geomid[0]])
+            assert abs(dist[i] - ref) < 1e-4, (i, m.geom_type[geomid[0]], dist[i], ref)
+            types_hit.add(int(m.geom_type[geomid[0]]))
+    assert types_hit == {G.PLANE, G.SPHERE, G.CAPSULE, G.ELLIPSOID, G.CYLINDER, G.BOX}

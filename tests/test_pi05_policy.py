@@ -112,24 +112,24 @@ def test_modulator_reads_exactly_the_sampled_frames(modulated, inputs):
 
 
 def test_query_encodes_only_the_two_live_frames(modulated, inputs):
-    """One SigLIP patch-embedding conv per camera; the 32 memory frames come from the cache."""
+    """SigLIP's patch-embedding conv sees 2 images per episode (front + wrist), never 32 memory frames."""
     step = _jitted_step(modulated.cfg, modulated.dtype, modulated.num_steps, True)
     mem = modulated.init_memory(1)
     jaxpr = jax.make_jaxpr(lambda *a: step(*a, q01=jnp.zeros(8), q99=jnp.ones(8)))(
         modulated.params, mem, inputs["front"][:1], inputs["wrist"][:1], inputs["tokens"][:1], inputs["mask"][:1],
         jax.random.split(jax.random.key(0), 1))
 
-    def count(jx):
-        n = 0
+    def conv_batches(jx):
+        out = []
         for eq in jx.eqns:
-            n += eq.primitive.name == "conv_general_dilated"
-            for sub in jax.core.subjaxprs(eq) if hasattr(jax.core, "subjaxprs") else []:
-                n += count(sub)
+            if eq.primitive.name == "conv_general_dilated":
+                out.append(eq.invars[0].aval.shape[0])
             for v in eq.params.values():
-                if hasattr(v, "jaxpr"):
-                    n += count(v.jaxpr if hasattr(v.jaxpr, "eqns") else v.jaxpr.jaxpr)
-        return n
-    assert count(jaxpr.jaxpr) == 2
+                inner = getattr(v, "jaxpr", None)
+                if inner is not None:
+                    out += conv_batches(inner if hasattr(inner, "eqns") else inner.jaxpr)
+        return out
+    assert conv_batches(jaxpr.jaxpr) == [2]
 
 
 def test_act_with_strings_and_capacity_error(modulated, inputs):

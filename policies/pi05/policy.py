@@ -204,7 +204,8 @@ def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: boo
 
     def step(params, memory, front, wrist, tokens, token_mask, keys, *, q01, q99):
         B = front.shape[0]
-        image_tokens = [_encode(params, front, cfg, dt), _encode(params, wrist, cfg, dt)]
+        # both cameras in one SigLIP pass (per-image independent; twice the batch, half the launches)
+        image_tokens = jnp.split(_encode(params, jnp.concatenate([front, wrist], axis=0), cfg, dt), 2, axis=0)
         obs = M.Observation((None, None), (jnp.ones(B, bool), jnp.ones(B, bool)), tokens, token_mask)
         mod = None
         if use_modulator:

@@ -41,6 +41,10 @@ from envs.vocab import EVENTS
 from ledger_jax.ledger import boundaries as BD
 from ledger_jax.ledger import tracker as TR
 
+import os
+import sys
+
+DEBUG = bool(os.environ.get("LEDGER_JAX_DEBUG"))
 EXEC_DONE_FALLBACK = 20      # control steps after the executor finished its step with no boundary event
 MAX_TRACKS = 16
 
@@ -142,12 +146,12 @@ class TaskRunner:
         self.mode = cfg.decision_loop
         self.B = cfg.batch
         self.K = cfg.chunk
-        self._jit_chunk = jax.jit(self._chunk, donate_argnums=0)
-        self._jit_refill = jax.jit(self._refill, donate_argnums=0)
-        self._jit_begin = jax.jit(self._begin, donate_argnums=0)
-        self._jit_stop = jax.jit(self._stop, donate_argnums=0)
-        self._jit_oracle = jax.jit(jax.vmap(self.env.oracle))
-        self._jit_episodes = jax.jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
+        self._jit_chunk = _jit(self._chunk, donate_argnums=0)
+        self._jit_refill = _jit(self._refill, donate_argnums=0)
+        self._jit_begin = _jit(self._begin, donate_argnums=0)
+        self._jit_stop = _jit(self._stop, donate_argnums=0)
+        self._jit_oracle = _jit(jax.vmap(self.env.oracle))
+        self._jit_episodes = _jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
 
     # ------------------------------------------------------------------ device (single episode)
     def _observe(self, s, ref_rgba):
@@ -252,8 +256,13 @@ class TaskRunner:
                     if not started:
                         self._wait_any(host)
                     continue
+                t_chunk = time.time()
                 self.slots, rec = self._jit_chunk(self.slots)
                 self._collect_demo(host, rec)
+                if DEBUG:
+                    tt = jax.device_get(self.slots.s.task.t)
+                    print(f"[harness] {self.task.name} chunk {time.time() - t_chunk:.2f}s t={tt.tolist()} "
+                          f"status={st[2].tolist()} waiting={st[1].astype(int).tolist()}", file=sys.stderr)
         finally:
             aplanner.close()
 
@@ -264,7 +273,7 @@ class TaskRunner:
         eps = self._jit_episodes(seeds, idx)
         cands = jnp.zeros((B, self.scene.nobj), bool)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
-        slots = jax.jit(jax.vmap(self._fresh))(eps, cands, keys)
+        slots = _jit(jax.vmap(self._fresh))(eps, cands, keys)
         return slots.replace(active=jnp.zeros((B,), bool), waiting=jnp.zeros((B,), bool))
 
     def _fill(self, host, queue, qi, free) -> int:
@@ -309,12 +318,12 @@ class TaskRunner:
         rows = [i for i in range(self.B) if host[i] is not None and host[i].demo_rows is not None
                 and in_demo[:, i].any()]
         if rows:
-            part = jax.device_get({k: v[:, np.asarray(rows)] for k, v in rec.items()})
-            for j, i in enumerate(rows):
-                m = part["in_demo"][:, j]
+            part = jax.device_get(rec)
+            for i in rows:
+                m = in_demo[:, i]
                 for k, v in part.items():
                     if k != "in_demo":
-                        host[i].demo_rows.setdefault(k, []).append(v[:, j][m])
+                        host[i].demo_rows.setdefault(k, []).append(np.asarray(v)[:, i][m])
         # Transcripts for demonstrations that just ended (the episode now waits for its first decision).
         st = jax.device_get((self.slots.s.task.in_demo, self.slots.waiting))
         for i in range(self.B):
@@ -382,9 +391,8 @@ class TaskRunner:
             h = host[i]
             trk_i = jax.tree.map(lambda x: x[i], view[0])
             memory = self.tracker.memory(trk_i, h.descriptions, h.transcript)
-            held = np.nonzero(view[1][i])[0]
+            gripper = self._gripper(h, np.nonzero(view[1][i])[0])
             letter = {s: l for s, l in zip(h.track_slots, h.letters)}
-            gripper = letter.get(int(held[0])) if len(held) else None
             remaining = h.plan if self.mode == "carry" else None
             if not h.decisions:
                 remaining = None
@@ -410,6 +418,20 @@ class TaskRunner:
         for j, i in enumerate(decide):
             host[i].pending = _index_future(fut, j)
         return True
+
+    @staticmethod
+    def _gripper(h: _Episode, held_slots) -> Optional[str]:
+        """What GRIPPER NOW names: the held object's letter; for an untracked held object (a container
+        lifted off a tracked cube), the object of the last completed pick."""
+        if not len(held_slots):
+            return None
+        letter = {s: l for s, l in zip(h.track_slots, h.letters)}
+        if int(held_slots[0]) in letter:
+            return letter[int(held_slots[0])]
+        for c in reversed(h.completed):
+            if c.step.action == "pick":
+                return c.step.objs[0] if c.step.objs else None
+        return None
 
     def _wait_any(self, host):
         futs = [h.pending for h in host if h is not None and h.pending is not None]
@@ -500,7 +522,8 @@ class TaskRunner:
                 "index": h.index, "difficulty": TB.DIFFICULTIES[int(st[6][i])], "status": status_name,
                 "reason": reason, "steps": int(st[2][i]), "demo_steps": int(st[3][i]),
                 "instruction": h.instruction, "planner": self.cfg.planner, "policy": self.cfg.policy,
-                "decision_loop": self.mode, "decisions": h.decisions, "planner_calls": acc.calls,
+                "decision_loop": self.mode, "decisions": h.decisions, "planner_calls": acc.decisions,
+                "llm_requests": acc.calls,
                 "cache_hits": acc.cache_hits, "tokens_in": acc.tokens_in, "tokens_out": acc.tokens_out,
                 "planner_latency_s": round(acc.latency_s, 4), "invalid_replies": acc.invalid,
                 "privileged_steps": int(st[4][i]), "fallback_boundaries": int(st[5][i]),
@@ -511,6 +534,15 @@ class TaskRunner:
         mask = np.zeros(self.B, bool)
         mask[idx] = True
         self.slots = self._jit_stop(slots, jnp.asarray(mask))
+
+
+def _jit(fn, **kw):
+    """``jax.jit`` with cheaper XLA code generation on CPU: compile time dominates CPU sweeps
+    (tens of seconds per task), while the step itself barely changes speed (measured on the
+    PickXtimes chunk: 35% less compile time, same run time)."""
+    if jax.default_backend() == "cpu":
+        kw["compiler_options"] = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
+    return jax.jit(fn, **kw)
 
 
 def _bcast(mask, leaf):
@@ -535,6 +567,21 @@ def _index_future(fut: concurrent.futures.Future, j: int) -> concurrent.futures.
     return out
 
 
+_RUNNERS: Dict[tuple, TaskRunner] = {}
+
+
 def run_task(task, cfg, planner, policy, queue, on_done, env=None) -> None:
-    """# host: run the (seed, index) episodes of ``queue`` for one task."""
-    TaskRunner(task, cfg, planner, policy, env=env).run(queue, on_done)
+    """# host: run the (seed, index) episodes of ``queue`` for one task.
+
+    Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
+    split and decision loop, so further seeds or a resumed sweep in the same process reuse them."""
+    queue = list(queue)
+    B = min(cfg.batch, len(queue)) if queue else cfg.batch
+    key = (task.name, cfg.backend, B, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
+    runner = _RUNNERS.get(key) if env is None else None
+    if runner is None:
+        runner = TaskRunner(task, dataclasses.replace(cfg, batch=B), planner, policy, env=env)
+        if env is None:
+            _RUNNERS[key] = runner
+    runner.planner, runner.policy, runner.B = planner, policy, B
+    runner.run(queue, on_done)

@@ -120,10 +120,15 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
 
     enable_compilation_cache()
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
-    planner = make_planner(cfg.planner, **H.planner_kwargs(cfg))
-    if hasattr(planner, "check"):
-        planner.check()  # missing API key etc.: fail before any episode runs
-    policy = H.make_policy(cfg)
+    try:
+        planner = make_planner(cfg.planner, **H.planner_kwargs(cfg))
+        planner.check()  # missing API key, bad option: fail before any episode runs
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise C.ConfigError(f"field 'planner': {e}") from None
+    try:
+        policy = H.make_policy(cfg)
+    except (KeyError, TypeError, ValueError) as e:
+        raise C.ConfigError(f"field 'policy': {e}") from None
 
     os.makedirs(cfg.out, exist_ok=True)
     ep_path = os.path.join(cfg.out, "episodes.jsonl")

@@ -208,3 +208,15 @@ def test_covered_by():
     want = np.zeros((4, 4), bool)
     want[0, 1] = want[0, 3] = True         # 0 covered, 1 and 3 sit on it; 2 covered but nothing there
     np.testing.assert_array_equal(got, want)
+
+
+def test_many_tracks_chunked_path_matches():
+    """More tracks than one CPU chunk (the lax.map path) gives the same as per-track calls."""
+    from ledger_jax.ledger.intervals import CPU_CHUNK
+    rng = np.random.default_rng(5)
+    M = CPU_CHUNK * 2 + 3
+    p = (np.round(rng.uniform(0, 3, (M, 40, 2))) * 2).astype(np.float32)
+    v = rng.uniform(size=(M, 40)) > 0.1
+    iv = _whole(p, v)
+    for m in (0, CPU_CHUNK - 1, CPU_CHUNK, M - 1):
+        assert_matches_ref(jax.tree_util.tree_map(lambda a: a[m], iv), p[m], v[m], R)

@@ -4,7 +4,8 @@ Interval extraction plus the co-location queries (placement counts for every obj
 pair, current covers, first and last target of every object) for E episodes x T frames
 x N objects, jitted on the default JAX device (``--backend cpu|gpu`` to pick one),
 against the plain NumPy reference loop (per-frame Python, as in the tests) in the same
-run. The loop is too slow for the full batch here, so it is timed on ``--ref-episodes``
+run. Wall time and process CPU time (all threads) are both reported: on a shared,
+loaded CPU the wall-time ratio understates the jitted code. The loop is too slow for the full batch here, so it is timed on ``--ref-episodes``
 episodes and scaled linearly (reported as ``numpy_loop_scaled_from``). A vectorised
 NumPy version of the same algorithm (whole arrays, no Python loop over frames) is timed
 the same way as a second, stronger baseline.
@@ -78,8 +79,15 @@ def ledger_work(positions, valid, max_intervals):
 
     pos_now = positions[..., -1, :]
     cov = jnp.where(valid[..., -1], -1, 0).astype(jnp.int32)
-    counts, cov_by, tgt = jax.vmap(per_episode)(iv, pos_now, cov)
-    return iv, counts, cov_by, tgt
+    args = (iv, pos_now, cov)
+    E = pos_now.shape[0]
+    if jax.default_backend() == "cpu" and E % 16 == 0:      # cache-sized chunks on CPU
+        chunked = jax.tree_util.tree_map(lambda a: a.reshape((E // 16, 16) + a.shape[1:]), args)
+        out = jax.lax.map(lambda x: jax.vmap(per_episode)(*x), chunked)
+        out = jax.tree_util.tree_map(lambda a: a.reshape((E,) + a.shape[2:]), out)
+    else:
+        out = jax.vmap(per_episode)(*args)
+    return (iv,) + tuple(out)
 
 
 # --- NumPy baselines --------------------------------------------------------------------
@@ -152,12 +160,14 @@ def numpy_vectorised(positions, valid, max_intervals):
 
 
 def _time(fn, repeats):
-    ts = []
+    """(median wall s, min wall s, median process CPU s over all threads)."""
+    ts, cs = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
         ts.append(time.perf_counter() - t0)
-    return float(np.median(ts)), float(np.min(ts))
+        cs.append(time.process_time() - c0)
+    return float(np.median(ts)), float(np.min(ts)), float(np.median(cs))
 
 
 def main(argv=None) -> int:
@@ -177,19 +187,19 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     out = jax.block_until_ready(work(positions, valid))
     compile_s = time.perf_counter() - t0
-    jax_med, jax_min = _time(lambda: jax.block_until_ready(work(positions, valid)), a.repeats)
+    jax_med, jax_min, jax_cpu = _time(lambda: jax.block_until_ready(work(positions, valid)), a.repeats)
 
     E_ref = a.ref_episodes
     p_ref = np.asarray(positions[:E_ref], np.float64)
     v_ref = np.asarray(valid[:E_ref])
-    t0 = time.perf_counter()
+    c0, t0 = time.process_time(), time.perf_counter()
     ref = numpy_loop(p_ref, v_ref, a.max_intervals)
-    loop_ref_s = time.perf_counter() - t0
+    loop_ref_s, loop_ref_cpu = time.perf_counter() - t0, time.process_time() - c0
     loop_s = loop_ref_s * a.episodes / E_ref
     E_vec = min(a.episodes, max(E_ref, 64))
     p_vec = np.asarray(positions[:E_vec])
     v_vec = np.asarray(valid[:E_vec])
-    vec_med, _ = _time(lambda: numpy_vectorised(p_vec, v_vec, a.max_intervals), 2)
+    vec_med, _, _ = _time(lambda: numpy_vectorised(p_vec, v_vec, a.max_intervals), 2)
     vec_s = vec_med * a.episodes / E_vec
 
     # the jitted result agrees with the loop on the reference episodes
@@ -208,6 +218,8 @@ def main(argv=None) -> int:
         "episodes": a.episodes, "frames": a.frames, "objects": a.objects, "max_intervals": a.max_intervals,
         "track_frames": frames, "jax_s": jax_med, "jax_min_s": jax_min, "jax_compile_s": compile_s,
         "jax_track_frames_per_s": frames / jax_med,
+        "jax_process_cpu_s": jax_cpu, "numpy_loop_process_cpu_s": loop_ref_cpu * a.episodes / E_ref,
+        "speedup_vs_numpy_loop_cpu_time": loop_ref_cpu * a.episodes / E_ref / jax_cpu,
         "numpy_loop_s": loop_s, "numpy_loop_scaled_from": {"episodes": E_ref, "seconds": loop_ref_s},
         "numpy_vectorised_s": vec_s, "numpy_vectorised_scaled_from": {"episodes": E_vec, "seconds": vec_med},
         "speedup_vs_numpy_loop": loop_s / jax_med, "speedup_vs_numpy_vectorised": vec_s / jax_med,
@@ -217,7 +229,7 @@ def main(argv=None) -> int:
         print(f"ledger: {a.episodes} episodes x {a.frames} frames x {a.objects} objects on {dev}")
         print(f"  jitted intervals + queries: {jax_med * 1e3:.1f} ms (min {jax_min * 1e3:.1f}, compile {compile_s:.1f} s)")
         print(f"  NumPy loop: {loop_s:.1f} s (scaled from {E_ref} episodes, {loop_ref_s:.2f} s) -> "
-              f"{loop_s / jax_med:.0f}x")
+              f"{loop_s / jax_med:.0f}x wall, {res['speedup_vs_numpy_loop_cpu_time']:.0f}x process CPU time")
         print(f"  NumPy vectorised: {vec_s:.2f} s (scaled from {E_vec} episodes) -> {vec_s / jax_med:.1f}x")
         print(f"  agrees with the NumPy loop on {E_ref} episodes: {agree}")
     print(json.dumps(res))

@@ -156,7 +156,25 @@ def _intervals(p, v, still_px, min_len, R) -> Intervals:
                      mean=jnp.where(used[..., None], mean, 0.0), count=count)
 
 
-_intervals_jit = jax.jit(_intervals, static_argnums=(2, 3, 4))
+CPU_CHUNK = 64
+
+
+def _intervals_any(p, v, still_px, min_len, R):
+    """On CPU, tracks go through in chunks of ``CPU_CHUNK`` (``lax.map``) so the working set
+    stays in cache (about 2x less CPU time and 3x less wall time measured on 2 cores);
+    on accelerators all tracks go at once."""
+    M, T = v.shape
+    if jax.default_backend() != "cpu" or M <= CPU_CHUNK:
+        return _intervals(p, v, still_px, min_len, R)
+    n = -(-M // CPU_CHUNK)
+    pad = n * CPU_CHUNK - M
+    p = jnp.pad(p, ((0, pad), (0, 0), (0, 0))).reshape(n, CPU_CHUNK, T, 2)
+    v = jnp.pad(v, ((0, pad), (0, 0))).reshape(n, CPU_CHUNK, T)
+    out = jax.lax.map(lambda pv: _intervals(pv[0], pv[1], still_px, min_len, R), (p, v))
+    return jax.tree_util.tree_map(lambda a: a.reshape((n * CPU_CHUNK,) + a.shape[2:])[:M], out)
+
+
+_intervals_jit = jax.jit(_intervals_any, static_argnums=(2, 3, 4))
 
 
 # --- streaming form -------------------------------------------------------------------

@@ -24,6 +24,13 @@ def test_account_in_order_with_letters():
                      "cube (C) is placed on the purple target (D) (tick 60).")
 
 
+def test_drop_and_events_from_the_simulator_kinds():
+    ev = [{"t": 3, "kind": "grasp", "obj": "C"}, {"t": 9, "kind": "drop", "obj": "C", "onto": None},
+          {"t": 12, "kind": "lower", "obj": "A", "onto": None}]
+    account = EventLogCaptioner().caption(Demonstration(OBJS, ev)).split("\n\n")[0]
+    assert account == "The robot arm picks up the green cube (C) and drops it. Then the red cube (A) is lowered."
+
+
 def test_no_press_and_no_events():
     text = EventLogCaptioner().caption(Demonstration(OBJS, EVENTS[:2]))
     assert text.split("\n\n")[1].startswith(PRESS_HEADER + " There is no pressing action")

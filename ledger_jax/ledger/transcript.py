@@ -9,8 +9,9 @@ objects; ``error_rate`` reproduces that by confusing an event's object with a
 look-alike (same description when one exists, else any other object).
 
 Event log entries (dicts, ordered by tick): ``{"t": tick, "kind": kind, "obj": letter,
-"onto": letter or None}`` with kind one of :data:`EVENT_KINDS`. Ticks are 1-based like
-the ledger's.
+"onto": letter or None}`` with kind one of :data:`EVENT_KINDS` (``envs.tasks.demo.
+demo_events`` makes them, with slots in place of letters). Ticks are 1-based like the
+ledger's.
 
 Adapters: anything implementing :class:`Captioner` (``caption(demo) -> str``) can
 replace the default, e.g. a video VLM fed ``demo.frames`` (see :class:`VideoVLMCaptioner`).
@@ -23,7 +24,7 @@ from typing import Callable, List, Mapping, Optional, Protocol, Sequence, runtim
 
 import numpy as np
 
-EVENT_KINDS = ("grasp", "place", "release", "press", "swap", "lift", "lower", "highlight")
+EVENT_KINDS = ("grasp", "place", "release", "drop", "press", "swap", "lift", "lower", "highlight")
 PRESS_HEADER = "Press timing, answered separately:"
 
 
@@ -110,10 +111,10 @@ def _clauses(events, objects) -> List[str]:
         nxt = events[k + 1] if k + 1 < len(events) else None
         if kind == "grasp":
             c = f"the robot arm picks up {o}"
-            if nxt is not None and nxt["obj"] == e["obj"] and nxt["kind"] in ("place", "release"):
+            if nxt is not None and nxt["obj"] == e["obj"] and nxt["kind"] in ("place", "release", "drop"):
                 c += " and " + _put("it", nxt, objects)
                 k += 1
-        elif kind in ("place", "release"):
+        elif kind in ("place", "release", "drop"):
             c = "the robot arm " + _put(o, e, objects)
         elif kind == "press":
             c = f"the robot arm presses {o}"
@@ -131,6 +132,8 @@ def _clauses(events, objects) -> List[str]:
 
 
 def _put(o, e, objects) -> str:
+    if e["kind"] == "drop":
+        return f"drops {o}"
     if e["kind"] == "place" and e.get("onto"):
         return f"places {o} on top of {_name(objects, e['onto'])}"
     return f"puts {o} down" + (f" next to {_name(objects, e['onto'])}" if e.get("onto") else "")

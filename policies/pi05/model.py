@@ -136,7 +136,6 @@ def modulate(h, m: ModLayer, dtype):
 
 
 def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi05Config, dtype):
-    cfgs = (cfg.llm, cfg.expert)
     a = lp["attn"]
     pre, gates = [], []
     for i, x in enumerate(xs):
@@ -191,7 +190,6 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
         y = gelu(jnp.dot(y, w_gate[0])) * jnp.dot(y, w_gate[1])
         y = jnp.dot(y, mp["linear"].astype(dtype))
         out.append(x + y if g is None else x + y * g)
-    del cfgs
     return out, (k, v)
 
 

@@ -230,8 +230,12 @@ class Executor:
             tcp, quat = controller.arm_fk(scene, jnp.asarray(self.home_q))
         self.home_tcp = np.asarray(tcp, np.float32)
         self.down_quat = np.asarray(quat, np.float32)
-        self.verbs = [(_VERBS.get(a, _unsupported), _DONE.get(a, lambda ex, est, obs: jnp.bool_(True)))
-                      for a in sg.ACTIONS]
+        # One switch branch per distinct verb function (unsupported kinds share "remain").
+        always = lambda ex, est, obs: jnp.bool_(True)  # noqa: E731
+        fns = [(_VERBS.get(a, _unsupported), _DONE.get(a, always)) for a in sg.ACTIONS]
+        uniq = list(dict.fromkeys(fns))
+        self.verbs = uniq
+        self.verb_index = np.array([uniq.index(f) for f in fns], np.int32)
         robot = np.isin(scene.geom_entity, scene.robot_entities)
         self._robot_geom = robot
 
@@ -256,7 +260,7 @@ class Executor:
     def init(self, state) -> ExecState:
         obs = state.obs
         z = jnp.int32(0)
-        return ExecState(sub=sg.empty(), cur=sg.home(), phase=z, phase_t=z, t=z,
+        return ExecState(sub=sg.empty(), cur=sg.by_template("remain static"), phase=z, phase_t=z, t=z,
                          slot=jnp.full((2,), -1, jnp.int32), point=jnp.zeros((2, 3)), held=jnp.int32(-1),
                          anchor=obs.tcp_pos, cmd_pos=obs.tcp_pos, q_cmd=obs.q, grip_cmd=jnp.float32(1.0),
                          retries=z, done=jnp.bool_(True), done_t=z, privileged=jnp.bool_(False),
@@ -278,17 +282,12 @@ class Executor:
         obs = state.obs
         held_any = jnp.any(obs.grasped)
         held = jnp.where(held_any, jnp.argmax(obs.grasped), -1).astype(jnp.int32)
-        slots, points = [], []
-        for i in range(sg.MAX_COORDS):
-            s_pix, p_pix = self.resolve(state, cur.yx[i], held)
-            priv = cur.obj[i] >= 0
-            p_obj = obs.obj_pos[jnp.maximum(cur.obj[i], 0)]
-            use = i < cur.n_coords
-            s = jnp.where(priv, cur.obj[i], jnp.where(use, s_pix, -1))
-            slots.append(s)
-            points.append(jnp.where(priv, p_obj, p_pix))
-        slot = jnp.stack(slots).astype(jnp.int32)
-        point = jnp.stack(points)
+        s_pix, p_pix = self.resolve(state, cur.yx, held)               # both coordinate slots at once
+        priv = cur.obj >= 0
+        p_obj = obs.obj_pos[jnp.maximum(cur.obj, 0)]
+        use = jnp.arange(sg.MAX_COORDS) < cur.n_coords
+        slot = jnp.where(priv, cur.obj, jnp.where(use, s_pix, -1)).astype(jnp.int32)
+        point = jnp.where(priv[:, None], p_obj, p_pix)
         hs = jnp.maximum(held, 0)
         bottom = obs.obj_pos[hs, 2] - jnp.asarray(self.rest_z)[hs]
         offset = jnp.where(held >= 0, obs.tcp_pos[2] - bottom, PAD_BELOW_TCP + 0.02)
@@ -303,11 +302,14 @@ class Executor:
 
     def waypoints(self, est, obs) -> Waypoints:
         branches = [lambda e, o, f=f: f(self, e, o) for f, _ in self.verbs]
-        return jax.lax.switch(jnp.clip(est.cur.action, 0, len(branches) - 1), branches, est, obs)
+        return jax.lax.switch(self._branch(est), branches, est, obs)
+
+    def _branch(self, est):
+        return jnp.asarray(self.verb_index)[jnp.clip(est.cur.action, 0, len(sg.ACTIONS) - 1)]
 
     def _done_check(self, est, obs):
         branches = [lambda e, o, f=f: jnp.asarray(f(self, e, o), bool) for _, f in self.verbs]
-        return jax.lax.switch(jnp.clip(est.cur.action, 0, len(branches) - 1), branches, est, obs)
+        return jax.lax.switch(self._branch(est), branches, est, obs)
 
     def act(self, est: ExecState, state, ep=None):
         """One control step -> (action f32[8], new ExecState)."""

@@ -182,3 +182,22 @@ def test_from_checkpoint_end_to_end(tmp_path, modulated, inputs):
     # the model's output in [-1, 1]-ish units comes back through the quantile map of the actions stats
     raw = (actions - q01) / (0.5 + 1e-6) * 2 - 1
     assert np.abs(raw).max() < 50 and not np.allclose(actions, raw)
+
+
+@pytest.mark.parametrize("config", ["small", "pi05"])
+def test_analytic_flops_equal_the_traced_matmuls(config):
+    """The benchmark's FLOPs count = every dot/conv in the traced policy step (pi05: shapes only)."""
+    from policies.pi05 import get_config
+    from policies.pi05.flops import chunk_flops, jaxpr_matmul_flops
+    from policies.pi05.params import init_params
+    cfg = get_config(config).replace(action_horizon=CHUNK)
+    S = jax.ShapeDtypeStruct
+    params = jax.eval_shape(lambda k: init_params(cfg, k, modulator=True), jax.random.key(0))
+    m, B, L = cfg.modulator, 3, cfg.max_token_len
+    mem = MOD.FrameMemory(S((B, m.capacity, m.pool ** 2, cfg.expert.width), jnp.float32), S((B,), jnp.int32))
+    step = _jitted_step(cfg, "float32", 10, True)
+    got = jaxpr_matmul_flops(step, params, mem, S((B, 256, 256, 3), jnp.uint8), S((B, 256, 256, 3), jnp.uint8),
+                             S((B, L), jnp.int32), S((B, L), bool), jax.random.split(jax.random.key(0), B),
+                             q01=jnp.zeros(ROBOT_DIM), q99=jnp.ones(ROBOT_DIM))
+    want = chunk_flops(cfg, prefix_len=2 * cfg.siglip.tokens + L)["total"]
+    assert got == B * want

@@ -68,9 +68,9 @@ class Scene:
     obj_kind: tuple[str, ...]         # [nobj]
     obj_entity: np.ndarray            # int32[nobj]
     obj_body: np.ndarray              # int32[nobj]
-    obj_qpos_adr: np.ndarray          # int32[nobj] free-joint qpos address, -1 for fixed objects
-    obj_dof_adr: np.ndarray           # int32[nobj] free-joint dof address, -1 for fixed objects
-    obj_mocap_id: np.ndarray          # int32[nobj] mocap index, -1 for free objects
+    obj_qpos_adr: np.ndarray          # int32[nobj] free-joint qpos address, -1 for mocap objects
+    obj_dof_adr: np.ndarray           # int32[nobj] free-joint dof address, -1 for mocap objects
+    obj_mocap_id: np.ndarray          # int32[nobj] mocap index (button: its anchor), -1 for free objects
     obj_rest_z: np.ndarray            # float32[nobj] origin height when resting on the table
     obj_geoms: tuple[np.ndarray, ...]  # geom ids per slot
     park_pos: np.ndarray              # float32[nobj, 3] parked pose of unused slots (quat = identity)
@@ -127,6 +127,7 @@ def scene_xml(spec: SceneSpec) -> str:
     park = park_positions(kinds)
     bodies = "\n".join(objects.object_xml(i, k, park[i]) for i, k in enumerate(kinds))
     tendon, equality, actuators = franka.robot_extras_xml(spec.tool)
+    equality += "".join(objects.button_weld_xml(i) for i, k in enumerate(kinds) if k == "button")
     w, h = CAMERA_RES
     return f"""<mujoco model="ledger_franka">
   <compiler angle="radian" autolimits="true"/>
@@ -175,6 +176,8 @@ def build_scene(spec: SceneSpec) -> Scene:
     obj_entity = np.arange(len(kinds), dtype=np.int32) + 1 + len(robot)
     for i, b in enumerate(obj_body):
         body_entity[b] = obj_entity[i]
+        if bid(f"obj{i}_anchor") >= 0:
+            body_entity[bid(f"obj{i}_anchor")] = obj_entity[i]
         for c in range(m.nbody):  # children (button cap) belong to the same object
             if m.body_parentid[c] == b and c != b:
                 body_entity[c] = obj_entity[i]
@@ -185,7 +188,8 @@ def build_scene(spec: SceneSpec) -> Scene:
         j = jid(f"obj{i}_free")
         obj_qpos.append(m.jnt_qposadr[j] if j >= 0 else -1)
         obj_dof.append(m.jnt_dofadr[j] if j >= 0 else -1)
-        obj_mocap.append(m.body_mocapid[obj_body[i]])
+        anchor = bid(f"obj{i}_anchor")
+        obj_mocap.append(m.body_mocapid[anchor if anchor >= 0 else obj_body[i]])
         obj_geoms.append(np.nonzero(geom_entity == obj_entity[i])[0].astype(np.int32))
     arm_j = [jid(f"joint{i}") for i in range(1, 8)]
     fingers = [jid("left_finger_joint"), jid("right_finger_joint")] if spec.tool == "gripper" else []

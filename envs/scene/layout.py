@@ -25,7 +25,7 @@ def default_state(scene: Scene):
             a = scene.obj_qpos_adr[i]
             qpos[a:a + 3] = scene.park_pos[i]
             qpos[a + 3:a + 7] = (1, 0, 0, 0)
-        else:
+        if scene.obj_mocap_id[i] >= 0:
             mocap_pos[scene.obj_mocap_id[i]] = scene.park_pos[i]
     return qpos, mocap_pos, mocap_quat
 
@@ -55,7 +55,7 @@ def place_objects(scene: Scene, qpos, mocap_pos, mocap_quat, pos, quat, active):
     quat = jnp.where(active[:, None], quat, ident)
     qpos, mocap_pos, mocap_quat = jnp.asarray(qpos), jnp.asarray(mocap_pos), jnp.asarray(mocap_quat)
     free = np.nonzero(scene.obj_qpos_adr >= 0)[0]
-    fixed = np.nonzero(scene.obj_qpos_adr < 0)[0]
+    fixed = np.nonzero(scene.obj_mocap_id >= 0)[0]  # mocap objects and button anchors
     if len(free):
         adr = scene.obj_qpos_adr[free][:, None]
         qpos = qpos.at[adr + np.arange(3)].set(pos[free].astype(qpos.dtype))

@@ -2,8 +2,9 @@
 
 Every object is one body named ``obj{i}`` whose origin is its *resting reference point*:
 free objects (cube, container, peg) have a free joint and rest with origin z = ``REST_Z[kind]``;
-fixed objects (button, target, bin, box_hole, stick) are mocap bodies (pose per world in
-``mocap_pos``/``mocap_quat``, so layouts vary without recompiling) with origin on the table.
+fixed objects (target, bin, box_hole, stick) are mocap bodies (pose per world in
+``mocap_pos``/``mocap_quat``, so layouts vary without recompiling) with origin on the table;
+a button is a free base welded to a mocap anchor (it has both a free joint and a mocap id).
 
 Geoms with ``group`` 0..2 are drawn by the renderer; group 3 geoms are collision-only
 (e.g. the box inside the round button cap, since MJX has no box-cylinder collider).
@@ -13,8 +14,8 @@ Contact bits: see ``franka.py``.  Sizes (metres):
 * container: upside-down open-bottom box, inner half-width 0.032 (covers a cube with 1.2 cm
   clearance), inner height 0.055, 3 mm walls + top plate, and a 2.4 cm square knob on top
   (grip the knob to lift the container off the cube).
-* button: square base 7 cm, round cap r 2 cm on a vertical slide joint with a spring
-  (stiffness 300 N/m, 2 N preload-free); press depth = the slide joint's qpos (0..12 mm).
+* button: square base 7 cm (free body welded to a mocap anchor; place both), round cap r 2 cm
+  on a vertical slide joint with a spring (300 N/m); press depth = the slide qpos (0..12 mm).
 * target: flat disc r 5 cm, 1 mm thick, visual only (cubes rest on the table through it).
 * bin: board with a square hole: 2 cm high frame, outer half 0.1, hole half 0.06.
 * peg: 2 x 5 cm two-tone bar (2 geoms), 2 cm square section, axis along local x.
@@ -86,10 +87,14 @@ def object_xml(i: int, kind: str, pos) -> str:
         ]
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{"".join(walls)}</body>'
     if kind == "button":
+        # MJX places children of mocap bodies from the model's body_pos (not mocap_pos), so the
+        # base is a free body welded to a geom-less mocap anchor (``button_weld_xml``) and the
+        # spring-loaded cap is an ordinary child of the base.
         b, bh, r, ch = BUTTON_BASE_HALF, BUTTON_BASE_H, BUTTON_CAP_R, BUTTON_CAP_H
         cap_z = bh + ch / 2
-        return (f'<body name="{n}" {p} mocap="true">'
-                f'{_box(n + "_base", (b, b, bh / 2), (0, 0, bh / 2), BUTTON_BASE_RGBA, _FIXED)}'
+        base = _box(n + "_base", (b, b, bh / 2), (0, 0, bh / 2), BUTTON_BASE_RGBA, _FIXED, 'mass="1.5"')
+        return (f'<body name="{n}_anchor" {p} mocap="true"/>'
+                f'<body name="{n}" {p} gravcomp="1"><freejoint name="{n}_free"/>{base}'
                 f'<body name="{n}_cap" pos="0 0 {cap_z:g}" gravcomp="1">'
                 f'<inertial mass="0.02" pos="0 0 0" diaginertia="2e-6 2e-6 2e-6"/>'
                 f'<joint name="{n}_press" type="slide" axis="0 0 -1" range="0 {BUTTON_TRAVEL:g}" '
@@ -133,3 +138,8 @@ def object_xml(i: int, kind: str, pos) -> str:
         return (f'<body name="{n}" {p} mocap="true"><geom name="{n}_rod" type="capsule" '
                 f'fromto="0 0 0 0 0 {STICK_H:g}" size="{STICK_R:g}" rgba="{_rgba(c)}" {_FIXED}/></body>')
     raise ValueError(f"kind: unknown object kind {kind!r} (valid: {', '.join(KINDS)})")
+
+
+def button_weld_xml(i: int) -> str:
+    """Equality holding button ``i``'s free base at its mocap anchor (per-world pose)."""
+    return f'<weld body1="obj{i}" body2="obj{i}_anchor" solref="0.01 1" solimp="0.95 0.99 0.001"/>'

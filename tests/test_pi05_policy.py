@@ -201,3 +201,12 @@ def test_analytic_flops_equal_the_traced_matmuls(config):
                              q01=jnp.zeros(ROBOT_DIM), q99=jnp.ones(ROBOT_DIM))
     want = chunk_flops(cfg, prefix_len=2 * cfg.siglip.tokens + L)["total"]
     assert got == B * want
+
+
+def test_unrolled_expert_matches_scanned(modulated, inputs):
+    unrolled = Pi05Policy(modulated.cfg, modulated.params, modulated.norm_stats, dtype="float32",
+                          buckets=BUCKETS, unroll_expert=True)
+    mem = modulated.add_frames(modulated.init_memory(3), inputs["demo"])
+    a, _ = _act(modulated, mem, inputs)
+    b, _ = _act(unrolled, mem, inputs)
+    np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)

@@ -47,6 +47,8 @@ def main(argv=None) -> int:
     ap.add_argument("--prompt-tokens", type=int, default=64, help="valid prompt tokens of max_token_len")
     ap.add_argument("--memory-frames", type=int, default=200, help="frames already in each frame cache")
     ap.add_argument("--no-modulator", action="store_true")
+    ap.add_argument("--unroll-expert", action="store_true",
+                    help="unroll the action expert's layers inside the denoising loop (longer compile)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
 
@@ -75,14 +77,15 @@ def main(argv=None) -> int:
     t = time.perf_counter()
     init_key = None if dev.platform == "cpu" else jax.random.key(0, impl="rbg")  # CPU: NumPy init, no compile
     policy = Pi05Policy.random(cfg, init_key, dtype=args.dtype,
-                               use_modulator=modulator, num_steps=args.steps, buckets=tuple(batches))
+                               use_modulator=modulator, num_steps=args.steps, buckets=tuple(batches),
+                               unroll_expert=args.unroll_expert)
     jax.block_until_ready(policy.params)
     n_params = count_params(policy.params)
     _log(f"[policy] random params: {n_params / 1e9:.3f} B on device ({time.perf_counter() - t:.1f} s)")
     cfg = policy.cfg  # action_horizon = CHUNK
     prefix_len = 2 * cfg.siglip.tokens + cfg.max_token_len
     flops = chunk_flops(cfg, prefix_len=prefix_len, num_steps=args.steps, modulator=modulator)
-    step = _jitted_step(cfg, policy.dtype, policy.num_steps, modulator)
+    step = _jitted_step(cfg, policy.dtype, policy.num_steps, modulator, args.unroll_expert)
     q01, q99 = jnp.full((ROBOT_DIM,), -1.0), jnp.full((ROBOT_DIM,), 1.0)
 
     results = []
@@ -123,6 +126,7 @@ def main(argv=None) -> int:
 
     report = dict(bench="policy", config=cfg.name, device=dev.device_kind, platform=dev.platform,
                   dtype=args.dtype, num_steps=args.steps, chunk=CHUNK, modulator=modulator,
+                  unroll_expert=args.unroll_expert,
                   cameras=2, prefix_len=prefix_len, prompt_tokens=args.prompt_tokens,
                   memory_frames=args.memory_frames, params=n_params,
                   flops_per_chunk=flops, bf16_matmul_tflops=round(peak, 2), results=results)

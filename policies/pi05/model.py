@@ -194,11 +194,13 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
 
 
 def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05Config, dtype,
-          kv_cache=None, mod: Optional[ModLayer] = None):
+          kv_cache=None, mod: Optional[ModLayer] = None, unroll: int | bool = 1):
     """Both experts over their token lists (``None`` = expert not run); returns (outs, kv_cache).
 
     ``mask`` is bool [B, T, S] (S includes the cached prefix); ``kv_cache`` is (k, v) stacked over
     layers [L, B, P, K, H]; ``mod`` holds per-layer modulator inputs stacked on a leading L axis.
+    ``unroll`` is ``lax.scan``'s: unrolled layers index their weights statically (no per-layer
+    dynamic slices of the stacked weights), at the price of a longer compile.
     """
     xs = [None if x is None else x.astype(dtype) for x in xs]
     conds = list(conds)
@@ -208,7 +210,7 @@ def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05
         xs, kv_out = _block(lp, xs, kv, positions, mask, conds, m, cfg, dtype)
         return xs, kv_out
 
-    xs, kv = jax.lax.scan(body, xs, (p_llm["layers"], kv_cache, mod))
+    xs, kv = jax.lax.scan(body, xs, (p_llm["layers"], kv_cache, mod), unroll=unroll)
     outs = []
     for i, x in enumerate(xs):
         outs.append(None if x is None else rms_norm(x, p_llm[_n("final_norm", i)], conds[i])[0])
@@ -316,7 +318,7 @@ def suffix_positions(prefix_mask, suffix_mask):
     return jnp.sum(prefix_mask, axis=-1)[:, None] + jnp.cumsum(suffix_mask, axis=-1) - 1
 
 
-def cached_velocity(params, kv_cache, prefix_mask, x_t, time, cfg: Pi05Config, dtype, mod=None):
+def cached_velocity(params, kv_cache, prefix_mask, x_t, time, cfg: Pi05Config, dtype, mod=None, unroll=1):
     """One denoising evaluation: the suffix attends to [cached prefix | suffix]."""
     st, sm, sar, cond = embed_suffix(params, x_t, time, cfg)
     suffix_attn = make_attn_mask(sm, sar)
@@ -324,18 +326,19 @@ def cached_velocity(params, kv_cache, prefix_mask, x_t, time, cfg: Pi05Config, d
     full = jnp.concatenate([prefix_attn, suffix_attn], axis=-1)
     positions = suffix_positions(prefix_mask, sm)
     (_, so), _ = gemma(params["PaliGemma"]["llm"], [None, st], positions, full, [None, cond],
-                       cfg=cfg, dtype=dtype, kv_cache=kv_cache, mod=mod)
+                       cfg=cfg, dtype=dtype, kv_cache=kv_cache, mod=mod, unroll=unroll)
     return linear_f32(so[:, -x_t.shape[1]:], params["action_out_proj"])
 
 
-def denoise(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, num_steps=10, mod=None):
+def denoise(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, num_steps=10, mod=None, unroll=1):
     """Euler from t=1 (noise) to t=0 with dt = -1/num_steps, time accumulated as in openpi."""
     dt = -1.0 / num_steps
     B = noise.shape[0]
 
     def step(_, carry):
         x_t, time = carry
-        v_t = cached_velocity(params, kv_cache, prefix_mask, x_t, jnp.broadcast_to(time, (B,)), cfg, dtype, mod)
+        v_t = cached_velocity(params, kv_cache, prefix_mask, x_t, jnp.broadcast_to(time, (B,)), cfg, dtype, mod,
+                              unroll)
         return x_t + dt * v_t, time + dt
 
     x0, _ = jax.lax.fori_loop(0, num_steps, step, (noise, jnp.asarray(1.0, F32)))

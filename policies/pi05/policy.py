@@ -58,6 +58,7 @@ class Pi05Policy:
     use_modulator: bool = True
     buckets: Tuple[int, ...] = BUCKETS
     delta_joints: bool = False  # checkpoint trained on joint deltas: add the state back (openpi AbsoluteActions)
+    unroll_expert: bool = False  # unroll the action expert's layers in the denoising loop (GPU latency knob)
 
     def __post_init__(self):
         if self.cfg.action_horizon != CHUNK:
@@ -68,7 +69,8 @@ class Pi05Policy:
         a = self.norm_stats.stats["actions"]
         self._act_q01 = jnp.asarray(a["q01"][:ROBOT_DIM], jnp.float32)
         self._act_q99 = jnp.asarray(a["q99"][:ROBOT_DIM], jnp.float32)
-        self._step = functools.partial(_jitted_step(self.cfg, self.dtype, self.num_steps, self.use_modulator),
+        self._step = functools.partial(_jitted_step(self.cfg, self.dtype, self.num_steps, self.use_modulator,
+                                                    self.unroll_expert),
                                        q01=self._act_q01, q99=self._act_q99)
         self._add = _jitted_add(self.cfg, self.dtype)
 
@@ -199,7 +201,8 @@ def _jitted_add(cfg: Pi05Config, dtype: str):
 
 
 @functools.lru_cache(maxsize=None)
-def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: bool):
+def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: bool,
+                 unroll_expert: bool = False):
     dt = jnp.dtype(dtype)
 
     def step(params, memory, front, wrist, tokens, token_mask, keys, *, q01, q99):
@@ -214,7 +217,7 @@ def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: boo
             mod = MOD.layer_inputs(mp, MOD.memory_tokens(mp, memory, cfg, dt), dt)
         _, kv, pm = M.fill_kv_cache(params, obs, cfg, dt, image_tokens)
         noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.action_horizon, cfg.action_dim)))(keys)
-        x0 = M.denoise(params, kv, pm, noise, cfg, dt, num_steps, mod)
+        x0 = M.denoise(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=True if unroll_expert else 1)
         a = x0[..., :ROBOT_DIM].astype(jnp.float32)
         return (a + 1.0) / 2.0 * (q99 - q01 + 1e-6) + q01, memory
     return jax.jit(step)

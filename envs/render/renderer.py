@@ -75,7 +75,8 @@ class Renderer:
     """Ray-cast renderer for one world; batch worlds with ``jax.vmap`` at the call site.
 
     ``render(xpos[nbody,3], xquat[nbody,4], geom_rgba[ngeom,4], camera)`` returns
-    ``rgb uint8[H,W,3]``, ``depth f32[H,W]`` (metres along the optical axis, like MuJoCo's depth
+    ``rgb uint8[H,W,3]`` (Lambert: ambient + the model's first light with a shadow ray + a
+    headlight, like MuJoCo's), ``depth f32[H,W]`` (metres along the optical axis, like MuJoCo's depth
     buffer; ``far`` where nothing is hit) and ``seg int32[H,W]`` (entity ids; 0 where nothing
     is hit, which is also the table/background entity). Geoms with alpha 0 are invisible;
     other alphas are drawn opaque. Only geoms in ``groups`` are drawn (MuJoCo's default 0-2).
@@ -84,7 +85,7 @@ class Renderer:
 
     def __init__(self, source, width: int = 256, height: int = 256, *, tile: int = 8,
                  k_cull: Union[int, Dict[str, int], None] = None, k_shadow: int = 4, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
-                 shadows: bool = True, ambient: float = 0.35, diffuse: float = 0.65,
+                 shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24):
         m, geom_entity, names = _source_tables(source)
@@ -96,6 +97,7 @@ class Renderer:
         self.mj_model, self.width, self.height, self.tile = m, int(width), int(height), int(tile)
         self.k_cull, self.k_shadow, self.shadows = k_cull, int(k_shadow), bool(shadows)
         self.ambient, self.diffuse, self.far = float(ambient), float(diffuse), float(far)
+        self.headlight = float(headlight)
         self.background = np.asarray(background, np.float32)
         self.tile_chunk = int(tile_chunk)
         self.entity_names = names
@@ -348,7 +350,8 @@ class Renderer:
             lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
             if self.shadows:
                 lam = lam * (1.0 - self._shadowed(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis))
-            col = rgba[gi, :3] * (self.ambient + self.diffuse * lam)[..., None]
+            head = -jnp.sum(n * d, -1) * jax.lax.rsqrt(jnp.sum(d * d, -1))      # camera-attached light
+            col = rgba[gi, :3] * (self.ambient + self.diffuse * lam + self.headlight * head)[..., None]
             col = jnp.where(hit[..., None], col, self.background)
             seg = jnp.where(hit, jnp.asarray(self.g_entity)[gi], 0)
             return (jnp.clip(jnp.round(col * 255), 0, 255).astype(jnp.uint8),

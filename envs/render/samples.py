@@ -1,8 +1,8 @@
 """Sample frames for the docs: ``python -m envs.render.samples [--out docs/frames] [--scenes ...]``.
 
 Renders the front and wrist cameras (RGB, segmentation false-colour, depth) of the object-library
-scene, the renderer's demo MJCF and every registered task whose first episode can be initialised
-(``task.init``), and writes one PNG per scene and camera: ``<scene>_<camera>.png`` with the three
+scene, the renderer's demo MJCF and any named task (its first test episode after ``Env.reset``),
+and writes one PNG per scene and camera: ``<scene>_<camera>.png`` with the three
 panels side by side, and front frames annotated with object letters. Host script.
 """
 from __future__ import annotations
@@ -49,14 +49,20 @@ def main(argv=None) -> int:  # host
     os.makedirs(args.out, exist_ok=True)
     for name in args.scenes:
         scene = _scene(name)
+        rgba = np.asarray(scene.geom_rgba, np.float32)
         if name == "demo":
             from envs.render.demo_scene import demo_poses
             xpos, xquat, _ = demo_poses(scene)
-        else:
+        elif name == "library":
             xpos, xquat = (a[0] for a in world_poses(scene, 1, seed=1))
+        else:   # a task: its first test episode, as reset by the environment (demo phase if any)
+            import envs
+            env = envs.make(name, backend="cpu")
+            state = env.reset(env.episode("test", 0, 0))
+            xpos, xquat, rgba = (np.asarray(a) for a in (state.phys.xpos, state.phys.xquat, state.rgba))
         rend = Renderer(scene, args.res, args.res)
         for cam in rend.cameras:
-            img = panels(rend, scene, xpos, xquat, np.asarray(scene.geom_rgba, np.float32), cam)
+            img = panels(rend, scene, xpos, xquat, rgba, cam)
             path = os.path.join(args.out, f"{name}_{cam}.png")
             cv2.imwrite(path, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
             print(path)

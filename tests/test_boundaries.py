@@ -97,25 +97,22 @@ def ref_detect(cfg, ap, tcp):
     max_ap = max(ap[0], cfg.min_max_aperture)
     prev_a = ap[0] / max_ap
 
-    def raw_of(a, pa):
-        if a < cfg.shut_below:
-            return 0
-        if a > cfg.open_above:
-            return 2
-        return 1 if abs(a - pa) <= cfg.hold_still else 3
+    def raw_of(a):
+        return 0 if a < cfg.shut_below else (2 if a > cfg.open_above else 1)
 
-    r0 = raw_of(prev_a, prev_a)
-    regime, cand, cand_n = (1 if r0 == 3 else r0), r0, 0
+    r0 = raw_of(prev_a)
+    regime, cand, cand_n = r0, r0, 0
     depth, down_t = 0.0, -10 ** 6
     rise_n, moved, settle_n, prev = 0, False, 0, tcp[0]
     for t in range(1, T):
         max_ap = max(max_ap, ap[t])
         a = ap[t] / max_ap
-        raw = raw_of(a, prev_a)
+        raw = raw_of(a)
         cand_n = cand_n + 1 if raw == cand else 1
+        still = abs(a - prev_a) <= cfg.hold_still
         cand, prev_a = raw, a
-        need = cfg.persist_hold if raw == 1 else cfg.persist
-        if raw != 3 and raw != regime and cand_n >= need:
+        ok = (cand_n >= cfg.persist_hold and still) if raw == 1 else cand_n >= cfg.persist
+        if raw != regime and ok:
             fired[t, GRASP] = raw == 1
             fired[t, RELEASE] = raw == 2 and regime == 1
             regime = raw
@@ -205,3 +202,47 @@ def test_batched_by_vmap():
     fired = np.asarray(jax.vmap(functools.partial(detect_events, CFG))(ap, tcp))
     for b in range(2):
         np.testing.assert_array_equal(fired[b], np.asarray(_detect(ap[b], tcp[b])))
+
+
+# --- traces recorded from the simulator (tests/data/make_boundary_traces.py) -------------
+
+TRACES = __import__("os").path.join(__import__("os").path.dirname(__file__), "data", "boundary_traces.npz")
+
+
+def _runs(x):
+    """[(value, start, end_exclusive)] of a bool array."""
+    edges = np.flatnonzero(np.diff(x.astype(int))) + 1
+    bounds = np.concatenate([[0], edges, [len(x)]])
+    return [(bool(x[s]), int(s), int(e)) for s, e in zip(bounds[:-1], bounds[1:])]
+
+
+def sim_truth(grasped, depth, k=10):
+    """Physical events: finger contact with gaps shorter than k steps filled (contact
+    chatter while carrying) and held runs shorter than k dropped; a grasp is a contact
+    onset, a release its end; a press the deepest button tick of each press (where the
+    retreat begins)."""
+    g = grasped.astype(bool).copy()
+    for v, s, e in _runs(g):
+        if not v and s > 0 and e < len(g) and e - s < k:
+            g[s:e] = True
+    for v, s, e in _runs(g):
+        if v and e - s < k:
+            g[s:e] = False
+    grasp = [s for v, s, e in _runs(g) if v and s > 0]
+    release = [e for v, s, e in _runs(g) if v and e < len(g)]
+    press = [s + int(np.argmax(depth[s:e])) for v, s, e in _runs(depth > 0.005) if v]
+    return {GRASP: grasp, RELEASE: release, PRESS: press}
+
+
+def test_simulator_traces_pick_place_press():
+    data = np.load(TRACES)
+    cfg = BoundaryConfig()
+    n = {GRASP: 0, RELEASE: 0, PRESS: 0}
+    for e in data["episodes"]:
+        grip, tcp = data[f"grip_{e}"], data[f"tcp_{e}"]
+        fired = np.asarray(jax.jit(functools.partial(detect_events, cfg))(grip, tcp))
+        truth = sim_truth(data[f"grasped_{e}"], data[f"depth_{e}"])
+        match_events(fired[:, :ARRIVE], truth)
+        for k in truth:
+            n[k] += len(truth[k])
+    assert n[GRASP] >= 5 and n[RELEASE] >= 5 and n[PRESS] == len(data["episodes"])

@@ -5,10 +5,11 @@ positions in metres) and the tool-centre point position (world metres, z up).
 
 - The aperture is normalised by the maximum observed so far (floored by
   ``min_max_aperture``) and read as one of three regimes: shut (< ``shut_below``),
-  open (> ``open_above``) or hold (in between *and* not moving, i.e. the fingers are
-  blocked by an object). A regime change is confirmed only after the candidate regime
-  persists ``persist`` consecutive steps, ``persist_hold`` for hold (longer: a gripper
-  closing on nothing passes through the hold band on its way to shut).
+  open (> ``open_above``) or hold (in between). A regime change is confirmed only after
+  the candidate regime persists ``persist`` consecutive steps; hold needs
+  ``persist_hold`` steps (longer) *and* the aperture no longer moving (change per step
+  <= ``hold_still``: the fingers are blocked by an object), because a gripper closing on
+  nothing passes through the hold band on its way to shut.
 - grasp = entering hold; release = hold -> open.
 - press = a reach and retreat of the arm with the gripper shut: the TCP descends (vertical
   speed below -``press_speed``) by at least ``press_depth`` in total, and within
@@ -36,7 +37,7 @@ from envs.vocab import EVENTS
 
 GRASP, RELEASE, PRESS, ARRIVE, NONE = (EVENTS.index(k) for k in ("grasp", "release", "press", "arrive", "none"))
 N_EVENTS = 4                                   # events that can fire (none excluded)
-SHUT, HOLD, OPEN, MOVING = 0, 1, 2, 3          # regimes (MOVING: no candidate regime)
+SHUT, HOLD, OPEN = 0, 1, 2                     # regimes
 REGIMES = ("shut", "hold", "open")
 
 
@@ -91,10 +92,8 @@ class BoundaryState:
     done_t: jax.Array
 
 
-def _raw_regime(cfg, a, prev_a):
-    still = jnp.abs(a - prev_a) <= cfg.hold_still
-    return jnp.where(a < cfg.shut_below, SHUT,
-                     jnp.where(a > cfg.open_above, OPEN, jnp.where(still, HOLD, MOVING))).astype(jnp.int32)
+def _raw_regime(cfg, a):
+    return jnp.where(a < cfg.shut_below, SHUT, jnp.where(a > cfg.open_above, OPEN, HOLD)).astype(jnp.int32)
 
 
 def boundary_init(cfg: BoundaryConfig, aperture, tcp) -> BoundaryState:
@@ -103,10 +102,9 @@ def boundary_init(cfg: BoundaryConfig, aperture, tcp) -> BoundaryState:
     tcp = jnp.asarray(tcp, jnp.float32)
     max_ap = jnp.maximum(aperture, cfg.min_max_aperture)
     a = aperture / jnp.maximum(max_ap, 1e-9)
-    r = _raw_regime(cfg, a, a)
+    r = _raw_regime(cfg, a)
     i0 = jnp.zeros((), jnp.int32)
-    return BoundaryState(t=jnp.ones((), jnp.int32), max_ap=max_ap, prev_a=a,
-                         regime=jnp.where(r == MOVING, HOLD, r).astype(jnp.int32), cand=r, cand_n=i0,
+    return BoundaryState(t=jnp.ones((), jnp.int32), max_ap=max_ap, prev_a=a, regime=r, cand=r, cand_n=i0,
                          prev_tcp=tcp, depth=jnp.zeros((), jnp.float32), down_t=jnp.full((), -10 ** 6, jnp.int32), rise_n=i0, moved=jnp.zeros((), bool),
                          settle_n=i0, awaited=jnp.full((), NONE, jnp.int32), step_start=i0,
                          done=jnp.zeros((), bool), done_t=jnp.full((), -1, jnp.int32))
@@ -127,10 +125,11 @@ def boundary_step(cfg: BoundaryConfig, state: BoundaryState, aperture, tcp):
     tcp = jnp.asarray(tcp, jnp.float32)
     max_ap = jnp.maximum(state.max_ap, aperture)
     a = aperture / jnp.maximum(max_ap, 1e-9)
-    raw = _raw_regime(cfg, a, state.prev_a)
+    raw = _raw_regime(cfg, a)
     cand_n = jnp.where(raw == state.cand, state.cand_n + 1, 1)
-    need = jnp.where(raw == HOLD, cfg.persist_hold, cfg.persist)
-    confirm = (raw != MOVING) & (raw != state.regime) & (cand_n >= need)
+    still = jnp.abs(a - state.prev_a) <= cfg.hold_still
+    ok = jnp.where(raw == HOLD, (cand_n >= cfg.persist_hold) & still, cand_n >= cfg.persist)
+    confirm = (raw != state.regime) & ok
     regime = jnp.where(confirm, raw, state.regime)
     grasp = confirm & (raw == HOLD)
     release = confirm & (raw == OPEN) & (state.regime == HOLD)

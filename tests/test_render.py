@@ -74,6 +74,11 @@ def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
     # the scene has more geoms of some type than the per-tile capacity, so top_k culling is exercised
     assert any(g.culled and len(g.gids) > rend.k_cull[G.TYPE_NAMES[g.gtype]] for g in rend.groups)
     mseg, mdepth, is_geom = mujoco_seg_depth(scene, data, cam)
+    # MuJoCo clips geometry nearer than znear (e.g. the fingertips in the wrist view); the ray
+    # caster does not, so those pixels are left out of the comparison.
+    znear = scene.mj_model.vis.map.znear * scene.mj_model.stat.extent
+    keep = depth > znear + 1e-3
+    seg, mseg, is_geom = np.where(keep, seg, -1), np.where(keep, mseg, -1), is_geom & keep
     ents = [e for e in np.unique(mseg) if e > 0 and (mseg == e).sum() >= 50]
     assert len(ents) >= 7, ents
     for e in ents:
@@ -82,11 +87,11 @@ def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
         assert iou >= 0.97, (cam, scene.entity_names[e], iou)
     agree = is_geom & (seg == mseg)
     err = np.abs(depth - mdepth)[agree]
-    assert agree.mean() > 0.99
+    assert agree.sum() > 0.99 * is_geom.sum()
     assert (err <= 0.002).mean() >= 0.999, np.percentile(err, [50, 99, 99.9])
     assert rgb.dtype == np.uint8 and rgb.shape == (256, 256, 3) and seg.dtype == np.int32
     # shading: lit table brighter than shadowed table, both darker than the base colour
-    table = (seg == 0) & is_geom
+    table = (seg == 0) & is_geom & (rgb.max(-1) > 0)
     lum = rgb.mean(-1)[table]
     assert lum.max() - lum.min() > 40
 

@@ -1,0 +1,129 @@
+"""Shared pieces of the 8 perceptual-memory tasks (Counting, Imitation).
+
+Conventions used by every task of this group (documented once here, repeated where used):
+
+* Left / right / forward / backward are in the **robot's frame**: the robot stands at
+  x = -0.615 facing +x, so *forward* is +x (away from the base), *left* is +y. (In the front
+  image, which looks back at the robot, the robot's left appears on the image's right.)
+* Layouts are sampled on device with static shapes: each object draws ``CANDIDATES``
+  uniform positions and keeps the first that clears every object placed before it.
+* Event counters (picks, swings, arrivals, visits) count *rising edges* of a condition,
+  so holding a cube above a target for many steps is one arrival.
+"""
+from __future__ import annotations
+
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import vocab
+from envs.tasks import base
+
+CANDIDATES = 64
+
+# Unit vectors of the eight ``move {direction}`` words in the world xy plane (robot frame).
+DIRECTION_XY = {
+    "forward": (1.0, 0.0), "backward": (-1.0, 0.0), "left": (0.0, 1.0), "right": (0.0, -1.0),
+    "forward-left": (1.0, 1.0), "forward-right": (1.0, -1.0),
+    "backward-left": (-1.0, 1.0), "backward-right": (-1.0, -1.0),
+}
+DIRECTION_TABLE = np.array([DIRECTION_XY[d] for d in vocab.DIRECTIONS], np.float32)   # [8, 2]
+
+TIMES_WORDS = ("zero times", "one time", "two times", "three times", "four times", "five times",
+               "six times", "seven times", "eight times")
+
+
+def colour_index(name: str) -> int:
+    return vocab.COLORS.index(name)
+
+
+CUBE_PALETTE = np.array([colour_index(c) for c in ("red", "green", "blue", "yellow", "orange", "pink")], np.int32)
+
+
+def sample_layout(key, n: int, lo: Sequence[float], hi: Sequence[float], min_dist,
+                  fixed_xy=None, fixed_clear=None):
+    """Positions xy [n, 2] inside the box lo..hi, pairwise >= ``min_dist`` apart (scalar or
+    [n]: the clearance of each new object) and clear of ``fixed_xy`` [k, 2] by ``fixed_clear``
+    [k]. Falls back to the best candidate when none clears (rare; still deterministic)."""
+    lo = jnp.asarray(lo, jnp.float32)
+    hi = jnp.asarray(hi, jnp.float32)
+    md = jnp.broadcast_to(jnp.asarray(min_dist, jnp.float32), (n,))
+    placed = jnp.full((n, 2), 1e3, jnp.float32)
+    if fixed_xy is None:
+        fixed_xy = jnp.zeros((0, 2), jnp.float32)
+        fixed_clear = jnp.zeros((0,), jnp.float32)
+    fixed_xy = jnp.asarray(fixed_xy, jnp.float32)
+    fixed_clear = jnp.asarray(fixed_clear, jnp.float32)
+    keys = jax.random.split(key, n)
+    for i in range(n):
+        cand = jax.random.uniform(keys[i], (CANDIDATES, 2), minval=lo, maxval=hi)
+        d_obj = jnp.linalg.norm(cand[:, None] - placed[None], axis=-1) - md[i]            # [C, n]
+        d_fix = jnp.linalg.norm(cand[:, None] - fixed_xy[None], axis=-1) - fixed_clear[None]
+        slack = jnp.minimum(jnp.min(d_obj, axis=1, initial=1e3), jnp.min(d_fix, axis=1, initial=1e3))
+        ok = slack >= 0
+        j = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmax(slack))
+        placed = placed.at[i].set(cand[j])
+    return placed
+
+
+def with_z(xy, z):
+    xy = jnp.asarray(xy, jnp.float32)
+    return jnp.concatenate([xy, jnp.broadcast_to(jnp.asarray(z, jnp.float32), xy.shape[:-1] + (1,))], -1)
+
+
+def rising(now, before):
+    """Rising edge of a boolean condition."""
+    return now & ~before
+
+
+def any_other_picked(obs: base.Obs, mask, exclude):
+    """Some object in ``mask`` other than ``exclude`` is grasped and lifted above 5 cm."""
+    nobj = mask.shape[0]
+    other = mask & (jnp.arange(nobj) != exclude)
+    return jnp.any(other & obs.grasped & (obs.obj_pos[:, 2] > base.PICK_Z))
+
+
+def any_pressed(obs: base.Obs):
+    return jnp.any(obs.button_depth > base.PRESS_DEPTH) if obs.button_depth.shape[0] else jnp.bool_(False)
+
+
+def wrap_angle(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def swept_angle(prev_xy, now_xy, centre_xy):
+    """Signed angle (rad, counter-clockwise positive seen from above) swept around
+    ``centre_xy`` [..., 2] by a point moving from ``prev_xy`` to ``now_xy``."""
+    a = prev_xy - centre_xy
+    b = now_xy - centre_xy
+    cross = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    dot = jnp.sum(a * b, -1)
+    return jnp.arctan2(cross, dot)
+
+
+def count_word(n: int, noun: str) -> str:  # host
+    return f"{base.NUMBER_WORDS[n]} {noun}{'' if n == 1 else 's'}"
+
+
+def carry_path(t, t0, p_from, p_to, height, rise, travel, fall):
+    """Reference (pos[3], vel[3], active) of a lift-carry-lower motion starting at tick ``t0``:
+    up ``height`` over ``rise`` ticks, across to above ``p_to`` over ``travel``, down over
+    ``fall``. Used by the scene resets after a demonstration (PD wrenches, not teleports)."""
+    from envs.tasks.events import smooth
+    u = (jnp.asarray(t) - t0).astype(jnp.float32)
+    up, dup = smooth(u / rise)
+    ac, dac = smooth((u - rise) / travel)
+    dn, ddn = smooth((u - rise - travel) / fall)
+    z = p_from[2] + (p_to[2] - p_from[2]) * dn + height * (up - dn)
+    xy = p_from[:2] + (p_to[:2] - p_from[:2]) * ac
+    vz = (height * (dup / rise - ddn / fall) + (p_to[2] - p_from[2]) * ddn / fall) / base.DT
+    vxy = (p_to[:2] - p_from[:2]) * dac / travel / base.DT
+    active = (u >= 0) & (u < rise + travel + fall + 6)
+    return jnp.concatenate([xy, z[None]]), jnp.concatenate([vxy, vz[None]]), active
+
+
+def robot_home_after(obs: base.Obs, demo_t):
+    """The demonstration robot is back at its home pose with nothing in hand."""
+    return (demo_t > 20) & (obs.tcp_pos[2] > 0.45) & ~jnp.any(obs.grasped)

@@ -1,0 +1,354 @@
+"""Motion verbs of the scripted executor for the Counting and Imitation tasks (tasks-B).
+
+Registered on import through ``policies.scripted.register_verb``; every verb is a pure
+function ``(ex, est, obs) -> Waypoints`` recomputed each control step from the live
+observation, the step's latched data (``est.anchor``: TCP or held object at step start,
+``est.slot``/``est.point``: back-projected coordinate slots, ``est.aux[0]``: hand yaw at
+step start) and the phase index. Like the core verbs they act on what the pixels hit and
+what the scene shows (targets, sticks, the held object's pose); none reads the task.
+
+Verbs
+- ``move`` "move to the top of the {side}-side target at <> for the {nth} time": carry the
+  held cube to ``HOVER_Z`` above the target (SwingXtimes: within 3 cm, z < 0.12). With the
+  stick tool (no gripper) the same sentence means: lift, go over the target, lower the tip
+  to ``TRACE_Z`` (the demonstration robot uses it to reach a pattern's or route's start).
+- ``move`` "move {direction}": the stick tip moves one grid cell (``GRID_STEP`` per axis,
+  robot frame: forward +x, left +y) at ``TRACE_Z``, snapped onto a target disc centre
+  within ``SNAP_R`` of the nominal end point (so errors do not accumulate).
+- ``route`` "move to the nearest {side} target by circling around the stick {winding}":
+  the nearest target on that side without a stick on it, reached along an arc around the
+  stick between (counter-clockwise = positive turn seen from above).
+- ``hook`` "hook the cube at <> to the target at <> with the peg": the held peg is turned
+  perpendicular to the cube->target direction, lowered behind the cube and dragged until
+  the cube centre is on the target; then the peg is backed off and released (gripper open).
+- ``push`` "close the gripper and push the cube at <> to the target at <>": the closed
+  fingers push the cube's back face along the cube->target line; then back off and open.
+- ``insert`` "insert the peg from the {side} side at <>": the held peg is turned so its
+  free end points into the box tunnel from that side, brought level with the tunnel,
+  pushed in until its centre is ``INSERT_DEPTH`` from the box centre, and released.
+- ``pick`` of a peg ("pick up the peg by grasping the {near|far} end at <>"): the fingers
+  close across the peg ``PEG_GRASP_OFF`` from its centre towards the named end (near = the
+  end closer to the robot base). Other picks keep the core verb.
+- ``place`` "put it into the bin at <>": released 1 cm above the bin's frame over the
+  freest of four spots of its hole (cubes already inside are seen), so cubes do not stack.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import vocab
+from envs.scene import objects
+from envs.tasks import subgoal as sg
+from envs.tasks.geometry import quat_mul, quat_to_mat, quat_yaw
+from envs.tasks.perceptual import DIRECTION_TABLE
+from policies import scripted
+from policies.scripted import VMAX, VSLOW, _wp
+
+HOVER_Z = 0.085          # TCP height (= held cube centre) above a target for "move to the top"
+TRACE_Z = 0.03           # stick-tip height while tracing / routing
+SAFE_Z = 0.16            # stick-tip height for transfers over the scene
+GRID_STEP = 0.1          # metres per "move {direction}" (the pattern grid)
+SNAP_R = 0.035
+PEG_GRASP_OFF = 0.03     # grasp point from the peg centre towards the named end
+INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
+ROT_RATE = 0.10          # rad per control step of commanded hand yaw
+BASE_XY = np.array([-0.615, 0.0], np.float32)
+
+_TID = {t.text: t.tid for t in vocab.TEMPLATES}
+TID_MOVE_TOP = _TID["move to the top of the {side}-side target at <> for the {nth} time"]
+TID_MOVE_DIR = _TID["move {direction}"]
+TID_PEG_PICK = _TID["pick up the peg by grasping the {end} end at <>"]
+TID_BIN = _TID["put it into the bin at <>"]
+_SLOT = {k: i for i, k in enumerate(sg.SLOT_NAMES)}
+
+_CORE_PICK = scripted._VERBS["pick"]
+_CORE_PLACE = scripted._VERBS["place"]
+
+
+# ----------------------------------------------------------------------------- helpers
+def _select(c, a, b):
+    return jax.tree.map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+def _slot_value(est, name):
+    return est.cur.slots[_SLOT[name]]
+
+
+def _kind_mask(ex, kind):
+    return jnp.asarray(np.array([k == kind for k in ex.scene.obj_kind], bool))
+
+
+def _visible(obs):
+    """Objects on the table (unused slots are parked ~2 m away)."""
+    return jnp.linalg.norm(obs.obj_pos[:, :2], axis=-1) < 1.2
+
+
+def _unit(v):
+    return v / jnp.maximum(jnp.linalg.norm(v, axis=-1, keepdims=True), 1e-9)
+
+
+def _angle(v):
+    return jnp.arctan2(v[..., 1], v[..., 0])
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def _hand_yaw(ex, obs):
+    """Current hand yaw relative to the home grasp orientation (the executor's convention)."""
+    return quat_yaw(quat_mul(obs.tcp_quat, jnp.asarray(ex.down_quat) * jnp.array([1.0, -1, -1, -1])))
+
+
+def _ramp_yaw(est, goal):
+    """Commanded yaw moving from the step-start yaw towards ``goal`` at ``ROT_RATE``."""
+    d = _wrap(goal - est.aux[0])
+    return est.aux[0] + jnp.clip(d, -ROT_RATE * est.t, ROT_RATE * est.t)
+
+
+def _xyz(xy, z):
+    return jnp.array([xy[0], xy[1], z])
+
+
+def _slot_xy(est, obs, i):
+    s = est.slot[i]
+    return jnp.where(s >= 0, obs.obj_pos[jnp.maximum(s, 0), :2], est.point[i, :2])
+
+
+def _held_geometry(est, obs):
+    """Held object's centre relative to the TCP: (free-end direction xy, distance xy, dz)."""
+    h = jnp.maximum(est.held, 0)
+    rel = obs.obj_pos[h] - obs.tcp_pos
+    r = jnp.linalg.norm(rel[:2])
+    return _unit(rel[:2]), r, rel[2]
+
+
+# ----------------------------------------------------------------------------- move
+def _move_top(ex, est, obs):
+    t = _slot_xy(est, obs, 0)
+    if ex.scene.has_gripper:
+        return _wp([(_xyz(t, HOVER_Z), est.grip_cmd, 3, 0.01, VMAX)], est.aux[0])
+    a = est.anchor
+    return _wp([(_xyz(a[:2], jnp.maximum(a[2], SAFE_Z)), 1.0, 0, 0.015, VMAX),
+                (_xyz(t, SAFE_Z), 1.0, 0, 0.012, VMAX),
+                (_xyz(t, TRACE_Z), 1.0, 3, 0.004, VSLOW)], jnp.float32(0.0))
+
+
+def _move_direction(ex, est, obs):
+    d = jnp.asarray(DIRECTION_TABLE)[jnp.clip(_slot_value(est, "direction"), 0, 7)] * GRID_STEP
+    goal = est.anchor[:2] + d
+    tmask = _kind_mask(ex, "target") & _visible(obs)
+    dist = jnp.where(tmask, jnp.linalg.norm(obs.obj_pos[:, :2] - goal, axis=-1), jnp.inf)
+    j = jnp.argmin(dist)
+    goal = jnp.where(dist[j] < SNAP_R, obs.obj_pos[j, :2], goal)
+    return _wp([(_xyz(goal, TRACE_Z), est.grip_cmd, 2, 0.004, VSLOW)], est.aux[0])
+
+
+def _move(ex, est, obs):
+    return _select(est.cur.tid == TID_MOVE_DIR, _move_direction(ex, est, obs), _move_top(ex, est, obs))
+
+
+# ----------------------------------------------------------------------------- route
+ARC_POINTS = 6
+
+
+def _route(ex, est, obs):
+    a = est.anchor[:2]
+    left = _slot_value(est, "side") == 0                    # SLOT_VALUES["side"] = (left, right)
+    ccw = _slot_value(est, "winding") == 1                  # (clockwise, counterclockwise)
+    vis = _visible(obs)
+    sticks = _kind_mask(ex, "stick") & vis
+    targets = _kind_mask(ex, "target") & vis
+    p = obs.obj_pos[:, :2]
+    d_stick = jnp.where(sticks[None], jnp.linalg.norm(p[:, None] - p[None], axis=-1), jnp.inf)
+    free = targets & (jnp.min(d_stick, axis=1) > 0.02)
+    side = (p[:, 1] - a[1]) * jnp.where(left, 1.0, -1.0)
+    cand = free & (side > 0.02) & (jnp.linalg.norm(p - a, axis=-1) > 0.03)
+    dist = jnp.where(cand, jnp.linalg.norm(p - a, axis=-1), jnp.inf)
+    b = p[jnp.argmin(dist)]
+    b = jnp.where(jnp.isfinite(jnp.min(dist)), b, a)
+    mid = (a + b) / 2
+    ds = jnp.where(sticks, jnp.linalg.norm(p - mid, axis=-1), jnp.inf)
+    s = p[jnp.argmin(ds)]
+    s = jnp.where(jnp.isfinite(jnp.min(ds)), s, mid)
+    ra, rb = jnp.linalg.norm(a - s), jnp.linalg.norm(b - s)
+    th_a, th_b = _angle(a - s), _angle(b - s)
+    ccw_sweep = (th_b - th_a) % (2 * jnp.pi)
+    sweep = jnp.where(ccw, ccw_sweep, ccw_sweep - 2 * jnp.pi)
+    rows = []
+    for k in range(1, ARC_POINTS):
+        f = k / ARC_POINTS
+        th = th_a + sweep * f
+        r = ra + (rb - ra) * f
+        rows.append((_xyz(s + r * jnp.stack([jnp.cos(th), jnp.sin(th)]), TRACE_Z), 1.0, 0, 0.012, VSLOW))
+    rows.append((_xyz(b, TRACE_Z), 1.0, 2, 0.004, VSLOW))
+    return _wp(rows, est.aux[0])
+
+
+# ----------------------------------------------------------------------------- hook / push
+CUBE_HALF = objects.CUBE_HALF
+PEG_HALF = objects.PEG_HALF
+PAD_HALF_X = 0.0095      # finger pad half-width along the hand x axis
+HOOK_Z = 0.013           # held peg centre height while hooking
+PUSH_Z = 0.018           # TCP height while pushing with the closed fingers
+BACKOFF = 0.03
+
+
+def _push_dir(est, obs):
+    """Unit cube->target direction from the live cube, biased by the step-start direction
+    (stays defined when the cube is almost on the target)."""
+    c = _slot_xy(est, obs, 0)
+    t = est.point[1, :2]
+    d0 = _unit(t - est.point[0, :2])
+    return _unit(t - c + 0.05 * d0), c, t
+
+
+def _hook(ex, est, obs):
+    d, c, t = _push_dir(est, obs)
+    f_now, r_c, dz = _held_geometry(est, obs)
+    perp = jnp.stack([-d[1], d[0]])
+    yaw_now = _hand_yaw(ex, obs)
+    goal_a = yaw_now + _wrap(_angle(perp) - _angle(f_now))
+    goal_b = yaw_now + _wrap(_angle(-perp) - _angle(f_now))
+    use_a = jnp.abs(_wrap(goal_a - est.aux[0])) <= jnp.abs(_wrap(goal_b - est.aux[0]))
+    f = jnp.where(use_a, perp, -perp)
+    yaw = _ramp_yaw(est, jnp.where(use_a, goal_a, goal_b))
+    reach = r_c + 0.02                                     # contact point along the peg
+    gap = CUBE_HALF + PEG_HALF + 0.004
+    tcp_start = c - d * (gap + BACKOFF) - f * reach
+    tcp_end = t - d * (CUBE_HALF + PEG_HALF) - f * reach
+    z = HOOK_Z - dz
+    back = tcp_end - d * BACKOFF
+    return _wp([
+        (_xyz(tcp_start, 0.10), -1.0, 8, 0.012, VMAX),
+        (_xyz(tcp_start, z), -1.0, 2, 0.006, VSLOW),
+        (_xyz(tcp_end, z), -1.0, 2, 0.01, 0.06),
+        (_xyz(back, z), -1.0, 0, 0.01, VSLOW),
+        (_xyz(back, 0.06), -1.0, 0, 0.012, VSLOW),
+        (_xyz(back, 0.06), 1.0, 8, 0.03, VSLOW),
+        (_xyz(back, 0.15), 1.0, 0, 0.02, VSLOW),
+    ], yaw)
+
+
+def _push(ex, est, obs):
+    d, c, t = _push_dir(est, obs)
+    goal = _angle(d) - jnp.pi / 2                          # hand x (wide closed-finger face) along d
+    goal = est.aux[0] + (_wrap(2 * (goal - est.aux[0])) / 2)   # nearest of goal, goal + pi
+    yaw = _ramp_yaw(est, goal)
+    gap = CUBE_HALF + PAD_HALF_X
+    start = c - d * (gap + BACKOFF)
+    end = t - d * (gap + 0.002)
+    back = end - d * BACKOFF
+    return _wp([
+        (_xyz(start, 0.10), -1.0, 6, 0.012, VMAX),
+        (_xyz(start, PUSH_Z), -1.0, 2, 0.006, VSLOW),
+        (_xyz(end, PUSH_Z), -1.0, 2, 0.008, 0.06),
+        (_xyz(back, PUSH_Z), -1.0, 0, 0.01, VSLOW),
+        (_xyz(back, 0.10), -1.0, 0, 0.012, VSLOW),
+        (_xyz(back, 0.10), 1.0, 6, 0.03, VSLOW),
+    ], yaw)
+
+
+# ----------------------------------------------------------------------------- insert
+def _insert(ex, est, obs):
+    boxes = _kind_mask(ex, "box_hole") & _visible(obs)
+    s = est.slot[0]
+    dist = jnp.where(boxes, jnp.linalg.norm(obs.obj_pos[:, :2] - est.point[0, :2], axis=-1), jnp.inf)
+    b = jnp.where((s >= 0) & boxes[jnp.maximum(s, 0)], s, jnp.argmin(dist))
+    bpos = obs.obj_pos[b]
+    axis = quat_to_mat(obs.obj_quat[b])[:2, 1]            # tunnel along the box's local y
+    left = _slot_value(est, "side") == 0
+    e = axis * jnp.sign(axis[1] + 1e-6) * jnp.where(left, 1.0, -1.0)   # from the centre to the entry
+    f_now, r_c, dz = _held_geometry(est, obs)
+    yaw = _ramp_yaw(est, _hand_yaw(ex, obs) + _wrap(_angle(-e) - _angle(f_now)))
+    hole_z = objects.BOXHOLE_H / 2
+    z = hole_z - dz
+    centre_end = bpos[:2] + e * INSERT_DEPTH
+    outside = bpos[:2] + e * (objects.BOXHOLE_OUTER + 2 * objects.PEG_HALF_LEN + 0.03)
+    tcp_pre = outside + e * r_c
+    tcp_end = centre_end + e * r_c
+    return _wp([
+        (_xyz(tcp_pre, 0.14), -1.0, 6, 0.012, VMAX),
+        (_xyz(tcp_pre, z), -1.0, 3, 0.005, VSLOW),
+        (_xyz(tcp_end, z), -1.0, 2, 0.006, 0.05),
+        (_xyz(tcp_end, z), 1.0, 8, 0.03, VSLOW),
+        (_xyz(tcp_end, z + 0.10), 1.0, 0, 0.02, VSLOW),
+    ], yaw)
+
+
+# ----------------------------------------------------------------------------- pick / place overrides
+def _peg_pick(ex, est, obs):
+    s = jnp.maximum(est.slot[0], 0)
+    c = obs.obj_pos[s]
+    axis = _unit(quat_to_mat(obs.obj_quat[s])[:2, 0])
+    head, tail = c[:2] + axis * objects.PEG_HALF_LEN, c[:2] - axis * objects.PEG_HALF_LEN
+    base = jnp.asarray(BASE_XY)
+    head_near = jnp.linalg.norm(head - base) < jnp.linalg.norm(tail - base)
+    want_near = _slot_value(est, "end") != 1               # ("near", "far")
+    sgn = jnp.where(head_near == want_near, 1.0, -1.0)
+    g_live = jnp.concatenate([c[:2] + axis * sgn * PEG_GRASP_OFF, c[2:3] + 0.001])
+    g = jnp.where(est.phase >= 2, est.anchor, g_live)
+    # hand x (across which the fingers do not close) along the peg axis
+    yaw_live = _wrap(_angle(axis) - jnp.pi / 2)
+    yaw_live = jnp.where(yaw_live > jnp.pi / 2, yaw_live - jnp.pi, jnp.where(yaw_live < -jnp.pi / 2,
+                                                                              yaw_live + jnp.pi, yaw_live))
+    yaw = jnp.where(est.phase >= 2, est.aux[0], yaw_live)
+    lift = jnp.asarray(ex.lift_z)[s]
+    return _wp([
+        (g.at[2].set(jnp.maximum(g[2] + 0.12, 0.18)), 1.0, 0, 0.012, VMAX),
+        (g, 1.0, 2, 0.006, VSLOW),
+        (g, -1.0, 10, 0.02, VSLOW),
+        (g.at[2].set(lift), -1.0, 2, 0.02, VSLOW),
+    ], yaw)
+
+
+def _pick(ex, est, obs):
+    return _select(est.cur.tid == TID_PEG_PICK, _peg_pick(ex, est, obs), _CORE_PICK(ex, est, obs))
+
+
+BIN_SPOT = 0.03
+
+
+def _bin_put(ex, est, obs):
+    bins = _kind_mask(ex, "bin") & _visible(obs)
+    s = est.slot[0]
+    dist = jnp.where(bins, jnp.linalg.norm(obs.obj_pos[:, :2] - est.point[0, :2], axis=-1), jnp.inf)
+    b = jnp.where((s >= 0) & bins[jnp.maximum(s, 0)], s, jnp.argmin(dist))
+    bxy = obs.obj_pos[b, :2]
+    spots = bxy + BIN_SPOT * jnp.array([[1.0, 1.0], [1.0, -1.0], [-1.0, 1.0], [-1.0, -1.0]])
+    cubes = _kind_mask(ex, "cube") & (jnp.arange(ex.scene.nobj) != est.held)
+    inside = cubes & jnp.all(jnp.abs(obs.obj_pos[:, :2] - bxy) < objects.BIN_HOLE, axis=-1)
+    dd = jnp.linalg.norm(spots[:, None] - obs.obj_pos[None, :, :2], axis=-1)
+    clear = jnp.min(jnp.where(inside[None], dd, 1.0), axis=1)
+    spot = spots[jnp.argmax(clear)]
+    down = objects.BIN_H + 0.01 + est.aux[1]
+    yaw = est.aux[0]
+    return _wp([
+        (_xyz(spot, jnp.maximum(down + 0.08, 0.16)), -1.0, 0, 0.015, VMAX),
+        (_xyz(spot, down), -1.0, 2, 0.008, VSLOW),
+        (_xyz(spot, down), 1.0, 6, 0.03, VSLOW),
+        (_xyz(spot, down + 0.10), 1.0, 0, 0.02, VSLOW),
+    ], yaw)
+
+
+def _place(ex, est, obs):
+    return _select(est.cur.tid == TID_BIN, _bin_put(ex, est, obs), _CORE_PLACE(ex, est, obs))
+
+
+def _released(ex, est, obs):
+    return obs.grip > 0.06
+
+
+def _arrived(ex, est, obs):
+    return jnp.bool_(True)
+
+
+scripted.register_verb("move", _move, _arrived)
+scripted.register_verb("route", _route, _arrived)
+scripted.register_verb("hook", _hook, _released)
+scripted.register_verb("push", _push, _released)
+scripted.register_verb("insert", _insert, _released)
+scripted.register_verb("pick", _pick)
+scripted.register_verb("place", _place)

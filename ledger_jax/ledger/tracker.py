@@ -63,7 +63,7 @@ class TrackerConfig:
     lost_below: float = 0.15
     found_above: float = 0.35
     still_px: float = 1.0
-    min_len: int = 3
+    min_len: int = 8                  # 0.4 s: a container slowing down mid-swap is not a rest
     max_rests: int = 8
     max_events: int = 4
     near_px: float = 12.8

@@ -35,6 +35,8 @@ class Carry:
     plan_i: jax.Array
     demo_len: jax.Array
     mode: jax.Array      # 0 oracle, 1 privileged (after the demonstration)
+    fixed: object        # SubgoalArray handed instead of the oracle's when use_fixed (tests, probes)
+    use_fixed: jax.Array
 
 
 class Runner:
@@ -47,12 +49,15 @@ class Runner:
         self.chunk = int(chunk)
         self._chunk_fn = jax.jit(jax.vmap(self._chunk))
         self._init_fn = jax.jit(jax.vmap(self.init))
+        self._init_fixed_fn = jax.jit(jax.vmap(self.init))
 
     # ---- single episode (device)
-    def init(self, ep, mode) -> Carry:
+    def init(self, ep, mode, fixed=None) -> Carry:
         s = self.env.reset(ep)
+        use = fixed is not None
         return Carry(s=s, est=self.ex.init(s), plan_i=jnp.int32(0), demo_len=jnp.int32(-1),
-                     mode=jnp.asarray(mode, jnp.int32))
+                     mode=jnp.asarray(mode, jnp.int32), fixed=sg.empty() if fixed is None else fixed,
+                     use_fixed=jnp.bool_(use))
 
     def _body(self, ep, c: Carry, _):
         env, ex, task = self.env, self.ex, self.env.task
@@ -64,6 +69,7 @@ class Runner:
         plan_sub = jax.tree.map(lambda p: p[jnp.minimum(c.plan_i, p.shape[0] - 1)], plan)
         orc_sub, _ = env.oracle(ep, s)
         roll_sub = jax.tree.map(lambda e, o: jnp.where(c.mode == 1, e, o), sg.empty(), orc_sub)
+        roll_sub = jax.tree.map(lambda f, r: jnp.where(c.use_fixed, f, r), c.fixed, roll_sub)
         sub = jax.tree.map(lambda p, r: jnp.where(demo, p, r), plan_sub, roll_sub)
         new = jnp.where(demo, take_plan, est.done & running)
         est = jax.tree.map(lambda a, b: jnp.where(new, a, b), ex.begin(est, sub, s, ep), est)
@@ -86,7 +92,7 @@ class Runner:
         return jax.lax.scan(lambda cc, x: self._body(ep, cc, x), c, None, length=self.chunk)
 
     # ---- batch (host loop over compiled chunks)
-    def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False):
+    def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False, fixed=None):
         """Run a batch of episodes (``eps`` batched Episode) to the end. Returns a dict of numpy
         arrays: status, reason, steps, stage, demo_len, n_privileged (+ ``trace`` if record)."""
         if mode not in MODES:
@@ -94,7 +100,8 @@ class Runner:
         task = self.env.task
         B = int(np.shape(eps.index)[0])
         total = task.demo_steps + (base.EPISODE_LIMIT if max_steps is None else int(max_steps))
-        c = self._init_fn(eps, jnp.full((B,), MODES.index(mode), jnp.int32))
+        modes = jnp.full((B,), MODES.index(mode), jnp.int32)
+        c = self._init_fn(eps, modes) if fixed is None else self._init_fixed_fn(eps, modes, fixed)
         traces = []
         done_steps = 0
         while done_steps < total:
@@ -117,6 +124,18 @@ class Runner:
         if record:
             out["trace"] = {k: np.concatenate([np.asarray(t[k]) for t in traces], axis=1) for k in traces[0]}
         return out
+
+
+_RUNNERS: Dict = {}
+
+
+def cached_runner(task: str, backend: str = "auto", chunk: int = 100) -> Runner:  # host
+    """One compiled Runner per (task, backend, chunk) in this process (tests share them)."""
+    key = (task, backend, chunk)
+    if key not in _RUNNERS:
+        import envs
+        _RUNNERS[key] = Runner(envs.make(task, backend=backend), chunk=chunk)
+    return _RUNNERS[key]
 
 
 def run_episodes(task: str, indices: Sequence[int] = range(50), split: str = "test", seed: int = 0,

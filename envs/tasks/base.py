@@ -309,6 +309,8 @@ class Task:
     # ---- episodes
     def episode(self, split: str, seed: int, index) -> Episode:  # device (index may be traced)
         """The episode (task, split, seed, index); jit/vmap over ``index``."""
+        if split not in SPLITS:
+            raise ValueError(f"split: unknown split {split!r} (valid: {', '.join(SPLITS)})")
         if isinstance(index, (int, np.integer)) and not 0 <= index < SPLITS[split]:
             raise ValueError(f"index: {index} outside split {split!r} of {SPLITS[split]} episodes")
         key = episode_key(self.name, split, seed, index)

@@ -61,7 +61,7 @@ def shape_layout(key, shape):
     line = jnp.array([[0.0, -0.15], [0.0, 0.0], [0.0, 0.15], [0.0, 0.0]])
     s = 0.18
     tri = jnp.array([[-s * 0.433, -s / 2], [-s * 0.433, s / 2], [s * 0.433, 0.0], [0.0, 0.0]])
-    q = 0.08
+    q = 0.10
     square = jnp.array([[-q, -q], [-q, q], [q, q], [q, -q]])
     xy = jnp.stack([line, tri, square])[shape]
     ang = jax.random.uniform(k1, (), minval=-0.3, maxval=0.3)
@@ -99,7 +99,8 @@ def swap_plan(key, xy0, n_active, n_swaps):
         along = jnp.abs(rel @ (d / (jnp.linalg.norm(d) + 1e-9)))
         near = others & (along < jnp.linalg.norm(d) / 2 + 0.05)
         clearance = jnp.min(jnp.where(near, across, 1.0))
-        bow = jnp.clip(clearance - 0.075, 0.035, 0.08)
+        # pass between the others when there is room, else around them (|bow - c| >= 0.075)
+        bow = jnp.where(clearance - 0.075 >= 0.05, jnp.minimum(clearance - 0.075, 0.08), clearance + 0.08)
         on = s < n_swaps
         pos = jnp.where(on, pos.at[a].set(pb).at[b].set(pa), pos)
         pairs.append(jnp.stack([a, b]))

@@ -65,6 +65,7 @@ class Slot:
     since_done: jax.Array    # int32: steps since the executor finished without a boundary event
     ref_rgba: jax.Array      # f32[ngeom, 4] colours at enumeration (appearance events)
     n_fallback: jax.Array    # int32: boundaries confirmed by the executor fallback
+    pol: Any = None          # policy-specific state (None for the scripted executor)
 
 
 def planner_kwargs(cfg) -> Dict[str, Any]:
@@ -168,7 +169,30 @@ class TaskRunner:
         bnd = BD.boundary_init(self.bcfg, s.obs.grip, s.obs.tcp_pos)
         z = jnp.int32(0)
         return Slot(ep=ep, s=s, est=est, trk=trk, bnd=bnd, active=jnp.bool_(True),
-                    waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, ref_rgba=ref, n_fallback=z)
+                    waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, ref_rgba=ref, n_fallback=z,
+                    pol=self._policy_fresh(ep, s))
+
+    # ------------------------------------------------------------------ policy hooks
+    # The scripted executor is the default low-level policy. A learned policy (pi05) subclasses
+    # TaskRunner and overrides these; the demonstration robot is always the scripted executor.
+    def _policy_fresh(self, ep, s):
+        """Device: the policy's per-episode state for a new episode (None: the executor's ``est`` suffices)."""
+        return None
+
+    def _policy_act(self, sl: "Slot", est, demo_action):
+        """Device: the rollout action. Returns (action f32[8], executor state, policy state, step_done).
+        ``demo_action``/``est`` are the scripted executor's action and state after this step;
+        ``step_done``: the policy's own end-of-step signal (the executor's; a learned policy has none)."""
+        return demo_action, est, sl.pol, est.done
+
+    def _before_chunk(self, host) -> None:
+        """Host: called before every device chunk (a learned policy queries its action chunk here)."""
+
+    def _on_subgoal(self, i: int, sentence: str, host) -> None:
+        """Host: slot ``i`` was handed ``sentence`` ('' = empty subgoal)."""
+
+    def _on_fill(self, idx: Sequence[int], host) -> None:
+        """Host: new episodes entered slots ``idx``."""
 
     def _step(self, sl: Slot):
         env, ex, task = self.env, self.ex, self.task
@@ -183,7 +207,9 @@ class TaskRunner:
             demo_i = demo_i + take.astype(jnp.int32)
         else:
             count = jnp.int32(0)
-        action, est = ex.act(est, s, ep)
+        demo_action, est = ex.act(est, s, ep)
+        action, est, pol, step_done = self._policy_act(sl, est, demo_action)
+        action = jnp.where(in_demo, demo_action, action)
         s2 = env.step(ep, s, action)
         if task.has_demo:
             over = in_demo & (((demo_i >= count) & est.done & task.demo_finished(ep, s2.task, s2.obs))
@@ -194,11 +220,11 @@ class TaskRunner:
         trk = self.tracker.step(sl.trk, self._observe(s2, sl.ref_rgba))
         bnd, _ = BD.boundary_step(self.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
         rollout = ~in_demo
-        since = jnp.where(rollout & est.done & ~bnd.done, sl.since_done + 1, 0)
-        by_event = rollout & bnd.done & est.done
+        since = jnp.where(rollout & step_done & ~bnd.done, sl.since_done + 1, 0)
+        by_event = rollout & bnd.done & step_done
         by_fallback = rollout & (since >= EXEC_DONE_FALLBACK)
         boundary = by_event | by_fallback
-        new = sl.replace(s=s2, est=est, trk=trk, bnd=bnd, demo_i=demo_i, since_done=since,
+        new = sl.replace(s=s2, est=est, trk=trk, bnd=bnd, demo_i=demo_i, since_done=since, pol=pol,
                          waiting=over | boundary,
                          boundary_t=jnp.where(boundary, trk.t, sl.boundary_t),
                          n_fallback=sl.n_fallback + (by_fallback & ~by_event))
@@ -230,8 +256,10 @@ class TaskRunner:
         return slots.replace(active=slots.active & ~mask)
 
     # ------------------------------------------------------------------ host
-    def run(self, queue: Sequence[Tuple[int, int]], on_done: Callable[[Dict[str, Any]], None]) -> None:
-        """# host: run every (seed, index) in ``queue``; ``on_done(record)`` per finished episode."""
+    def run(self, queue: Sequence[Tuple[int, int]], on_done: Callable[[Dict[str, Any]], None],
+            should_stop: Optional[Callable[[], None]] = None) -> None:
+        """# host: run every (seed, index) in ``queue``; ``on_done(record)`` per finished episode.
+        ``should_stop()`` is called between chunks and may raise (KeyboardInterrupt) to stop there."""
         queue = list(queue)
         if not queue:
             return
@@ -242,6 +270,8 @@ class TaskRunner:
         qi = self._fill(host, queue, 0, list(range(B)))
         try:
             while any(h is not None for h in host):
+                if should_stop is not None:
+                    should_stop()
                 self._apply_ready(host)
                 st = jax.device_get((self.slots.active, self.slots.waiting, self.slots.s.task.status))
                 finished = [i for i in range(B) if host[i] is not None and
@@ -257,6 +287,7 @@ class TaskRunner:
                         self._wait_any(host)
                     continue
                 t_chunk = time.time()
+                self._before_chunk(host)
                 self.slots, rec = self._jit_chunk(self.slots)
                 self._collect_demo(host, rec)
                 if DEBUG:
@@ -268,13 +299,15 @@ class TaskRunner:
 
     # -- slots
     def _init_slots(self, B, first):
+        """Empty slots (zeros of the right shapes; ``_fill`` puts the episodes in), so ``_fresh``
+        compiles once, inside ``_refill``."""
         seeds = jnp.full((B,), first[0], jnp.int32)
         idx = jnp.full((B,), first[1], jnp.int32)
         eps = self._jit_episodes(seeds, idx)
         cands = jnp.zeros((B, self.scene.nobj), bool)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
-        slots = _jit(jax.vmap(self._fresh))(eps, cands, keys)
-        return slots.replace(active=jnp.zeros((B,), bool), waiting=jnp.zeros((B,), bool))
+        shapes = jax.eval_shape(jax.vmap(self._fresh), eps, cands, keys)
+        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
 
     def _fill(self, host, queue, qi, free) -> int:
         """# host: put the next queued episodes into the ``free`` slots; returns the new queue position."""
@@ -310,6 +343,7 @@ class TaskRunner:
                                letters=TR.SimTracker.letters(len(ts)), descriptions=[desc[o] for o in ts],
                                track_slots=ts, demo_rows={} if self.task.has_demo else None,
                                accounting=Accounting(), started=time.time())
+        self._on_fill(take, host)
         return qi + len(take)
 
     def _collect_demo(self, host, rec):
@@ -436,7 +470,7 @@ class TaskRunner:
     def _wait_any(self, host):
         futs = [h.pending for h in host if h is not None and h.pending is not None]
         if futs:
-            concurrent.futures.wait(futs, return_when=concurrent.futures.FIRST_COMPLETED, timeout=600)
+            concurrent.futures.wait(futs, return_when=concurrent.futures.FIRST_COMPLETED, timeout=1.0)
 
     def _apply_ready(self, host):
         """# host: apply every plan that has arrived: fill the first step from the live tracks."""
@@ -495,6 +529,7 @@ class TaskRunner:
                 h.decisions[-1].setdefault("subgoal", sentence)
             mask[i] = True
             events[i] = EVENTS.index(event)
+            self._on_subgoal(i, sentence, host)
         if stop.any():
             self.slots = self._jit_stop(self.slots, jnp.asarray(stop))
         if mask.any():
@@ -570,7 +605,7 @@ def _index_future(fut: concurrent.futures.Future, j: int) -> concurrent.futures.
 _RUNNERS: Dict[tuple, TaskRunner] = {}
 
 
-def run_task(task, cfg, planner, policy, queue, on_done, env=None) -> None:
+def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> None:
     """# host: run the (seed, index) episodes of ``queue`` for one task.
 
     Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
@@ -584,4 +619,4 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None) -> None:
         if env is None:
             _RUNNERS[key] = runner
     runner.planner, runner.policy, runner.B = planner, policy, B
-    runner.run(queue, on_done)
+    runner.run(queue, on_done, should_stop)

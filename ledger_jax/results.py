@@ -270,5 +270,8 @@ def write_all(out_dir: str, records: Sequence[Mapping[str, Any]], suites: Mappin
         atomic_write(os.path.join(out_dir, "table.md"), main_table(res, method))
         atomic_write(os.path.join(out_dir, "variance.md"), variance_table(res, method))
         if plot:
-            summary_plot(res, os.path.join(out_dir, "summary.png"), title=f"{method}: Avg {_pct(res['avg'])}%")
+            try:
+                summary_plot(res, os.path.join(out_dir, "summary.png"), title=f"{method}: Avg {_pct(res['avg'])}%")
+            except ImportError as e:  # matplotlib missing: the tables and JSON are still written
+                warnings.warn(f"summary.png not written ({e})")
     return res

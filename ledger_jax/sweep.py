@@ -14,6 +14,7 @@ import os
 import platform
 import signal
 import sys
+import threading
 import time
 from typing import Any, Dict, List, Optional, Sequence
 
@@ -106,9 +107,19 @@ class _Progress:
             self.bar.close()
 
 
-def _raise_interrupt(signum, frame):
-    """SIGTERM (kill) is handled like Ctrl-C: finished episodes are kept, files stay whole."""
-    raise KeyboardInterrupt
+_STOP = threading.Event()
+
+
+def _request_stop(signum, frame):
+    """SIGTERM / SIGINT: stop at the next chunk boundary (a safe point); finished episodes are kept
+    and the result files stay whole. A second signal does the same; nothing is raised from inside
+    arbitrary code (an exception raised in a signal handler can be swallowed by a GC callback)."""
+    _STOP.set()
+
+
+def _check_stop():
+    if _STOP.is_set():
+        raise KeyboardInterrupt
 
 
 def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
@@ -162,17 +173,21 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
         return R.write_all(cfg.out, records, suites, meta, method, plot=final)
 
     interrupted = False
-    prev = signal.signal(signal.SIGTERM, _raise_interrupt)
+    _STOP.clear()
+    main_thread = threading.current_thread() is threading.main_thread()
+    prev = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
     try:
         for t in task_names:
             if not pending[t]:
                 continue
-            H.run_task(envs.TASKS[t], cfg, planner, policy, pending[t], on_done)
+            H.run_task(envs.TASKS[t], cfg, planner, policy, pending[t], on_done, should_stop=_check_stop)
             flush()
+            _check_stop()
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, prev)
+        for sig, h in prev.items():
+            signal.signal(sig, h)
         bar.close()
         res = flush(final=True)
     if interrupted:

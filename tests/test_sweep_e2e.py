@@ -1,0 +1,125 @@
+"""End to end: ``ledger_jax.sweep`` on a real task (CPU physics), resume, interrupt, batch-size invariance.
+
+One demonstration task (VideoUnmask: demo -> transcript -> ledger planner -> scripted pick),
+a few episodes, so the whole file compiles each batch size once.
+"""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from ledger_jax import config as C
+from ledger_jax import results as R
+from ledger_jax import sweep
+
+TASK = "VideoUnmask"
+
+
+def _cfg(out, **kw):
+    base = dict(tasks=(TASK,), episodes=3, seeds=(7,), batch=2, backend="cpu", out=str(out))
+    base.update(kw)
+    return C.SweepConfig(**base)
+
+
+def _key(r):
+    return (r["seed"], r["index"], r["status"], r["reason"], r["steps"], r["demo_steps"],
+            tuple(d.get("subgoal") for d in r["decisions"]))
+
+
+@pytest.fixture(scope="module")
+def first_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "run"
+    res = sweep.run(_cfg(out), progress=False)
+    return out, res
+
+
+def test_outputs_are_consistent(first_run):
+    out, res = first_run
+    recs = R.read_episodes(str(out / "episodes.jsonl"))
+    assert len(recs) == 3 and sorted(r["index"] for r in recs) == [0, 1, 2]
+    on_disk = json.load(open(out / "results.json"))
+    t = on_disk["tasks"][TASK]
+    assert t["episodes"] == 3
+    assert t["success_rate"] == pytest.approx(sum(r["status"] == "success" for r in recs) / 3)
+    assert on_disk["suites"]["Permanence"] == pytest.approx(t["success_rate"])
+    assert on_disk["metadata"]["config"]["planner"] == "ledger"
+    for r in recs:
+        assert r["demo_steps"] > 0                      # the demonstration was played first
+        assert r["decisions"], "every episode starts with a decision"
+        d0 = r["decisions"][0]
+        assert len(d0["prompt_sha"]) == 16 and d0["status"] == "ok"
+        # The ledger planner grounds a container pick at a live <y, x>.
+        assert d0["subgoal"].startswith("pick up the container at <")
+    for f in ("table.md", "variance.md", "summary.png"):
+        assert os.path.getsize(out / f) > 0
+    assert "Video Umsk" in open(out / "table.md").read()
+
+
+def test_resume_runs_only_missing_episodes(first_run):
+    out, _ = first_run
+    before = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(out / "episodes.jsonl"))}
+    lines_before = open(out / "episodes.jsonl").read().count("\n")
+    with pytest.raises(C.ConfigError, match="--resume"):
+        sweep.run(_cfg(out, episodes=4), progress=False)
+    sweep.run(_cfg(out, episodes=4, resume=True), progress=False)
+    recs = R.read_episodes(str(out / "episodes.jsonl"))
+    assert open(out / "episodes.jsonl").read().count("\n") == lines_before + 1
+    after = {(r["seed"], r["index"]): _key(r) for r in recs}
+    assert set(after) == set(before) | {(7, 3)}
+    for k, v in before.items():
+        assert after[k] == v
+    assert json.load(open(out / "results.json"))["tasks"][TASK]["episodes"] == 4
+
+
+def test_results_do_not_depend_on_batch_size(first_run, tmp_path):
+    out, _ = first_run
+    ref = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(out / "episodes.jsonl"))
+           if r["index"] < 3}
+    sweep.run(_cfg(tmp_path / "b3", batch=3), progress=False)
+    got = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / "b3" / "episodes.jsonl"))}
+    assert got == ref
+
+
+def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):
+    out = tmp_path / "killed"
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    cmd = [sys.executable, "-m", "ledger_jax.sweep", "--tasks", TASK, "--episodes", "4", "--batch", "1",
+           "--backend", "cpu", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    ep = out / "episodes.jsonl"
+    deadline = time.time() + 900
+    while time.time() < deadline and proc.poll() is None:
+        if ep.exists() and ep.read_text().count("\n") >= 1:
+            break
+        time.sleep(1)
+    assert proc.poll() is None, proc.stdout.read().decode()[-2000:]
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=300)
+    log = proc.stdout.read().decode()
+    assert proc.returncode == 130, log[-2000:]
+    assert "interrupted" in log
+    recs = R.read_episodes(str(ep))
+    assert 1 <= len(recs) < 4
+    res = json.load(open(out / "results.json"))            # whole, parseable, and matches the log
+    assert res["tasks"][TASK]["episodes"] == len(recs)
+    # Resume finishes the rest without redoing what was kept.
+    kept = {(r["seed"], r["index"]) for r in recs}
+    sweep.run(_cfg(out, episodes=4, batch=1, resume=True), progress=False)
+    recs2 = R.read_episodes(str(ep))
+    assert sorted(r["index"] for r in recs2) == [0, 1, 2, 3]
+    assert kept <= {(r["seed"], r["index"]) for r in recs2}
+
+
+def test_bad_inputs_are_named():
+    with pytest.raises(C.ConfigError, match=r"unknown task 'VideoUnmsk'.*did you mean 'VideoUnmask'"):
+        sweep.run(_cfg("/tmp/never", tasks=("VideoUnmsk",)), progress=False)
+    with pytest.raises(C.ConfigError, match=r"planner.*unknown planner 'ledgr'"):
+        sweep.run(_cfg("/tmp/never", planner="ledgr"), progress=False)
+    with pytest.raises(C.ConfigError, match=r"policy.*unknown policy 'scripte'"):
+        sweep.run(_cfg("/tmp/never", policy="scripte"), progress=False)
+    with pytest.raises(SystemExit):  # argparse names the flag
+        sweep.main(["--episodes", "zero"])

@@ -605,6 +605,14 @@ def _index_future(fut: concurrent.futures.Future, j: int) -> concurrent.futures.
 _RUNNERS: Dict[tuple, TaskRunner] = {}
 
 
+def runner_class(policy_name: str):
+    """The TaskRunner subclass that drives ``policy_name`` (learned policies live in their own module)."""
+    if policy_name == "pi05":
+        from ledger_jax.harness_pi05 import Pi05Runner
+        return Pi05Runner
+    return TaskRunner
+
+
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> None:
     """# host: run the (seed, index) episodes of ``queue`` for one task.
 
@@ -613,9 +621,10 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     queue = list(queue)
     B = min(cfg.batch, len(queue)) if queue else cfg.batch
     key = (task.name, cfg.backend, B, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
+    key = key + (cfg.policy, cfg.checkpoint)
     runner = _RUNNERS.get(key) if env is None else None
     if runner is None:
-        runner = TaskRunner(task, dataclasses.replace(cfg, batch=B), planner, policy, env=env)
+        runner = runner_class(cfg.policy)(task, dataclasses.replace(cfg, batch=B), planner, policy, env=env)
         if env is None:
             _RUNNERS[key] = runner
     runner.planner, runner.policy, runner.B = planner, policy, B

@@ -109,11 +109,12 @@ class _Blocked:
         """The scan in block layout [L, C, M, nb]."""
         return self.op(self.inner, self.excl[None])
 
-    def at(self, t):
-        """Values at frames t int32[M, K] -> [C, M, K]."""
+    def at(self, t, channels=slice(None)):
+        """Values at frames t int32[M, K] -> [C, M, K] (only ``channels`` of C)."""
         l, b = t % self.L, t // self.L
         m = jnp.arange(t.shape[0])[:, None]
-        return self.op(self.inner[l, :, m, b].transpose(2, 0, 1), self.excl[:, m, b])
+        inner, excl = self.inner[:, channels], self.excl[channels]
+        return self.op(inner[l, :, m, b].transpose(2, 0, 1), excl[:, m, b])
 
 
 def _intervals(p, v, still_px, min_len, R) -> Intervals:
@@ -133,22 +134,22 @@ def _intervals(p, v, still_px, min_len, R) -> Intervals:
     qp = jnp.where(v[..., None], _quantise(p), 0)                                        # [M, T, 2]
     qp_blk = _to_blocks(jnp.moveaxis(qp, -1, 0), L, 0)                                   # [L, 2, M, nb]
     sums = _Blocked(jnp.concatenate([q_end.astype(jnp.int32), qp_blk], axis=1), jnp.add, 0)
-    count = sums.at(jnp.full((M, 1), T - 1, jnp.int32))[0, :, 0]
+    count = sums.at(jnp.full((M, 1), T - 1, jnp.int32), slice(0, 1))[0, :, 0]
     # slot r ends at the first frame where the count reaches r + 1 (binary search over time)
     slots = jnp.arange(R, dtype=jnp.int32)
     lo = jnp.zeros((M, R), jnp.int32)
     hi = jnp.full((M, R), T, jnp.int32)
     for _ in range(max(1, int(T).bit_length())):
         mid = (lo + hi) // 2
-        c = sums.at(jnp.minimum(mid, T - 1))[0]
+        c = sums.at(jnp.minimum(mid, T - 1), slice(0, 1))[0]
         go_right = c < slots[None] + 1
         lo = jnp.where(go_right & (lo < hi), mid + 1, lo)
         hi = jnp.where(go_right | (lo >= hi), hi, mid)
     e = jnp.minimum(lo, T - 1)
     used = slots[None] < count[:, None]
     s = jnp.maximum(rs.at(e)[0], 0)
-    upto = sums.at(e)[1:]                                                    # [2, M, R] sums of frames <= e
-    before = jnp.where(s > 0, sums.at(jnp.maximum(s - 1, 0))[1:], 0)
+    upto = sums.at(e, slice(1, 3))                                           # [2, M, R] sums of frames <= e
+    before = jnp.where(s > 0, sums.at(jnp.maximum(s - 1, 0), slice(1, 3)), 0)
     total = jnp.moveaxis(upto - before, 0, -1)                               # [M, R, 2]
     n = (e - s + 1).astype(jnp.float32)
     mean = total.astype(jnp.float32) / (n[..., None] * QUANT)

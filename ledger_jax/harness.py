@@ -132,6 +132,11 @@ class _Episode:
 class TaskRunner:
     """Runs episodes of one task through the closed loop (device chunks + host decisions)."""
 
+    # Confirm a boundary EXEC_DONE_FALLBACK steps after ``step_done`` when the awaited event never
+    # fired (the scripted executor's safety net). A learned policy has no step_done of its own
+    # (it returns True), so it turns this off: its boundaries come from proprioception alone.
+    exec_fallback = True
+
     def __init__(self, task, cfg, planner, policy, env=None):
         import envs
         from policies.scripted import Executor
@@ -222,7 +227,7 @@ class TaskRunner:
         rollout = ~in_demo
         since = jnp.where(rollout & step_done & ~bnd.done, sl.since_done + 1, 0)
         by_event = rollout & bnd.done & step_done
-        by_fallback = rollout & (since >= EXEC_DONE_FALLBACK)
+        by_fallback = rollout & (since >= EXEC_DONE_FALLBACK) & self.exec_fallback
         boundary = by_event | by_fallback
         new = sl.replace(s=s2, est=est, trk=trk, bnd=bnd, demo_i=demo_i, since_done=since, pol=pol,
                          waiting=over | boundary,

@@ -5,7 +5,6 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import cv2
 import jax
-import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest

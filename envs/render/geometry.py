@@ -10,6 +10,7 @@ start on a surface).
 """
 from __future__ import annotations
 
+import jax.lax as lax
 import jax.numpy as jnp
 import numpy as np
 
@@ -195,7 +196,6 @@ def mtv(rot, v):
 
 def min_and_argmin(t):
     """(min, argmin) over the last axis in one variadic reduce (fusable with its producer)."""
-    import jax.lax as lax
     idx = lax.broadcasted_iota(jnp.int32, t.shape, t.ndim - 1)
 
     def pick(a, b):

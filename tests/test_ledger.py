@@ -41,7 +41,8 @@ def ref_placements(rests, near):
             if i == j:
                 continue
             for r, (_, ej, mj) in enumerate(rests[j]):
-                if r >= 1 and any(np.hypot(*(mj - mi)) < near and si <= ej for si, _, mi in rests[i]):
+                then = [mi for si, _, mi in rests[i] if si <= ej]      # where i was when r ended
+                if r >= 1 and then and np.hypot(*(mj - then[-1])) < near:
                     c[j, i] += 1
     return c
 
@@ -180,12 +181,24 @@ def test_placements_place_order_scenario():
     counts = np.asarray(_counts(iv, 5.0))
     np.testing.assert_array_equal(counts, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 5.0))
     assert counts[0, 1] == 2 and counts[0, 3] == 1 and counts[0, 2] == 0
-    ref = iv.mean[:, 0]
     cand = jnp.array([False, True, True, True])
-    cube_iv = jax.tree_util.tree_map(lambda a: a[0], iv)
     nth = jax.jit(jax.vmap(nth_target, in_axes=(None, None, None, None, 0)))
-    got = nth(cube_iv, ref, cand, 5.0, jnp.array([0, 1, 2, 3, -1, -2, -4]))
+    got = nth(iv, 0, cand, 5.0, jnp.array([0, 1, 2, 3, -1, -2, -4]))
     assert np.asarray(got).tolist() == [1, 3, 1, -1, 1, 3, -1]
+
+
+def test_targets_swapped_later_keep_their_place():
+    """Targets 1 and 2 swap places at t=50: a rest before the swap is on target 1's old
+    place, a rest after it on the same image spot belongs to target 2."""
+    p1, p2 = (50.0, 50.0), (100.0, 50.0)
+    cube = [(0, 9, (20.0, 80.0)), (20, 29, (51.0, 50.0)), (60, 69, (51.0, 50.0))]
+    rests = [cube, [(0, 40, p1), (55, 99, p2)], [(0, 40, p2), (55, 99, p1)]]
+    iv = _ivs(rests)
+    counts = np.asarray(_counts(iv, 5.0))
+    assert counts[0, 1] == 1 and counts[0, 2] == 1
+    np.testing.assert_array_equal(counts, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 5.0))
+    nth = jax.jit(jax.vmap(nth_target, in_axes=(None, None, None, None, 0)))
+    assert np.asarray(nth(iv, 0, jnp.array([False, True, True]), 5.0, jnp.array([0, 1, -1]))).tolist() == [1, 2, 2]
 
 
 @settings(max_examples=25, deadline=None)

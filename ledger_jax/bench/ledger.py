@@ -70,11 +70,9 @@ def ledger_work(positions, valid, max_intervals):
 
     def per_episode(iv_e, pos_now, cov):
         counts = Q.placement_counts(iv_e, NEAR_PX)
-        ref = Q.target_positions(iv_e)
         cand = iv_e.count > 0
-        tgt = jax.vmap(lambda j: jnp.stack([
-            Q.nth_target(jax.tree_util.tree_map(lambda a: a[j], iv_e), ref, cand & (jnp.arange(cand.shape[0]) != j),
-                         NEAR_PX, n) for n in (0, -1)]))(jnp.arange(cand.shape[0]))
+        tgt = jax.vmap(lambda j: jnp.stack([Q.nth_target(iv_e, j, cand, NEAR_PX, n) for n in (0, -1)]))(
+            jnp.arange(cand.shape[0]))
         return counts, Q.covered_by(cov, pos_now, NEAR_PX), tgt
 
     pos_now = positions[..., -1, :]
@@ -109,22 +107,24 @@ def numpy_loop(positions, valid, max_intervals):
                 if t < T and v[t] and not linked:
                     s = t
             rests.append(rs[:max_intervals])
+        def where_then(i, ej):                   # i's latest rest that began by ej
+            before = [mi for si, _, mi in rests[i] if si <= ej]
+            return before[-1] if before else None
+
         counts = np.zeros((N, N), int)
-        for j in range(N):
-            for i in range(N):
-                if i != j:
-                    for r, (_, ej, mj) in enumerate(rests[j]):
-                        if r >= 1 and any(np.hypot(*(mj - mi)) < NEAR_PX and si <= ej for si, _, mi in rests[i]):
-                            counts[j, i] += 1
         tg = np.full((N, 2), -1)
         for j in range(N):
             hits = []
-            for (_, _, mj) in rests[j]:
+            for r, (_, ej, mj) in enumerate(rests[j]):
                 best, bd = -1, np.inf
                 for i in range(N):
-                    if i != j and rests[i]:
-                        d = np.hypot(*(mj - rests[i][0][2]))
-                        if d < NEAR_PX and d < bd:
+                    w = where_then(i, ej) if i != j else None
+                    if w is None:
+                        continue
+                    d = np.hypot(*(mj - w))
+                    if d < NEAR_PX:
+                        counts[j, i] += r >= 1
+                        if d < bd:
                             best, bd = i, d
                 if best >= 0:
                     hits.append(best)

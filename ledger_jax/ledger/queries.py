@@ -7,14 +7,17 @@ with an object axis N in front (``iv.start`` int32[N, R]); batch with ``vmap``.
 Definitions (the paper's, made precise here):
 - A rest of j *follows a placement* when it is not j's first rest: j moved (or was
   lost) and came to rest again.
+- Where i was when rest r of j ended: the mean of i's latest rest that began no later
+  than r ends (targets that are swapped later, or hidden under the object placed on
+  them, keep the right place).
 - Rest r of j is *placed onto* i (i != j) when it follows a placement and its mean is
-  co-located with the mean of some rest of i that began no later than r ends.
+  co-located with where i was when r ended.
 - The number of placements of j onto i is the number of such rests.
 - i is *currently covered by* k (k != i) when ``covered_since[i]`` is set (>= 0) and
   the current positions of i and k are co-located.
-- The target of a rest is the co-located candidate (a mask over objects) whose
-  reference position is nearest, or -1; the n-th target an object rested on counts
-  only rests that have a target (n = 0 first, n = -1 last).
+- The target of a rest of j is the candidate i != j (a mask over objects) that is
+  co-located with it, by the same rule, nearest first, or -1; the n-th target an object
+  rested on counts only rests that have a target (n = 0 first, n = -1 last).
 """
 from __future__ import annotations
 
@@ -31,15 +34,21 @@ def colocated(p, q, near_px) -> jax.Array:
     return jnp.sum(jnp.square(p - q), axis=-1) < jnp.square(jnp.asarray(near_px, jnp.float32))
 
 
+def _where_then(iv: Intervals, i, end_j):
+    """(mean float[Rj, 2], ok bool[Rj]): i's latest rest that began no later than each end."""
+    si, mi = iv.start[i], iv.mean[i]
+    began = (si[None, :] >= 0) & (si[None, :] <= end_j[:, None])               # [Rj, Ri]
+    k = jnp.sum(began, axis=1) - 1                                               # rests are ordered by start
+    return mi[jnp.maximum(k, 0)], k >= 0
+
+
 def placement_rests(iv: Intervals, j, i, near_px) -> jax.Array:
     """bool[R]: which rests of object j are placements onto object i."""
     sj, ej, mj = iv.start[j], iv.end[j], iv.mean[j]
-    si, mi = iv.start[i], iv.mean[i]
     R = sj.shape[-1]
     follows = (sj >= 0) & (jnp.arange(R) >= 1)
-    near = colocated(mj[:, None, :], mi[None, :, :], near_px)                 # [Rj, Ri]
-    began = (si[None, :] >= 0) & (si[None, :] <= ej[:, None])
-    return follows & jnp.any(near & began, axis=1) & (jnp.asarray(i) != jnp.asarray(j))
+    where, ok = _where_then(iv, i, ej)
+    return follows & ok & colocated(mj, where, near_px) & (jnp.asarray(i) != jnp.asarray(j))
 
 
 def placement_counts(iv: Intervals, near_px) -> jax.Array:
@@ -70,20 +79,23 @@ def covered_by(covered_since, position, near_px) -> jax.Array:
     return (covered_since[:, None] >= 0) & near & ~jnp.eye(N, dtype=bool)
 
 
-def rest_targets(iv_j: Intervals, ref_pos, candidates, near_px) -> jax.Array:
-    """int32[R]: for each rest of one object (iv_j fields [R]), the nearest co-located
-    candidate index (``candidates`` bool[M] over ``ref_pos`` float[M, 2]), or -1."""
-    d2 = jnp.sum(jnp.square(iv_j.mean[:, None, :] - ref_pos[None, :, :]), axis=-1)     # [R, M]
-    ok = colocated(iv_j.mean[:, None, :], ref_pos[None, :, :], near_px) & candidates[None, :]
-    ok = ok & (iv_j.start >= 0)[:, None]
-    best = jnp.argmin(jnp.where(ok, d2, jnp.inf), axis=1).astype(jnp.int32)
-    return jnp.where(jnp.any(ok, axis=1), best, -1)
+def rest_targets(iv: Intervals, j, candidates, near_px) -> jax.Array:
+    """int32[R]: for each rest of object j, the nearest co-located candidate object
+    (``candidates`` bool[N]; where it was when the rest ended), or -1."""
+    N = iv.start.shape[0]
+    ej, mj = iv.end[j], iv.mean[j]
+    where, ok = jax.vmap(lambda i: _where_then(iv, i, ej))(jnp.arange(N))       # [N, R, 2], [N, R]
+    d2 = jnp.sum(jnp.square(mj[None] - where), axis=-1)                          # [N, R]
+    hit = ok & colocated(mj[None], where, near_px) & (candidates & (jnp.arange(N) != j))[:, None]
+    hit = hit & (iv.start[j] >= 0)[None]
+    best = jnp.argmin(jnp.where(hit, d2, jnp.inf), axis=0).astype(jnp.int32)
+    return jnp.where(jnp.any(hit, axis=0), best, -1)
 
 
-def nth_target(iv_j: Intervals, ref_pos, candidates, near_px, n) -> jax.Array:
-    """int32: the n-th target (0 first, 1 second, ..., -1 last, -2 second to last) one
-    object rested on, or -1 when it rested on fewer targets."""
-    tgt = rest_targets(iv_j, ref_pos, candidates, near_px)
+def nth_target(iv: Intervals, j, candidates, near_px, n) -> jax.Array:
+    """int32: the n-th target (0 first, 1 second, ..., -1 last, -2 second to last) object
+    j rested on, or -1 when it rested on fewer targets."""
+    tgt = rest_targets(iv, j, candidates, near_px)
     has = tgt >= 0
     k = jnp.cumsum(has) - 1                                                  # rank among rests with a target
     total = jnp.sum(has)
@@ -93,15 +105,9 @@ def nth_target(iv_j: Intervals, ref_pos, candidates, near_px, n) -> jax.Array:
     return jnp.where(jnp.any(hit) & (want >= 0), jnp.sum(jnp.where(hit, tgt, 0)), -1).astype(jnp.int32)
 
 
-def first_target(iv_j, ref_pos, candidates, near_px):
-    return nth_target(iv_j, ref_pos, candidates, near_px, 0)
+def first_target(iv, j, candidates, near_px):
+    return nth_target(iv, j, candidates, near_px, 0)
 
 
-def last_target(iv_j, ref_pos, candidates, near_px):
-    return nth_target(iv_j, ref_pos, candidates, near_px, -1)
-
-
-def target_positions(iv: Intervals) -> jax.Array:
-    """float[N, 2]: each object's reference position for :func:`rest_targets` (its first
-    rest's mean; targets are fixed objects)."""
-    return iv.mean[:, 0, :]
+def last_target(iv, j, candidates, near_px):
+    return nth_target(iv, j, candidates, near_px, -1)

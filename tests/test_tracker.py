@@ -217,3 +217,20 @@ def test_segmentation_adapter():
     obs = masks_to_obs(f.step(None), ref_area=np.array([8, 8]))
     np.testing.assert_allclose(np.asarray(obs.xy[0]), [5.5, 2.5])
     np.testing.assert_allclose(np.asarray(obs.frac), [1.0, 0.0])
+
+
+def test_appearance_flags_from_colours():
+    from types import SimpleNamespace
+    from ledger_jax.ledger.tracker import appearance_flags
+    # 3 objects: geoms 0-1 (object 0 with a hidden patch geom 1), 2 (object 1), 3 (object 2), 4 table
+    scene = SimpleNamespace(obj_geoms=(np.array([0, 1]), np.array([2]), np.array([3])),
+                            mj_model=SimpleNamespace(ngeom=5))
+    ref = np.array([[1, 0, 0, 1], [1, 1, 1, 0], [0, 1, 0, 1], [0, 0, 1, 1], [.5, .5, .5, 1]], np.float32)
+    now = ref.copy()
+    now[1, 3] = 1.0                       # object 0's patch appears
+    now[3, :3] = [1, 1, 0]                # object 2 recoloured
+    now[4, :3] = 0                        # the table changes: nobody's business
+    xy = np.array([[10, 10], [50, 50], [90, 90]], np.float32)
+    f = np.asarray(appearance_flags(scene, xy, now, ref, np.array([[51.0, 49.0]]), np.array([True])))
+    np.testing.assert_array_equal(f, [[True, False], [True, False], [False, True]])
+    np.testing.assert_array_equal(np.asarray(appearance_flags(scene, xy, ref, ref)), np.zeros((3, 2), bool))

@@ -118,8 +118,10 @@ def observe(renderer, scene, xpos, xquat, geom_rgba, ref_rgba, camera="front", h
     """Build a :class:`TrackObs` from one world's body poses (device, single world).
 
     recoloured: an object's own geoms' mean rgb differs from ``ref_rgba`` (its colours at
-    enumeration) by more than 0.1; highlighted: a highlight patch (``highlight_xy``
-    float[H, 2] image positions, ``highlight_on`` bool[H]) is co-located with the object."""
+    enumeration) by more than 0.1; highlighted: one of its own geoms that was transparent
+    at enumeration is drawn now (a patch attached to it), or a separate highlight patch
+    (``highlight_xy`` float[H, 2] image positions, ``highlight_on`` bool[H]) is co-located
+    with the object."""
     from envs.tasks.geometry import quat_to_mat
     body = jnp.asarray(scene.obj_body)
     centre = xpos[body] + jnp.einsum("nij,nj->ni", quat_to_mat(xquat[body]), jnp.asarray(object_centres_local(scene)))
@@ -136,14 +138,16 @@ def appearance_flags(scene, xy, geom_rgba, ref_rgba, highlight_xy=None, highligh
     for i, g in enumerate(scene.obj_geoms):
         owner[g] = i
     owner = jnp.asarray(owner)
-    d = jnp.abs(jnp.asarray(geom_rgba)[:, :3] - jnp.asarray(ref_rgba)[:, :3]).max(-1)
-    n = jax.ops.segment_sum(jnp.ones_like(d), owner, nobj + 1)[:nobj]
+    rgba, ref = jnp.asarray(geom_rgba), jnp.asarray(ref_rgba)
+    drawn = (ref[:, 3] > 0).astype(jnp.float32)                     # geoms visible at enumeration
+    d = jnp.abs(rgba[:, :3] - ref[:, :3]).max(-1) * drawn
+    n = jax.ops.segment_sum(drawn, owner, nobj + 1)[:nobj]
     recol = jax.ops.segment_sum(d, owner, nobj + 1)[:nobj] / jnp.maximum(n, 1) > 0.1
-    if highlight_xy is None:
-        high = jnp.zeros(nobj, bool)
-    else:
+    appeared = ((ref[:, 3] == 0) & (rgba[:, 3] > 0)).astype(jnp.float32)
+    high = jax.ops.segment_sum(appeared, owner, nobj + 1)[:nobj] > 0
+    if highlight_xy is not None:
         near = jnp.sum(jnp.square(xy[:, None] - highlight_xy[None]), -1) < near_px ** 2
-        high = jnp.any(near & jnp.asarray(highlight_on)[None], axis=1)
+        high = high | jnp.any(near & jnp.asarray(highlight_on)[None], axis=1)
     return jnp.stack([high, recol], -1)
 
 

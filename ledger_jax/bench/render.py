@@ -93,7 +93,10 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
 
     import jax
+    from envs.physics import enable_compilation_cache
     from envs.render import Renderer
+
+    enable_compilation_cache()
 
     if args.backend == "cpu":
         device = jax.devices("cpu")[0]

@@ -28,6 +28,11 @@ def _scripted(checkpoint=None, **opts) -> PolicySpec:
 
 
 def _pi05(checkpoint=None, **opts) -> PolicySpec:
+    """Loads the weights now (``policies.pi05_spec``), so a bad checkpoint fails before any episode;
+    the loaded ``Pi05Policy`` travels in ``options["model"]``."""
+    from policies import pi05_spec
+    if "model" not in opts:
+        opts["model"] = pi05_spec.load(checkpoint)
     return PolicySpec("pi05", checkpoint, opts)
 
 

@@ -53,6 +53,7 @@ GRID_STEP = 0.1          # metres per "move {direction}" (the pattern grid)
 SNAP_R = 0.035
 PEG_GRASP_OFF = 0.03     # grasp point from the peg centre towards the named end
 INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
+CARRY_V = 0.22           # m/s while swinging a held cube (fast stops shake it loose)
 ROT_RATE = 0.10          # rad per control step of commanded hand yaw
 BASE_XY = np.array([-0.615, 0.0], np.float32)
 
@@ -129,7 +130,7 @@ def _held_geometry(est, obs):
 def _move_top(ex, est, obs):
     t = _slot_xy(est, obs, 0)
     if ex.scene.has_gripper:
-        return _wp([(_xyz(t, HOVER_Z), est.grip_cmd, 3, 0.01, VMAX)], est.aux[0])
+        return _wp([(_xyz(t, HOVER_Z), est.grip_cmd, 3, 0.01, CARRY_V)], est.aux[0])
     a = est.anchor
     return _wp([(_xyz(a[:2], jnp.maximum(a[2], SAFE_Z)), 1.0, 0, 0.015, VMAX),
                 (_xyz(t, SAFE_Z), 1.0, 0, 0.012, VMAX),
@@ -304,8 +305,20 @@ def _peg_pick(ex, est, obs):
     ], yaw)
 
 
+def _latched(ex, est, obs):
+    """``est`` with a valid grasp latch. The executor latches the grasp point (``anchor``) and
+    yaw (``aux[0]``) when phase 1 completes, but not when phase 1 ends by its timeout (the
+    fingers stopped on something); then the latch still holds the step-start values and the
+    pick would close and lift at the wrong place. Re-latch to the live grasp point."""
+    s = jnp.maximum(est.slot[0], 0)
+    live = obs.obj_pos[s] + jnp.array([0.0, 0.0, 1.0]) * jnp.asarray(ex.grasp_z)[s]
+    bad = (est.phase >= 2) & (jnp.linalg.norm(est.anchor - live) > 0.05)
+    yaw = scripted._grasp_yaw(obs.obj_quat[s])
+    return est.replace(anchor=jnp.where(bad, live, est.anchor), aux=est.aux.at[0].set(jnp.where(bad, yaw, est.aux[0])))
+
+
 def _pick(ex, est, obs):
-    return _select(est.cur.tid == TID_PEG_PICK, _peg_pick(ex, est, obs), _CORE_PICK(ex, est, obs))
+    return _select(est.cur.tid == TID_PEG_PICK, _peg_pick(ex, est, obs), _CORE_PICK(ex, _latched(ex, est, obs), obs))
 
 
 BIN_SPOT = 0.03

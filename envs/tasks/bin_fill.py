@@ -4,9 +4,12 @@ Scene (capacities): 12 cubes, 1 bin (board 0.2 m square with a 0.12 m square hol
 high), 1 button. Easy: 1 colour, 4-6 cubes, put 1-3; medium: 2 colours, 8-10 cubes, put
 2-4; hard: 3 colours, 10-12 cubes, put 3-5. Cube i has colour ``i mod n_colours`` of the
 episode's colours; the n_put cubes to put are spread at random over the colours (never more
-of a colour than the scene holds). Layout: the bin centre at x in [-0.14, -0.06], |y| <=
-0.06; the button >= 16 cm from the bin; cubes >= 7 cm apart, >= 14 cm from the bin centre
-and >= 8 cm from the button; cube yaw +-0.6 rad.
+of a colour than the scene holds). Layout: the bin centre at x in [-0.10, -0.04], y = +-0.17
+(the robot's left or right edge of the workspace, so the board takes little of the table);
+x >= -0.21 for everything else; the button >= 17.5 cm from the bin; cubes >= 8.2 cm apart
+(the open fingers reach 5.4 cm from the grasp centre and must not land on a neighbour),
+>= 17.5 cm from the bin centre (nor on the board's frame) and >= 10 cm from the button;
+cube yaw +-0.6 rad.
 
 Dynamic cubes (live event, half of the episodes): up to 3 cubes lift 6 cm (PD wrench with
 attitude hold, 8 ticks up, 6 held) and are then dropped (wrench off), every 90 ticks with a
@@ -43,6 +46,9 @@ MAX_PUT = 5
 PICK = "pick up the {idx} {color} cube at <>"
 PUT_BIN = "put it into the bin at <>"
 PRESS_STOP = "press the button at <> to stop"
+BIN_Y = 0.17            # the bin sits at the robot's left or right edge of the workspace
+BIN_CLEAR = 0.175       # cube centres this far from the bin centre: open fingers (5.4 cm) clear its frame
+CUBE_GAP = 0.082        # cube spacing: open fingers do not land on a neighbour
 DYN_PERIOD, DYN_RISE, DYN_HOLD, DYN_H, DYN_CLEAR = 90, 8, 6, 0.06, 0.12
 
 
@@ -69,11 +75,13 @@ class BinFill(Task):
             ok = (target < avail) & (jnp.arange(MAX_COLORS) < n_colors)
             c = jax.random.categorical(jax.random.fold_in(ks[3], u), jnp.where(ok, 0.0, -jnp.inf))
             target = jnp.where(u < n_put, target.at[c].add(1), target)
-        bxy = jax.random.uniform(ks[4], (2,), minval=jnp.array([-0.14, -0.06]), maxval=jnp.array([-0.06, 0.06]))
-        lo_ws, hi_ws = (base.WORKSPACE_X[0], base.WORKSPACE_Y[0]), (base.WORKSPACE_X[1], base.WORKSPACE_Y[1])
-        btn = perceptual.sample_layout(ks[5], 1, lo_ws, hi_ws, 0.0, bxy[None], jnp.array([0.16]))
-        cxy = perceptual.sample_layout(ks[6], N_CUBES, lo_ws, hi_ws, 0.07,
-                                       jnp.stack([bxy, btn[0]]), jnp.array([0.14, 0.08]))
+        kb1, kb2 = jax.random.split(ks[4])
+        bxy = jnp.stack([jax.random.uniform(kb1, (), minval=-0.10, maxval=-0.04),
+                         jnp.where(jax.random.bernoulli(kb2), 1.0, -1.0) * BIN_Y])
+        lo_ws, hi_ws = (-0.21, base.WORKSPACE_Y[0]), (base.WORKSPACE_X[1], base.WORKSPACE_Y[1])
+        btn = perceptual.sample_layout(ks[5], 1, lo_ws, hi_ws, 0.0, bxy[None], jnp.array([BIN_CLEAR]))
+        cxy = perceptual.sample_layout(ks[6], N_CUBES, lo_ws, hi_ws, CUBE_GAP, jnp.stack([bxy, btn[0]]),
+                                       jnp.array([BIN_CLEAR, 0.10]), candidates=256)
         nobj = scene.nobj
         pos = jnp.zeros((nobj, 3)).at[bin_].set(perceptual.with_z(bxy, 0.0))
         pos = pos.at[button].set(perceptual.with_z(btn[0], 0.0)).at[cubes].set(perceptual.with_z(cxy, 0.02))
@@ -146,7 +154,7 @@ class BinFill(Task):
         cand = (ep.p["cube_col"] == c) & ep.obj_active[cubes] & ~self.in_bin(ep, obs)
         d = jnp.linalg.norm(obs.obj_pos[cubes, :2] - obs.obj_pos[bin_, :2], axis=-1)
         pick = cubes[0] + jnp.argmin(jnp.where(cand, d, jnp.inf))
-        held = jnp.any(obs.grasped[cubes])
+        held = jnp.any(jax.vmap(lambda c: perceptual.holding(obs, c))(jnp.asarray(cubes)))
         subs = [sg.by_template(PICK, obj=(pick, -1), idx=jnp.minimum(cnt[c], 11), color=ep.p["colors"][c]),
                 sg.by_template(PUT_BIN, obj=(bin_, -1)),
                 sg.by_template(PRESS_STOP, obj=(button, -1)),

@@ -43,7 +43,7 @@ CUBE_PALETTE = np.array([colour_index(c) for c in ("red", "green", "blue", "yell
 
 
 def sample_layout(key, n: int, lo: Sequence[float], hi: Sequence[float], min_dist,
-                  fixed_xy=None, fixed_clear=None):
+                  fixed_xy=None, fixed_clear=None, candidates: int = CANDIDATES):
     """Positions xy [n, 2] inside the box lo..hi, pairwise >= ``min_dist`` apart (scalar or
     [n]: the clearance of each new object) and clear of ``fixed_xy`` [k, 2] by ``fixed_clear``
     [k]. Falls back to the best candidate when none clears (rare; still deterministic)."""
@@ -58,7 +58,7 @@ def sample_layout(key, n: int, lo: Sequence[float], hi: Sequence[float], min_dis
     fixed_clear = jnp.asarray(fixed_clear, jnp.float32)
     keys = jax.random.split(key, n)
     for i in range(n):
-        cand = jax.random.uniform(keys[i], (CANDIDATES, 2), minval=lo, maxval=hi)
+        cand = jax.random.uniform(keys[i], (candidates, 2), minval=lo, maxval=hi)
         d_obj = jnp.linalg.norm(cand[:, None] - placed[None], axis=-1) - md[i]            # [C, n]
         d_fix = jnp.linalg.norm(cand[:, None] - fixed_xy[None], axis=-1) - fixed_clear[None]
         slack = jnp.minimum(jnp.min(d_obj, axis=1, initial=1e3), jnp.min(d_fix, axis=1, initial=1e3))
@@ -83,6 +83,13 @@ def any_other_picked(obs: base.Obs, mask, exclude):
     nobj = mask.shape[0]
     other = mask & (jnp.arange(nobj) != exclude)
     return jnp.any(other & obs.grasped & (obs.obj_pos[:, 2] > base.PICK_Z))
+
+
+def holding(obs: base.Obs, obj):
+    """Oracle-side "in hand": grasped, or between the (not fully open) fingers and off the
+    table (bridges single-step flickers of the contact-based ``grasped``)."""
+    near = jnp.linalg.norm(obs.obj_pos[obj] - obs.tcp_pos) < 0.03
+    return obs.grasped[obj] | (near & (obs.grip < 0.07) & (obs.grip > 0.004) & (obs.obj_pos[obj, 2] > 0.03))
 
 
 def any_pressed(obs: base.Obs):

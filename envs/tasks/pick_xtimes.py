@@ -98,7 +98,7 @@ class PickXtimes(Task):
         s = ts.stage
         color = ep.obj_color[c0]
         nth = jnp.minimum(s // 2, len(base.vocab.ORDINALS) - 1)
-        held = obs.grasped[c0]
+        held = perceptual.holding(obs, c0)
         settling = base.near_xy(obs.obj_pos[c0], obs.obj_pos[target]) & ~held
         subs = [sg.by_template(PICK, obj=(c0, -1), color=color, nth=nth),
                 sg.by_template(PLACE, obj=(target, -1), color=color),

@@ -7,8 +7,9 @@ y in [-0.20, -0.14], the left one at y in [0.14, 0.20], both at x in [-0.16, -0.
 of them, >= 9 cm apart and >= 9 cm from the targets; the button >= 12 cm from everything.
 N: easy 1-3, medium 1-2, hard 3. No demonstration, no live events.
 
-A *swing arrival* is the rising edge of: cube 0 grasped, within 3 cm (xy) of a target's
-centre and below z = 0.12 m. Sub-checks (2N + 3 stages): picked (grasped, z > 5 cm); for
+A *swing arrival* is cube 0 grasped, within 3 cm (xy) of a target's centre and below
+z = 0.12 m, at the other target than the previous arrival (re-entering the same side is no
+new swing, so a flickering contact cannot count twice). Sub-checks (2N + 3 stages): picked (grasped, z > 5 cm); for
 n = 1..N an arrival at the right target then one at the left target (an arrival at the
 other target does not advance but still counts as a swing); put down (released, resting on
 the table); the button pressed. Failures: more than 2N arrivals (``too_many_swings``),
@@ -74,7 +75,7 @@ class SwingXtimes(Task):
         return self.new_episode(key, 0, difficulty, active, pos, yaw, color, 2 * n_rep + 3, p)
 
     def init_memory(self, ep):
-        return dict(at=jnp.zeros((2,), bool), swings=jnp.int32(0))
+        return dict(last=jnp.int32(-1), swings=jnp.int32(0))
 
     def _above(self, obs, c0):
         targets = self.slots("target")
@@ -89,9 +90,10 @@ class SwingXtimes(Task):
         s = ts.stage
         m = dict(ts.m)
         at = self._above(obs, c0)
-        arrive = perceptual.rising(at, m["at"])
-        m["at"] = at
-        m["swings"] = m["swings"] + jnp.sum(arrive).astype(jnp.int32)
+        arrive = at & (jnp.arange(2) != m["last"])      # alternation: re-entering the same side is no swing
+        side = jnp.where(arrive[0], 0, jnp.where(arrive[1], 1, m["last"]))
+        m["last"] = side.astype(jnp.int32)
+        m["swings"] = m["swings"] + jnp.any(arrive).astype(jnp.int32)
         want = jnp.where(s % 2 == 1, 0, 1)                 # stage 1, 3, .. right; 2, 4, .. left
         press = perceptual.any_pressed(obs)
         adv = jnp.select([s == 0, s <= 2 * n, s == 2 * n + 1],
@@ -113,7 +115,7 @@ class SwingXtimes(Task):
         s = ts.stage
         color = ep.obj_color[c0]
         nth = jnp.clip((s + 1) // 2 - 1, 0, len(base.vocab.ORDINALS) - 1)
-        held = obs.grasped[c0]
+        held = perceptual.holding(obs, c0)
         subs = [sg.by_template(PICK, obj=(c0, -1), idx="first", color=color),
                 sg.by_template(MOVE_TOP, obj=(targets[0], -1), side="right", nth=nth),
                 sg.by_template(MOVE_TOP, obj=(targets[1], -1), side="left", nth=nth),

@@ -4,14 +4,14 @@ MJX-JAX runs a few steps/s on a CPU; C MuJoCo runs tens of thousands. The callba
 receives the whole vmapped batch at once (``vmap_method="broadcast_all"``), splits it
 into one contiguous chunk per thread, and each thread steps its worlds with its own
 ``MjData`` (``mj_step`` releases the GIL, so the C work runs in parallel).
-After the substeps every world runs ``mj_kinematics`` + ``mj_collision`` so body poses
-and finger contacts describe the final state (the ``mjx`` backend does the same).
+After the substeps every world runs ``mj_kinematics`` so body poses describe the final
+state; finger contacts are those found in the last substep (5 ms earlier), which is what
+``mjx`` has without a second collision pass (the most expensive part of an MJX step).
 """
 from __future__ import annotations
 
 import functools
 import os
-import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -39,18 +39,14 @@ class CpuStepper:  # host
         self.scene = scene
         self.m = scene.mj_model
         self.nthread = nthread or default_threads()
-        self._local = threading.local()
+        # One MjData per chunk, owned here. (Not threading.local: XLA may run the callback on a
+        # short-lived Eigen thread, and an MjData freed with that thread's state crashed Python.)
+        self._datas = [mujoco.MjData(self.m) for _ in range(self.nthread)]
         self._pool = ThreadPoolExecutor(self.nthread, thread_name_prefix="mujoco") if self.nthread > 1 else None
         self.geom_obj, self.geom_side = geom_tables(scene)
 
-    def _data(self) -> mujoco.MjData:
-        d = getattr(self._local, "d", None)
-        if d is None:
-            d = self._local.d = mujoco.MjData(self.m)
-        return d
-
-    def _run(self, lo, hi, nsub, inp, out):
-        m, d = self.m, self._data()
+    def _run(self, chunk, lo, hi, nsub, inp, out):
+        m, d = self.m, self._datas[chunk]
         qpos, qvel, warm, ctrl, xfrc, mpos, mquat, time, skip = inp
         nobj = self.scene.nobj
         for w in range(lo, hi):
@@ -67,8 +63,9 @@ class CpuStepper:  # host
                 d.warning[_BADQACC].number = 0
                 mujoco.mj_step(m, d, nsub)
                 bad = d.warning[_BADQACC].number > 0
-            mujoco.mj_kinematics(m, d)
-            mujoco.mj_collision(m, d)
+            mujoco.mj_kinematics(m, d)  # body poses of the final state
+            if not nsub or skip[w]:
+                mujoco.mj_collision(m, d)  # else: contacts of the last substep, as in mjx
             out[0][w] = d.qpos
             out[1][w] = d.qvel
             out[2][w] = d.qacc_warmstart
@@ -89,11 +86,11 @@ class CpuStepper:  # host
         out_shapes = self.out_shapes()
         out = [np.zeros((n,) + s.shape, s.dtype) for s in out_shapes]
         if self._pool is None or n == 1:
-            self._run(0, n, nsub, inp, out)
+            self._run(0, 0, n, nsub, inp, out)
         else:
             k = min(self.nthread, n)
             bounds = np.linspace(0, n, k + 1).astype(int)
-            futs = [self._pool.submit(self._run, bounds[i], bounds[i + 1], nsub, inp, out) for i in range(k)]
+            futs = [self._pool.submit(self._run, i, bounds[i], bounds[i + 1], nsub, inp, out) for i in range(k)]
             for f in futs:
                 f.result()
         return tuple(o.reshape(lead + o.shape[1:]) for o in out)
@@ -103,7 +100,7 @@ class CpuStepper:  # host
         return (jax.ShapeDtypeStruct((m.nq,), f), jax.ShapeDtypeStruct((m.nv,), f),
                 jax.ShapeDtypeStruct((m.nv,), f), jax.ShapeDtypeStruct((), f),
                 jax.ShapeDtypeStruct((m.nbody, 3), f), jax.ShapeDtypeStruct((m.nbody, 4), f),
-                jax.ShapeDtypeStruct((self.scene.nobj, 2), np.bool_), jax.ShapeDtypeStruct((), np.bool_))
+                jax.ShapeDtypeStruct((self.scene.nobj, 2), np.int32), jax.ShapeDtypeStruct((), np.int32))
 
 
 class CpuBackend:
@@ -115,7 +112,7 @@ class CpuBackend:
 
     def advance(self, nsub, qpos, qvel, warm, ctrl, xfrc, mocap_pos, mocap_quat, time, skip):
         args = [jnp.asarray(a, jnp.float32) for a in (qpos, qvel, warm, ctrl, xfrc, mocap_pos, mocap_quat, time)]
-        args.append(jnp.asarray(skip, bool))
+        args.append(jnp.asarray(skip, jnp.int32))
         shapes = self.stepper.out_shapes()
-        return jax.pure_callback(functools.partial(self.stepper, nsub), shapes, *args,
-                                 vmap_method="broadcast_all")
+        out = jax.pure_callback(functools.partial(self.stepper, nsub), shapes, *args, vmap_method="broadcast_all")
+        return out[:6] + (out[6] > 0, out[7] > 0)

@@ -73,11 +73,12 @@ class MjxBackend:
         if nsub:
             stepped = jax.lax.fori_loop(0, nsub, lambda _, dd: _step(m, dd), d)
             keep = lambda a, b: jnp.where(skip, a, b)  # noqa: E731  (frozen diverged world)
-            d = d.replace(qpos=keep(d.qpos, stepped.qpos), qvel=keep(d.qvel, stepped.qvel),
-                          qacc_warmstart=keep(d.qacc_warmstart, stepped.qacc_warmstart),
-                          time=keep(d.time, stepped.time))
-        d = mjx.kinematics(m, d)
-        d = mjx.collision(m, d)
+            d = stepped.replace(qpos=keep(d.qpos, stepped.qpos), qvel=keep(d.qvel, stepped.qvel),
+                                qacc_warmstart=keep(d.qacc_warmstart, stepped.qacc_warmstart),
+                                time=keep(d.time, stepped.time))
+            d = mjx.kinematics(m, d)  # contacts stay those of the last substep (as in C)
+        else:
+            d = mjx.collision(m, mjx.kinematics(m, d))
         c = d._impl.contact
         contact = finger_contact_jnp(self.geom_obj, self.geom_side, self.scene.nobj, c.geom, c.dist)
         return (d.qpos, d.qvel, d.qacc_warmstart, d.time, d.xpos, d.xquat, contact, jnp.zeros((), bool))

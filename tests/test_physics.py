@@ -1,0 +1,132 @@
+"""Physics backends: registry, cpu stepping vs direct C MuJoCo, batching, divergence, mjx parity."""
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import sim_common
+from envs import controller
+from envs.physics import BACKENDS, check_state, enable_compilation_cache, make_physics, resolve_backend
+from envs.scene import SceneSpec, build_scene
+
+
+def test_registry_and_errors():
+    assert set(BACKENDS) == {"cpu", "mjx"}
+    assert resolve_backend("auto") == ("mjx" if any(d.platform != "cpu" for d in jax.devices()) else "cpu")
+    with pytest.raises(ValueError, match=r"backend: unknown physics backend 'mjxx'.*closest first: mjx"):
+        make_physics(sim_common.small_scene(), "mjxx")
+    with pytest.raises(ValueError, match="substeps"):
+        make_physics(sim_common.small_scene(), "cpu", substeps=0)
+    ph = sim_common.physics("cpu")
+    q, mp, mq = sim_common.small_initial(ph.scene)
+    with pytest.raises(ValueError, match="qpos: expected shape"):
+        ph.reset(q[:-1], mp, mq)
+    bad = q.copy()
+    bad[3] = np.nan
+    with pytest.raises(ValueError, match="qpos: contains NaN"):
+        ph.reset(bad, mp, mq)
+    st = ph.reset(q, mp, mq)
+    with pytest.raises(ValueError, match="ctrl: expected shape"):
+        ph.step(st, st.ctrl[:-1])
+    with pytest.raises(ValueError, match=r"PhysicsState\.qvel"):
+        check_state(st.replace(qvel=st.qvel.at[0].set(jnp.nan)))
+
+
+def _c_reference(scene, q, mp, mq, ctrls, substeps):
+    """Direct C MuJoCo: the same control sequence, one MjData, mj_step in a Python loop."""
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = q, mp, mq
+    out = []
+    for c in ctrls:
+        d.ctrl[:] = c
+        for _ in range(substeps):
+            mujoco.mj_step(m, d)
+        mujoco.mj_kinematics(m, d)
+        out.append((d.qpos.copy(), d.xpos.copy()))
+    return out
+
+
+def test_cpu_matches_c_mujoco_batched_and_threaded():
+    scene = sim_common.small_scene()
+    q, mp, mq = sim_common.small_initial(scene)
+    rng = np.random.default_rng(1)
+    n_world, n_step = 3, 5
+    ctrls = np.tile(np.r_[scene.home_q, 0.04], (n_world, n_step, 1)).astype(np.float32)
+    ctrls[..., :7] += rng.normal(0, 0.2, (n_world, n_step, 7)).astype(np.float32)
+    results = {}
+    for nthread in (1, 2):
+        ph = make_physics(scene, "cpu", nthread=nthread)
+        st0 = jax.vmap(ph.reset)(*(jnp.asarray(np.repeat(a[None], n_world, 0)) for a in (q, mp, mq)))
+
+        @jax.jit
+        def run(st, cs):
+            return jax.lax.scan(lambda s, c: (jax.vmap(ph.step)(s, c), (s.qpos, s.xpos)), st, cs.swapaxes(0, 1))
+        final, _ = run(st0, jnp.asarray(ctrls))
+        results[nthread] = final
+    for w in range(n_world):
+        ref = _c_reference(scene, q, mp, mq, ctrls[w], 10)
+        # float32 state round trip each control step: 1e-4 rad/m over 5 steps
+        np.testing.assert_allclose(np.asarray(results[2].qpos[w]), ref[-1][0], atol=1e-4)
+        np.testing.assert_allclose(np.asarray(results[2].xpos[w]), ref[-1][1], atol=1e-4)
+    np.testing.assert_array_equal(np.asarray(results[1].qpos), np.asarray(results[2].qpos))
+    np.testing.assert_allclose(float(results[2].time[0]), 0.25, atol=1e-5)
+
+
+def test_diverged_world_flagged_and_frozen():
+    scene = sim_common.small_scene()
+    ph = sim_common.physics("cpu")
+    q, mp, mq = sim_common.small_initial(scene)
+    st = jax.vmap(ph.reset)(*(jnp.asarray(np.repeat(a[None], 2, 0)) for a in (q, mp, mq)))
+    xfrc = np.zeros((2, scene.mj_model.nbody, 6), np.float32)
+    xfrc[0, scene.obj_body[0], :3] = 1e12  # world 0: absurd push on the cube
+    step = jax.jit(jax.vmap(ph.step))
+    s1 = step(st, st.ctrl, jnp.asarray(xfrc))
+    assert bool(s1.diverged[0]) and not bool(s1.diverged[1])
+    np.testing.assert_array_equal(np.asarray(s1.qpos[0]), np.asarray(st.qpos[0]))  # last good state kept
+    s2 = step(s1, s1.ctrl, jnp.zeros_like(xfrc))
+    assert bool(s2.diverged[0]) and np.array_equal(np.asarray(s2.qpos[0]), np.asarray(st.qpos[0]))
+    assert float(s2.time[1]) > float(s1.time[1])
+    assert np.all(np.isfinite(np.asarray(s2.qpos)))
+
+
+def test_compilation_cache_dir(tmp_path, monkeypatch):
+    monkeypatch.setenv("LEDGER_JAX_CACHE_DIR", str(tmp_path / "c"))
+    old = jax.config.jax_compilation_cache_dir
+    try:
+        assert enable_compilation_cache() == str(tmp_path / "c") and os.path.isdir(tmp_path / "c")
+        assert enable_compilation_cache(str(tmp_path / "d")) == str(tmp_path / "d")
+    finally:
+        jax.config.update("jax_compilation_cache_dir", old)
+
+
+def test_scene_over_capacity_names_field():
+    with pytest.raises(ValueError, match="SceneSpec.*MAX_OBJECTS"):
+        build_scene(SceneSpec(cube=20, container=20))
+
+
+def test_cpu_and_mjx_agree():
+    """Same scene, same start, same ctrl (an IK solution 10 cm away): 12 control steps.
+
+    Tolerance: 2 mm on every body position and on the tcp, 5e-3 on qpos (rad or m); the
+    arm saturates its torque limits on the way, the cube rests on the table in contact.
+    """
+    scene = sim_common.small_scene()
+    q, mp, mq = sim_common.small_initial(scene)
+    st0 = sim_common.physics("cpu").reset(q, mp, mq)
+    target = np.asarray(st0.tcp_pos) + np.array([0.1, 0.05, -0.1], np.float32)
+    q7 = controller.ik(scene, jnp.asarray(scene.home_q), target, st0.tcp_quat)
+    ctrl = controller.joint_action_to_ctrl(scene, jnp.concatenate([q7, jnp.ones(1)]))
+    out = {b: sim_common.rollout_fn(b)(st0, ctrl) for b in ("cpu", "mjx")}
+    a, b = out["cpu"][0], out["mjx"][0]
+    np.testing.assert_allclose(np.asarray(a.xpos), np.asarray(b.xpos), atol=2e-3)
+    np.testing.assert_allclose(np.asarray(out["cpu"][1]), np.asarray(out["mjx"][1]), atol=2e-3)
+    np.testing.assert_allclose(np.asarray(a.qpos), np.asarray(b.qpos), atol=5e-3)
+    np.testing.assert_array_equal(np.asarray(a.finger_contact), np.asarray(b.finger_contact))
+    np.testing.assert_allclose(float(a.gripper), float(b.gripper), atol=1e-4)
+    assert not bool(a.diverged) and not bool(b.diverged)
+    # and it got there: the motion is real, not both backends standing still
+    assert np.linalg.norm(np.asarray(b.tcp_pos) - target) < 5e-3

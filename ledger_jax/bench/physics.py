@@ -1,0 +1,154 @@
+"""Physics throughput: ``python -m ledger_jax.bench physics --backend {cpu,mjx,auto} --worlds N``.
+
+Scene: RoboMME-size, the Panda + 12 objects (default: 12 cubes on the table in the workspace,
+the BinFill-hard load; ``--scene binfill`` = 10 cubes + bin + button). Every world moves the
+arm along its own sinusoid. Reports physics steps/s and control steps/s of the jitted
+``lax.scan`` over ``vmap(physics.step)``, the compile time, and — in the same run on the same
+model — raw single-thread C MuJoCo ``mj_step`` steps/s. The last line printed is one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+SCENES = {
+    "cubes12": dict(cube=12),
+    "binfill": dict(cube=10, bin=1, button=1),
+    "cubes6": dict(cube=6),
+}
+
+
+def _layout(scene):  # host
+    """Objects on the table in front of the robot, 8 cm apart (cubes resting in contact)."""
+    from envs.scene import default_state, place_objects
+    q, mp, mq = default_state(scene)
+    n = scene.nobj
+    pos = np.zeros((n, 3), np.float32)
+    j = 0
+    for i, kind in enumerate(scene.obj_kind):
+        if kind == "cube":
+            pos[i] = (-0.25 + 0.08 * (j % 6), -0.2 + 0.08 * (j // 6), 0.02)
+            j += 1
+        elif kind == "bin":
+            pos[i] = (0.05, 0.2, 0.0)
+        else:
+            pos[i] = (0.1, -0.25 + 0.1 * i / max(1, n), 0.0)
+    quat = np.tile(np.array([1.0, 0, 0, 0], np.float32), (n, 1))
+    q, mp, mq = place_objects(scene, q, mp, mq, pos, quat, np.ones(n, bool))
+    return np.asarray(q), np.asarray(mp), np.asarray(mq)
+
+
+def _arm_targets(scene, t, phase):
+    """Per-world joint targets at control step t: a slow sinusoid around home."""
+    import jax.numpy as jnp
+    amp = jnp.array([0.4, 0.3, 0.3, 0.3, 0.5, 0.4, 0.6], jnp.float32)
+    q = jnp.asarray(scene.home_q) + amp * jnp.sin(2 * jnp.pi * 0.5 * t * 0.05 + phase)
+    ctrl = jnp.concatenate([q, jnp.full((1,), 0.04, jnp.float32)]) if scene.has_gripper else q
+    return ctrl
+
+
+def c_single_thread(scene, q, mp, mq, seconds=1.5):  # host
+    """Raw C MuJoCo mj_step steps/s on one thread, same model, same start, same arm motion."""
+    import mujoco
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = q, mp, mq
+    amp = np.array([0.4, 0.3, 0.3, 0.3, 0.5, 0.4, 0.6])
+    substeps = int(round(0.05 / m.opt.timestep))
+    steps, t0, k = 0, time.perf_counter(), 0
+    while time.perf_counter() - t0 < seconds:
+        d.ctrl[:7] = scene.home_q + amp * np.sin(2 * np.pi * 0.5 * k * 0.05)
+        if scene.has_gripper:
+            d.ctrl[7] = 0.04
+        for _ in range(substeps):
+            mujoco.mj_step(m, d)
+        steps += substeps
+        k += 1
+    return steps / (time.perf_counter() - t0), int(d.ncon)
+
+
+def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3):
+    import jax
+    import jax.numpy as jnp
+
+    from envs.physics import enable_compilation_cache, make_physics, resolve_backend
+    from envs.scene import SceneSpec, build_scene
+
+    enable_compilation_cache()
+    scene = build_scene(SceneSpec(**SCENES[scene_name]))
+    q, mp, mq = _layout(scene)
+    c_rate, ncon = c_single_thread(scene, q, mp, mq)
+
+    name = resolve_backend(backend)
+    opts = {"nthread": nthread} if (name == "cpu" and nthread) else {}
+    ph = make_physics(scene, name, substeps=substeps, **opts)
+    # Initial state from the cpu backend's reset (identical pytree; avoids compiling an MJX
+    # collision pass just for the reset), broadcast to every world.
+    st1 = make_physics(scene, "cpu").reset(q, mp, mq)
+    st0 = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (worlds,) + x.shape), st1)
+    phase = jnp.linspace(0.0, 2 * jnp.pi, worlds, endpoint=False)
+
+    def rollout(st):
+        def body(s, t):
+            ctrl = jax.vmap(lambda p: _arm_targets(scene, t, p))(phase)
+            return jax.vmap(ph.step)(s, ctrl), None
+        return jax.lax.scan(body, st, jnp.arange(steps, dtype=jnp.float32))[0]
+
+    t0 = time.perf_counter()
+    compiled = jax.jit(rollout).lower(st0).compile()
+    compile_s = time.perf_counter() - t0
+    out = jax.block_until_ready(compiled(st0))  # warm-up
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(compiled(st0))
+        times.append(time.perf_counter() - t0)
+    best = min(times)
+    phys = worlds * steps * substeps / best
+    return {
+        "bench": "physics", "backend": name, "device": str(jax.devices()[0].device_kind),
+        "platform": jax.devices()[0].platform, "scene": scene_name, "nobj": scene.nobj,
+        "worlds": worlds, "control_steps": steps, "substeps": substeps,
+        "timestep": float(scene.mj_model.opt.timestep),
+        "solver_iterations": int(scene.mj_model.opt.iterations),
+        "steps_per_s": phys, "control_steps_per_s": worlds * steps / best,
+        "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
+        "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
+        "ncon_single_world": ncon, "diverged_worlds": int(np.asarray(out.diverged).sum()),
+    }
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="python -m ledger_jax.bench physics", description=__doc__.splitlines()[0])
+    p.add_argument("--backend", default="auto", help="cpu, mjx or auto (mjx on an accelerator)")
+    p.add_argument("--worlds", type=int, default=64)
+    p.add_argument("--steps", type=int, default=20, help="control steps per timed rollout")
+    p.add_argument("--substeps", type=int, default=10)
+    p.add_argument("--scene", default="cubes12", choices=sorted(SCENES))
+    p.add_argument("--nthread", type=int, default=None, help="cpu backend threads (default: all cores)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--json", action="store_true", help="print only the JSON line")
+    a = p.parse_args(argv)
+    if a.worlds < 1 or a.steps < 1:
+        p.error("--worlds and --steps must be >= 1")
+    try:
+        res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    if not a.json:
+        print(f"{res['backend']} on {res['device']}: {res['worlds']} worlds x {res['control_steps']} control steps "
+              f"x {res['substeps']} substeps, scene {res['scene']} ({res['nobj']} objects)")
+        print(f"  physics steps/s   {res['steps_per_s']:,.0f}   control steps/s {res['control_steps_per_s']:,.0f}")
+        print(f"  C single thread   {res['c_single_thread_steps_per_s']:,.0f} steps/s  "
+              f"(x{res['speedup_vs_c_single_thread']:.2f})   compile {res['compile_s']:.1f} s")
+    print(json.dumps(res))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -157,3 +157,19 @@ def test_container_covers_cube_and_button_spring():
     for _ in range(200):
         mujoco.mj_step(m, d)
     assert abs(d.qpos[s.button_qpos_adr[0]]) < 1e-3
+
+
+@pytest.mark.parametrize("object_contacts", [True, False])
+def test_object_contacts_switch(object_contacts):
+    """Stacked cube rests on the lower one only when free objects collide with each other."""
+    s = build_scene(SceneSpec(cube=2, bin=1, object_contacts=object_contacts))
+    pos = np.array([[0.0, 0.0, 0.02], [0.0, 0.0, 0.065], [0.0, 0.3, 0.0]], np.float32)
+    d = _data(s, pos, np.ones(3, bool))
+    for _ in range(200):
+        mujoco.mj_step(s.mj_model, d)
+    top = d.xpos[s.obj_body[1]][2]
+    if object_contacts:
+        assert abs(top - 0.06) < 3e-3
+    else:
+        assert abs(top - 0.02) < 3e-3  # fell through onto the table
+    assert s.mj_model.geom_conaffinity[s.obj_geoms[2][0]] & 4  # the bin still takes cubes

@@ -35,12 +35,17 @@ class SceneSpec:
     box_hole: int = 0
     stick: int = 0
     tool: str = "gripper"  # "gripper" | "stick"
+    # Free objects (cube, container, peg) collide with each other. Turn off for tasks that
+    # never stack, pile or push objects into one another: it is MJX's most expensive contact set.
+    object_contacts: bool = True
 
     def validate(self) -> "SceneSpec":
         for kind in objects.KINDS:
             n = getattr(self, kind)
             if not isinstance(n, (int, np.integer)) or isinstance(n, bool) or n < 0:
                 raise ValueError(f"SceneSpec.{kind}: capacity must be an int >= 0, got {n!r}")
+        if not isinstance(self.object_contacts, bool):
+            raise ValueError(f"SceneSpec.object_contacts: must be a bool, got {self.object_contacts!r}")
         if self.tool not in ("gripper", "stick"):
             raise ValueError(f"SceneSpec.tool: unknown tool {self.tool!r} (valid: gripper, stick)")
         total = sum(getattr(self, k) for k in objects.KINDS)
@@ -125,7 +130,7 @@ def park_positions(kinds) -> np.ndarray:
 def scene_xml(spec: SceneSpec) -> str:
     kinds = spec.kinds
     park = park_positions(kinds)
-    bodies = "\n".join(objects.object_xml(i, k, park[i]) for i, k in enumerate(kinds))
+    bodies = "\n".join(objects.object_xml(i, k, park[i], spec.object_contacts) for i, k in enumerate(kinds))
     tendon, equality, actuators = franka.robot_extras_xml(spec.tool)
     equality += "".join(objects.button_weld_xml(i) for i, k in enumerate(kinds) if k == "button")
     w, h = CAMERA_RES

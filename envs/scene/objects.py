@@ -51,6 +51,9 @@ PEG_SECOND_RGBA = (0.15, 0.35, 0.85, 1.0)
 BUTTON_BASE_RGBA = (0.3, 0.3, 0.3, 1.0)
 
 _FREE = 'contype="4" conaffinity="7" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
+# Free objects that do not touch each other (SceneSpec.object_contacts=False): MJX's cost is
+# dominated by box-box pairs, and tasks that never stack or pile objects do not need them.
+_FREE_NO_OBJ = _FREE.replace('conaffinity="7"', 'conaffinity="3"')
 _FIXED = 'contype="8" conaffinity="6" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
 _CAP = 'contype="8" conaffinity="2" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
 _VIS = 'contype="0" conaffinity="0"'
@@ -65,25 +68,26 @@ def _box(name, size, pos, rgba, col, extra=""):
             f'pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}" rgba="{_rgba(rgba)}" {col} {extra}/>')
 
 
-def object_xml(i: int, kind: str, pos) -> str:
+def object_xml(i: int, kind: str, pos, object_contacts: bool = True) -> str:
     """MJCF ``<body>`` of object slot ``i`` of ``kind``, placed at ``pos`` (x, y, z)."""
     n = f"obj{i}"
+    free = _FREE if object_contacts else _FREE_NO_OBJ
     c = DEFAULT_RGBA[kind]
     p = f'pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}"'
     if kind == "cube":
         h = CUBE_HALF
-        geom = _box(n + "_box", (h, h, h), (0, 0, 0), c, _FREE, 'density="1000"')
+        geom = _box(n + "_box", (h, h, h), (0, 0, 0), c, free, 'density="1000"')
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{geom}</body>'
     if kind == "container":
         a, t, hgt = CONTAINER_INNER, CONTAINER_WALL, CONTAINER_HEIGHT
         o = a + t
         walls = [
-            _box(f"{n}_wall_px", (t, o, hgt / 2), (a + t, 0, hgt / 2), c, _FREE, 'density="300"'),
-            _box(f"{n}_wall_nx", (t, o, hgt / 2), (-a - t, 0, hgt / 2), c, _FREE, 'density="300"'),
-            _box(f"{n}_wall_py", (a, t, hgt / 2), (0, a + t, hgt / 2), c, _FREE, 'density="300"'),
-            _box(f"{n}_wall_ny", (a, t, hgt / 2), (0, -a - t, hgt / 2), c, _FREE, 'density="300"'),
-            _box(f"{n}_top", (o, o, t), (0, 0, hgt + t), c, _FREE, 'density="300"'),
-            _box(f"{n}_knob", (0.012, 0.012, 0.015), (0, 0, hgt + 2 * t + 0.015), c, _FREE, 'density="300"'),
+            _box(f"{n}_wall_px", (t, o, hgt / 2), (a + t, 0, hgt / 2), c, free, 'density="300"'),
+            _box(f"{n}_wall_nx", (t, o, hgt / 2), (-a - t, 0, hgt / 2), c, free, 'density="300"'),
+            _box(f"{n}_wall_py", (a, t, hgt / 2), (0, a + t, hgt / 2), c, free, 'density="300"'),
+            _box(f"{n}_wall_ny", (a, t, hgt / 2), (0, -a - t, hgt / 2), c, free, 'density="300"'),
+            _box(f"{n}_top", (o, o, t), (0, 0, hgt + t), c, free, 'density="300"'),
+            _box(f"{n}_knob", (0.012, 0.012, 0.015), (0, 0, hgt + 2 * t + 0.015), c, free, 'density="300"'),
         ]
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{"".join(walls)}</body>'
     if kind == "button":
@@ -118,8 +122,8 @@ def object_xml(i: int, kind: str, pos) -> str:
         return f'<body name="{n}" {p} mocap="true">{"".join(parts)}</body>'
     if kind == "peg":
         L, h = PEG_HALF_LEN, PEG_HALF
-        head = _box(n + "_head", (L / 2, h, h), (L / 2, 0, 0), c, _FREE, 'density="600"')
-        tail = _box(n + "_tail", (L / 2, h, h), (-L / 2, 0, 0), PEG_SECOND_RGBA, _FREE, 'density="600"')
+        head = _box(n + "_head", (L / 2, h, h), (L / 2, 0, 0), c, free, 'density="600"')
+        tail = _box(n + "_tail", (L / 2, h, h), (-L / 2, 0, 0), PEG_SECOND_RGBA, free, 'density="600"')
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{head}{tail}</body>'
     if kind == "box_hole":
         o, H, a = BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE

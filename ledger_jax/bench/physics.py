@@ -19,6 +19,7 @@ SCENES = {
     "cubes12": dict(cube=12),
     "binfill": dict(cube=10, bin=1, button=1),
     "cubes6": dict(cube=6),
+    "cubes12_nocc": dict(cube=12, object_contacts=False),  # no cube-cube contacts (MJX lever)
 }
 
 

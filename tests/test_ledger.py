@@ -233,3 +233,22 @@ def test_many_tracks_chunked_path_matches():
     iv = _whole(p, v)
     for m in (0, CPU_CHUNK - 1, CPU_CHUNK, M - 1):
         assert_matches_ref(jax.tree_util.tree_map(lambda a: a[m], iv), p[m], v[m], R)
+
+
+def test_long_min_len_path():
+    """min_len beyond the shifted-AND range takes the prefix-count path; same answers."""
+    from ledger_jax.ledger.intervals import SHIFT_MAX
+    ml = SHIFT_MAX + 4
+    rng = np.random.default_rng(2)
+    p = np.zeros((3, 80, 2), np.float32)
+    p[:, 30:] = 40.0
+    p[1, 55:] = 90.0
+    v = np.ones((3, 80), bool)
+    v[2, 10] = False
+    p += rng.uniform(-0.3, 0.3, p.shape).astype(np.float32)
+    iv = stationary_intervals(p, v, still_px=STILL, min_len=ml, max_intervals=R)
+    for m in range(3):
+        ref = ref_intervals(p[m], v[m], STILL, ml)
+        assert int(iv.count[m]) == len(ref) and len(ref) >= 1
+        assert [int(x) for x in iv.start[m][:len(ref)]] == [s for s, _, _ in ref]
+        assert [int(x) for x in iv.end[m][:len(ref)]] == [e for _, e, _ in ref]

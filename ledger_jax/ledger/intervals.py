@@ -92,18 +92,25 @@ def _to_blocks(x, L, fill):
 class _Blocked:
     """Inclusive scan along time of block-layout arrays [L, C, M, nb] (see :func:`_to_blocks`).
 
-    A ``lax.scan`` over the L frames of every block at once, then one over the nb block
-    totals: both loops are ~sqrt(T) long and each step works on M * nb elements, which
-    keeps a GPU busy and a CPU vectorised (a log-depth associative scan would make about
-    2 log2(T) passes over the whole array instead)."""
+    The L frames of every block are accumulated at once, then the nb block totals; both
+    loops are unrolled (~sqrt(T) steps each, every step an op on M * nb elements), which
+    keeps a GPU busy, keeps a CPU vectorised and avoids per-iteration loop overhead (a
+    log-depth associative scan would make about 2 log2(T) passes over the whole array)."""
 
     def __init__(self, xb, op, identity):
         L, C, M, nb = xb.shape
-        ident = jnp.full((C, M, nb), identity, xb.dtype)
-        _, inner = jax.lax.scan(lambda c, v: (op(c, v), op(c, v)), ident, xb)
-        tot = jnp.moveaxis(inner[-1], -1, 0)                                       # [nb, C, M]
-        _, excl = jax.lax.scan(lambda c, v: (op(c, v), c), jnp.full((C, M), identity, xb.dtype), tot)
-        self.inner, self.excl, self.op, self.L = inner, jnp.moveaxis(excl, 0, -1), op, L   # excl [C, M, nb]
+        acc, inner = xb[0], [xb[0]]
+        for l in range(1, L):
+            acc = op(acc, xb[l])
+            inner.append(acc)
+        inner = jnp.stack(inner)                                                   # [L, C, M, nb]
+        tot = inner[-1]
+        acc = jnp.full((C, M), identity, xb.dtype)
+        excl = [acc]
+        for k in range(1, nb):
+            acc = op(acc, tot[..., k - 1])
+            excl.append(acc)
+        self.inner, self.excl, self.op, self.L = inner, jnp.stack(excl, -1), op, L    # excl [C, M, nb]
 
     def full(self):
         """The scan in block layout [L, C, M, nb]."""
@@ -117,39 +124,57 @@ class _Blocked:
         return self.op(inner[l, :, m, b].transpose(2, 0, 1), excl[:, m, b])
 
 
+SHIFT_MAX = 16     # min_len - 1 up to this: qualifying ends by shifted ANDs (no extra scan)
+
+
+def _lower_bound(sums, ch, target, T):
+    """First frame t (per track and slot) where channel ``ch`` of the scan reaches ``target``
+    int32[M, K]; T when it never does (a fixed number of binary-search steps)."""
+    lo = jnp.zeros(target.shape, jnp.int32)
+    hi = jnp.full(target.shape, T, jnp.int32)
+    for _ in range(max(1, int(T).bit_length())):
+        mid = (lo + hi) // 2
+        c = sums.at(jnp.minimum(mid, T - 1), slice(ch, ch + 1))[0]
+        go_right = c < target
+        lo = jnp.where(go_right & (lo < hi), mid + 1, lo)
+        hi = jnp.where(go_right | (lo >= hi), hi, mid)
+    return lo
+
+
 def _intervals(p, v, still_px, min_len, R) -> Intervals:
-    """All tracks at once: p float[M, T, 2], v bool[M, T]."""
+    """All tracks at once: p float[M, T, 2], v bool[M, T].
+
+    One blocked scan of four channels: qualifying ends, run starts and the two quantised
+    coordinates. Slot r ends at the first frame where the count of qualifying ends reaches
+    r + 1; its run starts at the first frame where the count of starts reaches the count at
+    its end. A run ending at e is long enough iff frames e - min_len + 2 .. e are all linked."""
     M, T = v.shape
     L = max(1, int(round(T ** 0.5)))
-    t = jnp.arange(T, dtype=jnp.int32)
     step = jnp.sum(jnp.square(p[:, 1:] - p[:, :-1]), axis=-1)
     linked = jnp.concatenate([jnp.zeros((M, 1), bool), v[:, 1:] & v[:, :-1] & (step <= still_px * still_px)], 1)
     is_start = v & ~linked
     is_end = v & ~jnp.concatenate([linked[:, 1:], jnp.zeros((M, 1), bool)], 1)
-    rs = _Blocked(_to_blocks(jnp.where(is_start, t, -1)[None], L, -1), jnp.maximum, -1)
-    nb = rs.inner.shape[-1]
-    t_blk = (jnp.arange(nb)[None, :] * L + jnp.arange(L)[:, None])[:, None, None, :]   # [L, 1, 1, nb]
-    q_end = _to_blocks(is_end[None], L, False) & (t_blk - rs.full() + 1 >= min_len)     # [L, 1, M, nb]
-    # cumulative count of qualifying ends, int32 prefix sums of quantised positions
+    if min_len - 1 <= SHIFT_MAX:
+        q_end = is_end
+        for k in range(min_len - 1):
+            q_end = q_end & jnp.pad(linked, ((0, 0), (k, 0)))[:, :T]
+    else:
+        cl = _Blocked(_to_blocks(linked.astype(jnp.int32)[None], L, 0), jnp.add, 0)
+        t = jnp.arange(T, dtype=jnp.int32)
+        tt = jnp.broadcast_to(t, (M, T))
+        back = jnp.where(tt - min_len + 1 >= 0, cl.at(jnp.maximum(tt - min_len + 1, 0))[0], 0)
+        q_end = is_end & (tt - min_len + 1 >= 0) & (cl.at(tt)[0] - back == min_len - 1)
     qp = jnp.where(v[..., None], _quantise(p), 0)                                        # [M, T, 2]
-    qp_blk = _to_blocks(jnp.moveaxis(qp, -1, 0), L, 0)                                   # [L, 2, M, nb]
-    sums = _Blocked(jnp.concatenate([q_end.astype(jnp.int32), qp_blk], axis=1), jnp.add, 0)
+    chans = jnp.stack([q_end.astype(jnp.int32), is_start.astype(jnp.int32), qp[..., 0], qp[..., 1]])
+    sums = _Blocked(_to_blocks(chans, L, 0), jnp.add, 0)
     count = sums.at(jnp.full((M, 1), T - 1, jnp.int32), slice(0, 1))[0, :, 0]
-    # slot r ends at the first frame where the count reaches r + 1 (binary search over time)
     slots = jnp.arange(R, dtype=jnp.int32)
-    lo = jnp.zeros((M, R), jnp.int32)
-    hi = jnp.full((M, R), T, jnp.int32)
-    for _ in range(max(1, int(T).bit_length())):
-        mid = (lo + hi) // 2
-        c = sums.at(jnp.minimum(mid, T - 1), slice(0, 1))[0]
-        go_right = c < slots[None] + 1
-        lo = jnp.where(go_right & (lo < hi), mid + 1, lo)
-        hi = jnp.where(go_right | (lo >= hi), hi, mid)
-    e = jnp.minimum(lo, T - 1)
     used = slots[None] < count[:, None]
-    s = jnp.maximum(rs.at(e)[0], 0)
-    upto = sums.at(e, slice(1, 3))                                           # [2, M, R] sums of frames <= e
-    before = jnp.where(s > 0, sums.at(jnp.maximum(s - 1, 0), slice(1, 3)), 0)
+    e = jnp.minimum(_lower_bound(sums, 0, jnp.broadcast_to(slots + 1, (M, R)), T), T - 1)
+    rid = sums.at(e, slice(1, 2))[0]                                         # starts up to e = its run's
+    s = jnp.minimum(_lower_bound(sums, 1, jnp.maximum(rid, 1), T), e)
+    upto = sums.at(e, slice(2, 4))                                           # [2, M, R] sums of frames <= e
+    before = jnp.where(s > 0, sums.at(jnp.maximum(s - 1, 0), slice(2, 4)), 0)
     total = jnp.moveaxis(upto - before, 0, -1)                               # [M, R, 2]
     n = (e - s + 1).astype(jnp.float32)
     mean = total.astype(jnp.float32) / (n[..., None] * QUANT)

@@ -39,7 +39,7 @@ from envs.tasks.base import grasp_height
 from envs.tasks.geometry import quat_mul, quat_yaw, yaw_quat
 
 P = 8                          # waypoint capacity of a verb
-VMAX, VSLOW = 0.35, 0.12       # m/s transit / final approach
+VMAX, VSLOW = 0.45, 0.18       # m/s transit / final approach
 PHASE_TIMEOUT = 70             # control steps before a stuck waypoint is skipped
 MAX_RETRIES = 2
 PAD_BELOW_TCP = 0.0086         # finger pads reach this far below the tool-centre point
@@ -105,8 +105,12 @@ def _wp(rows, yaw):
 
 
 def _grasp_yaw(obj_quat):
-    """Object yaw folded into [-pi/4, pi/4] (a square object is grasped along either side)."""
-    y = quat_yaw(obj_quat)
+    """Yaw of the object's most horizontal body axis, folded into [-pi/4, pi/4] (a square
+    object is grasped along either side; robust to a slightly tilted cube)."""
+    from envs.tasks.geometry import quat_to_mat
+    m = quat_to_mat(obj_quat)
+    ax = jnp.where(jnp.abs(m[2, 0]) < jnp.abs(m[2, 1]), m[:, 0], m[:, 1])
+    y = jnp.arctan2(ax[1], ax[0])
     return (y + jnp.pi / 4) % (jnp.pi / 2) - jnp.pi / 4
 
 

@@ -216,6 +216,14 @@ def resting(obs: Obs, scene, obj) -> jax.Array:
     return z_ok & still & ~obs.grasped[obj]
 
 
+def put_down(obs: Obs, scene, obj) -> jax.Array:
+    """Put down: released, low (origin < 4.5 cm above rest, e.g. a container set down over
+    the cube it hides may sit tilted on it) and still."""
+    low = obs.obj_pos[obj, 2] < rest_height(scene, obj) + 0.045
+    still = jnp.linalg.norm(obs.obj_vel[obj], axis=-1) < 0.05
+    return low & still & ~obs.grasped[obj]
+
+
 def near_xy(a, b, r=PLACE_XY) -> jax.Array:
     return jnp.linalg.norm(a[..., :2] - b[..., :2], axis=-1) < r
 

@@ -1,7 +1,7 @@
 """ButtonUnmaskSwap (Permanence): press both buttons; the reveal and the swaps happen live.
 
 Scene: as VideoUnmaskSwap (3 cubes; 3 containers in a line/triangle for easy, 4 in a square
-for medium/hard) plus two buttons on the robot's left and right (y = +-0.33).
+for medium/hard) plus two buttons on the robot's left and right (x = -0.10, y = +-0.30).
 No demonstration: the containers start down. Live events: 2 ticks after the first press the
 containers rise off their cubes and come back down (48 ticks); the swaps (1-2 / 1-2 / 2-3,
 50 ticks each) start once both buttons are pressed and the reveal is over.
@@ -32,7 +32,7 @@ class ButtonUnmaskSwap(ContainerTask):
         n_swaps = jnp.where(difficulty == 2, jax.random.randint(k4, (), 2, 4), jax.random.randint(k4, (), 1, 3))
         n_picks = jnp.select([difficulty == 0, difficulty == 1], [jax.random.randint(k5, (), 1, 3), 1], 2)
         jit = jax.random.uniform(k6, (2, 2), minval=-0.02, maxval=0.02)
-        bxy = jnp.array([[0.0, 0.33], [0.0, -0.33]]) + jit
+        bxy = jnp.array([[-0.10, 0.30], [-0.10, -0.30]]) + jit
         return self.assemble(k3, difficulty, xy, n_active, n_swaps, n_picks, button_xy=bxy)
 
     def instruction_head(self):

@@ -14,7 +14,7 @@ Live events (PD wrenches, see ``envs.tasks.events``):
   ``swap_t0 + 50 s``.
 
 Sub-checks are a per-episode program of stages (``stage_kind``/``stage_obj``): PRESS_ANY,
-PRESS_BOTH, LIFT (container z > 0.15 m), PUT_DOWN (released and resting). Failure: any
+PRESS_BOTH, LIFT (container z > 0.15 m), PUT_DOWN (released, low, still: ``base.put_down``). Failure: any
 container other than the current stage's one is raised (grasped and > 3 cm up) or lifted
 (z > 0.15 m), or a container is raised before the presses are done.
 """
@@ -265,7 +265,7 @@ class ContainerTask(Task):
         n_pressed = jnp.sum(m["press_t"] >= 0)
         adv = jnp.select([kind == PRESS_ANY, kind == PRESS_BOTH, kind == LIFT, kind == PUT_DOWN],
                          [n_pressed >= 1, n_pressed >= 2, base.lifted(obs, jnp.maximum(obj, 0)),
-                          base.resting(obs, scene, jnp.maximum(obj, 0))], False)
+                          base.put_down(obs, scene, jnp.maximum(obj, 0))], False)
         up = jax.vmap(lambda c: base.raised(obs, scene, c) | base.lifted(obs, c))(conts)
         up = up & ep.obj_active[conts]
         allowed = jnp.where((kind == LIFT) | (kind == PUT_DOWN), obj, -1)

@@ -40,7 +40,7 @@ def button_xy(key):
     """A button beside the workspace, on the robot's left or right."""
     k1, k2 = jax.random.split(key)
     side = jnp.where(jax.random.bernoulli(k1), 1.0, -1.0)
-    return jnp.array([0.03, 0.0]) + jnp.array([0.0, 0.33]) * side + \
+    return jnp.array([-0.10, 0.0]) + jnp.array([0.0, 0.32]) * side + \
         jax.random.uniform(k2, (2,), minval=-0.02, maxval=0.02)
 
 

@@ -63,6 +63,12 @@ class InsertPeg(Task):
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_peg", "wrong_end", "wrong_side")
 
+    @property
+    def scene(self):
+        if self._scene is None:
+            self._scene = perceptual.peg_grip_scene(self.spec)
+        return self._scene
+
     def sample(self, key, difficulty):
         scene = self.scene
         pegs, box = self.slots("peg"), self.slots("box_hole")[0]

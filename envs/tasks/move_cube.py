@@ -82,6 +82,12 @@ class MoveCube(Task):
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_manner",)
 
+    @property
+    def scene(self):
+        if self._scene is None:
+            self._scene = perceptual.peg_grip_scene(self.spec)
+        return self._scene
+
     def sample(self, key, difficulty):
         scene = self.scene
         cube, target, peg = self.slots("cube")[0], self.slots("target")[0], self.slots("peg")[0]

@@ -72,7 +72,7 @@ class PatternLock(Task):
     name = "PatternLock"
     suite = "Imitation"
     spec = SceneSpec(target=MAX_N * MAX_N, tool="stick")
-    demo_steps = 420
+    demo_steps = 320
     demo_plan_len = MAX_LEN + 1
     FAIL_REASONS = ("wrong_target",)
 

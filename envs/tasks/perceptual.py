@@ -134,3 +134,20 @@ def carry_path(t, t0, p_from, p_to, height, rise, travel, fall):
 def robot_home_after(obs: base.Obs, demo_t):
     """The demonstration robot is back at its home pose with nothing in hand."""
     return (demo_t > 20) & (obs.tcp_pos[2] > 0.45) & ~jnp.any(obs.grasped)
+
+
+PAD_TORSION = 0.05     # torsional friction (m) of the finger pads in the peg tasks
+
+
+def peg_grip_scene(spec):
+    """The scene of a peg task: the Franka scene with torsional friction on the finger pads
+    (``condim`` 4). Holding a 10 cm bar by one end needs a grip that resists the bar's
+    gravity torque about the closing axis; with the default ``condim`` 3 the pads only resist
+    it through a few contact points and the bar swings down and slips out."""
+    from envs.scene.builder import build_scene
+    scene = build_scene(spec)
+    m = scene.mj_model
+    for g in list(scene.finger_geoms[0]) + list(scene.finger_geoms[1]):
+        m.geom_condim[g] = 4
+        m.geom_friction[g, 1] = PAD_TORSION
+    return scene

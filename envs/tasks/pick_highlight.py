@@ -1,7 +1,7 @@
 """PickHighlight (Reference): press the button, remember which cubes were highlighted.
 
 Scene: 6 cube slots, 6 highlight patches (white target discs, r 5 cm, visual only), one
-button beside the workspace (y = +-0.33). Easy 3 cubes / 1 highlighted, medium 4 / 2, hard
+button beside the workspace (x = -0.10, y = +-0.32). Easy 3 cubes / 1 highlighted, medium 4 / 2, hard
 6 / 3; cubes in random cells of a 3 x 4 grid (0.12-0.14 m apart, +-1 cm), distinct colours.
 No demonstration. Live event: from 10 to 100 ticks after the first press a white patch lies
 under each highlighted cube (mocap discs moved in under the cubes' current positions, parked

@@ -66,7 +66,7 @@ class RouteStick(Task):
     name = "RouteStick"
     suite = "Imitation"
     spec = SceneSpec(target=N_TARGETS, stick=N_STICKS, tool="stick")
-    demo_steps = 560
+    demo_steps = 440
     demo_plan_len = MAX_HOPS + 2
     FAIL_REASONS = ("wrong_target", "wrong_winding")
 

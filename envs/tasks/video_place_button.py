@@ -2,7 +2,7 @@
 
 See ``envs.tasks.placing`` for the scene and checks. Easy: 1 cube, 3 targets; medium: 3
 cubes, 4 targets; hard: as medium plus two targets swap places after the demonstration.
-Demonstration (300 ticks): the cube is placed on target ``seq[0]``, the button is pressed,
+Demonstration (360 ticks): the cube is placed on target ``seq[0]``, the button is pressed,
 the cube is placed on ``seq[1]`` (two distinct random targets), the robot goes home.
 Answer (50/50): ``seq[0]`` ("before") or ``seq[1]`` ("after").
 Instruction: "watch the video carefully, then place the {color} cube on the target right
@@ -17,7 +17,7 @@ from envs.tasks.placing import MAX_PLACE, PlacingTask
 
 class VideoPlaceButton(PlacingTask):
     name = "VideoPlaceButton"
-    demo_steps = 300
+    demo_steps = 360
 
     def sample(self, key, difficulty):
         k1, k2, k3 = jax.random.split(key, 3)

@@ -3,7 +3,7 @@
 See ``envs.tasks.placing`` for the scene and checks. 4 targets; easy: 1 cube, 2 placements;
 medium: 3 cubes, 3 placements; hard: 3 cubes, 4 placements and two targets swap places after
 the demonstration. The press comes after a random placement (1 .. L-1).
-Demonstration (500 ticks): the cube is placed on ``seq[0..L-1]`` (distinct targets) with the
+Demonstration (560 ticks): the cube is placed on ``seq[0..L-1]`` (distinct targets) with the
 press in between, the robot goes home. Answer: ``seq[m-1]``, m uniform in 1..L.
 Instruction: "watch the video carefully, then place the {color} cube on the {m-th} target it
 was previously placed on".
@@ -18,7 +18,7 @@ from envs.tasks.placing import MAX_PLACE, PlacingTask
 
 class VideoPlaceOrder(PlacingTask):
     name = "VideoPlaceOrder"
-    demo_steps = 500
+    demo_steps = 560
 
     def sample(self, key, difficulty):
         k1, k2, k3, k4 = jax.random.split(key, 4)

@@ -76,7 +76,8 @@ def test_cpu_matches_c_mujoco_batched_and_threaded():
     np.testing.assert_allclose(float(results[2].time[0]), 0.25, atol=1e-5)
 
 
-def test_diverged_world_flagged_and_frozen():
+def test_diverged_world_flagged_and_frozen(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its instability warning to ./MUJOCO_LOG.TXT
     scene = sim_common.small_scene()
     ph = sim_common.physics("cpu")
     q, mp, mq = sim_common.small_initial(scene)

@@ -156,3 +156,18 @@ def test_placing_failure_checks(name):
     pos[cube, :2] = pos[other, :2]
     st, _, _ = _fail_reason(task, ep, task.init_state(ep, False), _obs(task, ep, pos=pos))
     assert st == base.RUNNING
+
+
+def test_demo_frames_are_rendered_and_reproducible():
+    """Frames are optional (CPU rendering is costly): 3 recorded ticks of VideoUnmask."""
+    runner = cached_runner("VideoUnmask", "cpu", CHUNK)
+    env, task = runner.env, runner.env.task
+    ep = env.episode("test", 0, 3)
+    demo = jax.jit(lambda ep: env.demo(ep, env.reset(ep), runner.ex, frames=True, steps=3)[1])
+    rec = demo(ep)
+    assert rec.front.shape == (3, 256, 256, 3) and rec.front.dtype == jnp.uint8
+    assert rec.wrist.shape == (3, 256, 256, 3) and rec.front_seg.shape == (3, 256, 256)
+    seg = np.asarray(rec.front_seg[0])
+    for c in task.slots("cube"):                              # the lifted containers leave the cubes visible
+        assert (seg == task.scene.obj_entity[c]).sum() > 20
+    np.testing.assert_array_equal(np.asarray(rec.front), np.asarray(demo(ep).front))

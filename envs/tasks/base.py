@@ -245,7 +245,7 @@ def grasped(finger_contact, grip) -> jax.Array:
 
 
 # Height of each kind's grasp point above its origin (a container is held by its knob).
-_GRASP_Z = {"cube": 0.0, "container": 0.073, "peg": 0.0}
+_GRASP_Z = {"cube": 0.0, "container": 0.078, "peg": 0.0}   # knob: pads 8 mm above the top plate
 
 
 def grasp_height(kind: str) -> float:

@@ -40,8 +40,9 @@ class DemoRecord:
     front_seg: jax.Array       # int32[T, H, W] (shape [0] without frames)
 
 
-def run_demo(env, ep, s, executor=None, frames: bool = False):
-    """(EnvState after the demonstration, DemoRecord). Single episode; vmap at the call site."""
+def run_demo(env, ep, s, executor=None, frames: bool = False, steps: int | None = None):
+    """(EnvState after the demonstration, DemoRecord). Single episode; vmap at the call site.
+    ``steps`` shortens the scan (tests); the state is then left in the demonstration phase."""
     from policies.scripted import Executor
     task = env.task
     ex = executor if executor is not None else Executor(env)
@@ -68,15 +69,14 @@ def run_demo(env, ep, s, executor=None, frames: bool = False):
             rec.update(front=rgb, wrist=wrgb, front_seg=seg)
         return (s, est, i, length), rec
 
-    (s, est, i, length), rec = jax.lax.scan(body, (s, est, jnp.int32(0), jnp.int32(-1)), None,
-                                            length=task.demo_steps)
-    length = jnp.where(length < 0, task.demo_steps, length)
-    T = task.demo_steps
+    T = task.demo_steps if steps is None else int(steps)
+    (s, est, i, length), rec = jax.lax.scan(body, (s, est, jnp.int32(0), jnp.int32(-1)), None, length=T)
+    length = jnp.where(length < 0, T, length)
     empty = jnp.zeros((0,), jnp.uint8)
     record = DemoRecord(valid=jnp.arange(1, T + 1) <= length, length=length,
                         front=rec.pop("front", empty), wrist=rec.pop("wrist", empty),
                         front_seg=rec.pop("front_seg", jnp.zeros((0,), jnp.int32)), **rec)
-    return env.end_demo(ep, s), record
+    return (env.end_demo(ep, s) if steps is None else s), record
 
 
 def demo_events(task, ep, rec: DemoRecord) -> List[Dict]:  # host

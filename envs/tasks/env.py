@@ -167,6 +167,6 @@ class Env:
         return sub.replace(yx=yx, obj=jnp.full((2,), -1, jnp.int32)), objs
 
     # ---- demonstration
-    def demo(self, ep: Episode, s: EnvState, executor=None, frames: bool = False):
+    def demo(self, ep: Episode, s: EnvState, executor=None, frames: bool = False, steps: int | None = None):
         from envs.tasks.demo import run_demo
-        return run_demo(self, ep, s, executor, frames)
+        return run_demo(self, ep, s, executor, frames, steps)

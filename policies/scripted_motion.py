@@ -51,7 +51,7 @@ TRACE_Z = 0.03           # stick-tip height while tracing / routing
 SAFE_Z = 0.16            # stick-tip height for transfers over the scene
 GRID_STEP = 0.1          # metres per "move {direction}" (the pattern grid)
 SNAP_R = 0.035
-PEG_GRASP_OFF = 0.03     # grasp point from the peg centre towards the named end
+PEG_GRASP_OFF = 0.022    # grasp point from the peg centre towards the named end (pads stay on that half)
 INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
 CARRY_V = 0.22           # m/s while swinging a held cube (fast stops shake it loose)
 ROT_RATE = 0.10          # rad per control step of commanded hand yaw
@@ -118,9 +118,13 @@ def _slot_xy(est, obs, i):
     return jnp.where(s >= 0, obs.obj_pos[jnp.maximum(s, 0), :2], est.point[i, :2])
 
 
-def _held_geometry(est, obs):
-    """Held object's centre relative to the TCP: (free-end direction xy, distance xy, dz)."""
-    h = jnp.maximum(est.held, 0)
+def _held_geometry(ex, est, obs):
+    """Held object's centre relative to the TCP: (free-end direction xy, distance xy, dz).
+    The held slot is the one latched at step start, else the peg nearest the TCP (a bar
+    held by one end can lose a pad contact for a step)."""
+    pegs = _kind_mask(ex, "peg")
+    d = jnp.where(pegs, jnp.linalg.norm(obs.obj_pos - obs.tcp_pos, axis=-1), jnp.inf)
+    h = jnp.where(est.held >= 0, est.held, jnp.argmin(d))
     rel = obs.obj_pos[h] - obs.tcp_pos
     r = jnp.linalg.norm(rel[:2])
     return _unit(rel[:2]), r, rel[2]
@@ -208,7 +212,7 @@ def _push_dir(est, obs):
 
 def _hook(ex, est, obs):
     d, c, t = _push_dir(est, obs)
-    f_now, r_c, dz = _held_geometry(est, obs)
+    f_now, r_c, dz = _held_geometry(ex, est, obs)
     perp = jnp.stack([-d[1], d[0]])
     yaw_now = _hand_yaw(ex, obs)
     goal_a = yaw_now + _wrap(_angle(perp) - _angle(f_now))
@@ -262,7 +266,7 @@ def _insert(ex, est, obs):
     axis = quat_to_mat(obs.obj_quat[b])[:2, 1]            # tunnel along the box's local y
     left = _slot_value(est, "side") == 0
     e = axis * jnp.sign(axis[1] + 1e-6) * jnp.where(left, 1.0, -1.0)   # from the centre to the entry
-    f_now, r_c, dz = _held_geometry(est, obs)
+    f_now, r_c, dz = _held_geometry(ex, est, obs)
     yaw = _ramp_yaw(est, _hand_yaw(ex, obs) + _wrap(_angle(-e) - _angle(f_now)))
     hole_z = objects.BOXHOLE_H / 2
     z = hole_z - dz

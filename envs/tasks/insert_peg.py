@@ -63,12 +63,6 @@ class InsertPeg(Task):
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_peg", "wrong_end", "wrong_side")
 
-    @property
-    def scene(self):
-        if self._scene is None:
-            self._scene = perceptual.peg_grip_scene(self.spec)
-        return self._scene
-
     def sample(self, key, difficulty):
         scene = self.scene
         pegs, box = self.slots("peg"), self.slots("box_hole")[0]
@@ -183,7 +177,7 @@ class InsertPeg(Task):
         subs = [sg.by_template(PICK_PEG, obj=(p0, -1), end=ep.p["end"]),
                 sg.by_template(INSERT, obj=(box, -1), side=ep.p["side"]),
                 sg.by_template("remain static")]
-        i = jnp.where(obs.grasped[p0], 1, 0)
+        i = jnp.where(perceptual.holding_peg(obs, p0), 1, 0)
         i = jnp.where((ts.status != base.RUNNING) | ((ts.stage >= 1) & ~obs.grasped[p0] &
                                                      (jnp.linalg.norm(obs.obj_vel[p0, :3]) > 0.02)), 2, i)
         return jax.tree.map(lambda *xs: jnp.stack(xs)[i], *subs)

@@ -82,12 +82,6 @@ class MoveCube(Task):
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_manner",)
 
-    @property
-    def scene(self):
-        if self._scene is None:
-            self._scene = perceptual.peg_grip_scene(self.spec)
-        return self._scene
-
     def sample(self, key, difficulty):
         scene = self.scene
         cube, target, peg = self.slots("cube")[0], self.slots("target")[0], self.slots("peg")[0]
@@ -197,8 +191,8 @@ class MoveCube(Task):
                 sg.by_template(PLACE, obj=(target, -1), color=red),
                 sg.by_template("remain static")]
         manner = ep.p["manner"]
-        i = jnp.select([manner == HOOK, manner == PUSH], [jnp.where(obs.grasped[peg], 1, 0), 2],
-                       jnp.where(obs.grasped[cube], 4, 3))
+        i = jnp.select([manner == HOOK, manner == PUSH], [jnp.where(perceptual.holding_peg(obs, peg), 1, 0), 2],
+                       jnp.where(perceptual.holding(obs, cube), 4, 3))
         i = jnp.where(ts.status != base.RUNNING, 5, i)
         return jax.tree.map(lambda *xs: jnp.stack(xs)[i], *subs)
 

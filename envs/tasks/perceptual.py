@@ -136,18 +136,13 @@ def robot_home_after(obs: base.Obs, demo_t):
     return (demo_t > 20) & (obs.tcp_pos[2] > 0.45) & ~jnp.any(obs.grasped)
 
 
-PAD_TORSION = 0.05     # torsional friction (m) of the finger pads in the peg tasks
 
-
-def peg_grip_scene(spec):
-    """The scene of a peg task: the Franka scene with torsional friction on the finger pads
-    (``condim`` 4). Holding a 10 cm bar by one end needs a grip that resists the bar's
-    gravity torque about the closing axis; with the default ``condim`` 3 the pads only resist
-    it through a few contact points and the bar swings down and slips out."""
-    from envs.scene.builder import build_scene
-    scene = build_scene(spec)
-    m = scene.mj_model
-    for g in list(scene.finger_geoms[0]) + list(scene.finger_geoms[1]):
-        m.geom_condim[g] = 4
-        m.geom_friction[g, 1] = PAD_TORSION
-    return scene
+def holding_peg(obs: base.Obs, peg):
+    """Oracle-side "peg in hand": grasped, or the TCP on the peg's axis segment with the
+    fingers closed on it (a bar held by one end tilts and its pad contacts flicker)."""
+    from envs.tasks.geometry import quat_to_mat
+    c = obs.obj_pos[peg]
+    a = quat_to_mat(obs.obj_quat[peg])[:, 0]
+    s = jnp.clip(jnp.dot(obs.tcp_pos - c, a), -0.05, 0.05)
+    on_axis = jnp.linalg.norm(obs.tcp_pos - (c + a * s)) < 0.02
+    return obs.grasped[peg] | (on_axis & (obs.grip > 0.004) & (obs.grip < 0.07) & (c[2] > 0.02))

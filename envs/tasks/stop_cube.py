@@ -3,8 +3,8 @@
 Scene (capacities): 1 cube, 1 target disc, 1 button. A 0.6 m line through the centre c
 (x in [-0.10, -0.06], |y| <= 0.03), along the robot's left-right axis rotated by up to +-30
 degrees; the target sits on the line at s_t in [-0.12, 0.12] from c. The button is at
-(-0.21, -0.19) +- 1 cm (behind the line, towards the robot's right), so the press takes
-about the same time in every episode. Difficulty sets the pass time (one end to the other):
+(-0.22, 0.0) +- 1 cm, between the robot and the line (>= 12 cm from it at any rotation, so
+the sliding cube never reaches it), and the press takes about the same time in every episode. Difficulty sets the pass time (one end to the other):
 easy 120, medium 80, hard 60 control steps; k = 2-5 in every variant. No demonstration.
 
 Live event: from the first rollout tick the cube slides along the line (triangle wave
@@ -39,8 +39,8 @@ from envs.tasks.base import Live, Progress, Task
 HALF_LINE = 0.3
 WINDOW = 3 * objects.CUBE_HALF
 PASS_TICKS = (120, 80, 60)
-BUTTON_XY = (-0.21, -0.19)
-PRESS_LEAD = 44           # ticks from issuing the press (arm at home) to depth > 5 mm
+BUTTON_XY = (-0.22, 0.0)
+PRESS_LEAD = 39           # ticks from issuing the press (arm at home) to depth > 5 mm
 REMAIN_TICKS = 12         # a "remain static" step of the scripted executor lasts this long
 PRESS_STOP = "press the button at <> to stop"
 

@@ -297,6 +297,10 @@ class ContainerTask(Task):
                               which=("first", "second")[min(k, 1)])
 
     # ---- host
+    def tracked(self, ep):
+        """Cubes (base default) plus the buttons, so a planner can ground the presses."""
+        return super().tracked(ep) + [base.Tracked(int(b), "button (red round button)") for b in self.slots("button")]
+
     def instruction(self, ep):
         c = [base.color_name(ep.obj_color[self.slots("cube")[int(i)]]) for i in np.asarray(ep.p["target_cube"])]
         two = int(ep.p["n_picks"]) >= 2

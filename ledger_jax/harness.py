@@ -148,6 +148,9 @@ class TaskRunner:
         self.tcfg = TR.TrackerConfig()
         self.tracker = TR.SimTracker.from_scene(self.scene, self.tcfg, n_tracks=min(MAX_TRACKS, self.scene.nobj))
         self.bcfg = BD.BoundaryConfig()
+        from envs import vocab
+        self._patch_slots = np.asarray(self.scene.slots("target"), np.int32)
+        self._white = vocab.COLORS.index("white")
         self.planner = planner
         self.mode = cfg.decision_loop
         self.B = cfg.batch
@@ -160,15 +163,23 @@ class TaskRunner:
         self._jit_episodes = _jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
 
     # ------------------------------------------------------------------ device (single episode)
-    def _observe(self, s, ref_rgba):
+    def _observe(self, s, ep, ref_rgba):
+        """The tracker's view of one step. Highlight patches: white target discs that are in the
+        workspace (not parked); the tracker records a highlight on the object a patch lies under."""
+        hl_xy = hl_on = None
+        if len(self._patch_slots):
+            slots = jnp.asarray(self._patch_slots)
+            pos = s.obs.obj_pos[slots]
+            hl_xy = self.env.renderer.project(pos, "front", s.phys.xpos, s.phys.xquat)
+            hl_on = (ep.obj_color[slots] == self._white) & ep.obj_active[slots] & (pos[:, 0] < 1.0)
         return TR.observe(self.env.renderer, self.scene, s.phys.xpos, s.phys.xquat, s.rgba, ref_rgba,
-                          near_px=self.tcfg.near_px)
+                          highlight_xy=hl_xy, highlight_on=hl_on, near_px=self.tcfg.near_px)
 
     def _fresh(self, ep, cand, key) -> Slot:
         s = self.env.reset(ep)
         est = self.ex.init(s)
         ref = s.rgba
-        o0 = self._observe(s, ref)
+        o0 = self._observe(s, ep, ref)
         track_obj = TR.enumerate_tracks(cand, o0.frac, self.tracker.n_tracks, self.tcfg.found_above)
         trk = self.tracker.step(self.tracker.init(track_obj, key), o0)
         bnd = BD.boundary_init(self.bcfg, s.obs.grip, s.obs.tcp_pos)
@@ -222,7 +233,7 @@ class TaskRunner:
             s2 = jax.tree.map(lambda a, b: jnp.where(over, a, b), env.end_demo(ep, s2), s2)
         else:
             over = jnp.bool_(False)
-        trk = self.tracker.step(sl.trk, self._observe(s2, sl.ref_rgba))
+        trk = self.tracker.step(sl.trk, self._observe(s2, ep, sl.ref_rgba))
         bnd, _ = BD.boundary_step(self.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
         rollout = ~in_demo
         since = jnp.where(rollout & step_done & ~bnd.done, sl.since_done + 1, 0)

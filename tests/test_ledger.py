@@ -8,7 +8,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from ledger_jax.ledger import (Intervals, colocated, covered_by, nth_target, placement_counts,
+from ledger_jax.ledger import (Intervals, colocated, covered_by, episode_queries, nth_target, placement_counts,
                                stationary_intervals, stream_intervals)
 
 STILL, MIN_LEN, R = 1.5, 3, 4
@@ -201,6 +201,11 @@ def test_targets_swapped_later_keep_their_place():
     assert np.asarray(nth(iv, 0, jnp.array([False, True, True]), 5.0, jnp.array([0, 1, -1]))).tolist() == [1, 2, 2]
 
 
+_episode = jax.jit(functools.partial(episode_queries, ns=(0, 1, -1)))
+_nth_all = jax.jit(jax.vmap(jax.vmap(nth_target, in_axes=(None, 0, None, None, None)),
+                            in_axes=(None, None, None, None, 0)))
+
+
 @settings(max_examples=25, deadline=None)
 @given(st.integers(0, 2 ** 31 - 1))
 def test_placement_counts_random(seed):
@@ -210,8 +215,14 @@ def test_placement_counts_random(seed):
         k = rng.integers(0, 5)
         starts = np.sort(rng.choice(100, k, replace=False))
         rests.append([(int(s), int(s) + 3, rng.integers(0, 4, 2) * 6.0) for s in starts])
-    got = np.asarray(_counts(_ivs(rests, R=4), 7.0))
+    iv = _ivs(rests, R=4)
+    got = np.asarray(_counts(iv, 7.0))
     np.testing.assert_array_equal(got, ref_placements([[(a, b, np.array(m)) for a, b, m in r] for r in rests], 7.0))
+    cand = jnp.asarray(rng.uniform(size=4) > 0.3)
+    counts, tgt = _episode(iv, cand, 7.0)                    # the shared all-pairs form agrees
+    np.testing.assert_array_equal(np.asarray(counts), got)
+    want = np.asarray(_nth_all(iv, jnp.arange(4), cand, 7.0, jnp.array([0, 1, -1]))).T
+    np.testing.assert_array_equal(np.asarray(tgt), want)
 
 
 def test_covered_by():

@@ -69,10 +69,7 @@ def ledger_work(positions, valid, max_intervals):
     iv = I.stationary_intervals(positions, valid, still_px=STILL_PX, min_len=MIN_LEN, max_intervals=max_intervals)
 
     def per_episode(iv_e, pos_now, cov):
-        counts = Q.placement_counts(iv_e, NEAR_PX)
-        cand = iv_e.count > 0
-        tgt = jax.vmap(lambda j: jnp.stack([Q.nth_target(iv_e, j, cand, NEAR_PX, n) for n in (0, -1)]))(
-            jnp.arange(cand.shape[0]))
+        counts, tgt = Q.episode_queries(iv_e, iv_e.count > 0, NEAR_PX, ns=(0, -1))
         return counts, Q.covered_by(cov, pos_now, NEAR_PX), tgt
 
     pos_now = positions[..., -1, :]
@@ -227,7 +224,8 @@ def main(argv=None) -> int:
     }
     if not a.json:
         print(f"ledger: {a.episodes} episodes x {a.frames} frames x {a.objects} objects on {dev}")
-        print(f"  jitted intervals + queries: {jax_med * 1e3:.1f} ms (min {jax_min * 1e3:.1f}, compile {compile_s:.1f} s)")
+        print(f"  jitted intervals + queries: {jax_med * 1e3:.1f} ms (min {jax_min * 1e3:.1f}, "
+              f"compile {compile_s:.1f} s)")
         print(f"  NumPy loop: {loop_s:.1f} s (scaled from {E_ref} episodes, {loop_ref_s:.2f} s) -> "
               f"{loop_s / jax_med:.0f}x wall, {res['speedup_vs_numpy_loop_cpu_time']:.0f}x process CPU time")
         print(f"  NumPy vectorised: {vec_s:.2f} s (scaled from {E_vec} episodes) -> {vec_s / jax_med:.1f}x")

@@ -9,8 +9,8 @@
 """
 from ledger_jax.ledger.intervals import (Intervals, RestState, rest_init, rest_update, rest_view,
                                          stationary_intervals, stream_intervals)
-from ledger_jax.ledger.queries import (colocated, covered_by, first_target, last_target, n_placements,
-                                       nth_target, placed_onto, placement_counts, placement_rests,
+from ledger_jax.ledger.queries import (colocated, covered_by, episode_queries, first_target, last_target,
+                                       n_placements, nth_target, placed_onto, placement_counts, placement_rests,
                                        rest_targets)
 from ledger_jax.ledger.boundaries import (BoundaryConfig, BoundaryState, begin_step, boundary_init, boundary_step,
                                           detect_events)

@@ -105,7 +105,8 @@ def boundary_init(cfg: BoundaryConfig, aperture, tcp) -> BoundaryState:
     r = _raw_regime(cfg, a)
     i0 = jnp.zeros((), jnp.int32)
     return BoundaryState(t=jnp.ones((), jnp.int32), max_ap=max_ap, prev_a=a, regime=r, cand=r, cand_n=i0,
-                         prev_tcp=tcp, depth=jnp.zeros((), jnp.float32), down_t=jnp.full((), -10 ** 6, jnp.int32), rise_n=i0, moved=jnp.zeros((), bool),
+                         prev_tcp=tcp, depth=jnp.zeros((), jnp.float32), down_t=jnp.full((), -10 ** 6, jnp.int32),
+                         rise_n=i0, moved=jnp.zeros((), bool),
                          settle_n=i0, awaited=jnp.full((), NONE, jnp.int32), step_start=i0,
                          done=jnp.zeros((), bool), done_t=jnp.full((), -1, jnp.int32))
 

@@ -105,6 +105,32 @@ def nth_target(iv: Intervals, j, candidates, near_px, n) -> jax.Array:
     return jnp.where(jnp.any(hit) & (want >= 0), jnp.sum(jnp.where(hit, tgt, 0)), -1).astype(jnp.int32)
 
 
+def episode_queries(iv: Intervals, candidates, near_px, ns=(0, -1)):
+    """All pairs at once, sharing the 'where i was' lookups: (placement counts int32[N, N]
+    as :func:`placement_counts`, targets int32[N, len(ns)] as :func:`nth_target` of every
+    object for each n in ``ns``)."""
+    N, R = iv.start.shape
+    where, ok = jax.vmap(lambda j: jax.vmap(lambda i: _where_then(iv, i, iv.end[j]))(jnp.arange(N)))(
+        jnp.arange(N))                                                            # [N_j, N_i, R, 2], [N_j, N_i, R]
+    d2 = jnp.sum(jnp.square(iv.mean[:, None] - where), axis=-1)                   # [N_j, N_i, R]
+    near = ok & (d2 < jnp.square(jnp.asarray(near_px, jnp.float32))) & ~jnp.eye(N, dtype=bool)[:, :, None]
+    near = near & (iv.start >= 0)[:, None, :]
+    follows = (jnp.arange(R) >= 1)[None, None, :]
+    counts = jnp.sum(near & follows, axis=-1).astype(jnp.int32)
+    hit = near & jnp.asarray(candidates, bool)[None, :, None]
+    best = jnp.argmin(jnp.where(hit, d2, jnp.inf), axis=1).astype(jnp.int32)      # [N_j, R]
+    tgt = jnp.where(jnp.any(hit, axis=1), best, -1)
+    has = tgt >= 0
+    k = jnp.cumsum(has, axis=1) - 1
+    total = jnp.sum(has, axis=1)
+    out = []
+    for n in ns:
+        want = total + n if n < 0 else jnp.full_like(total, n)
+        sel = has & (k == want[:, None])
+        out.append(jnp.where(jnp.any(sel, axis=1) & (want >= 0), jnp.sum(jnp.where(sel, tgt, 0), axis=1), -1))
+    return counts, jnp.stack(out, -1).astype(jnp.int32)
+
+
 def first_target(iv, j, candidates, near_px):
     return nth_target(iv, j, candidates, near_px, 0)
 

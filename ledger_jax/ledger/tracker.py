@@ -199,7 +199,8 @@ def tracker_step(cfg: TrackerConfig, state: TrackState, obs: TrackObs, entity_ob
     if f.swap_rate > 0:
         pair = jax.random.choice(k_pair, N, (2,), replace=False, p=used / jnp.maximum(used.sum(), 1))
         do = (jax.random.uniform(k_swap) < f.swap_rate) & (used.sum() >= 2)
-        perm = jnp.where(do, jnp.where(tracks == pair[0], pair[1], jnp.where(tracks == pair[1], pair[0], tracks)), tracks)
+        swapped = jnp.where(tracks == pair[0], pair[1], jnp.where(tracks == pair[1], pair[0], tracks))
+        perm = jnp.where(do, swapped, tracks)
         obj, follow, cov = state.obj[perm], state.follow[perm], state.covered_since[perm]
     else:
         obj, follow, cov = state.obj, state.follow, state.covered_since

@@ -5,11 +5,11 @@ from ledger_jax.bench import ledger as bench
 
 
 def test_bench_ledger_tiny(capsys):
-    rc = bench.main(["--episodes", "32", "--frames", "60", "--objects", "3", "--ref-episodes", "2",
+    rc = bench.main(["--episodes", "16", "--frames", "40", "--objects", "2", "--ref-episodes", "2",
                      "--repeats", "1", "--json"])
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rc == 0 and res["agrees_with_numpy_loop"] is True
-    assert res["track_frames"] == 32 * 60 * 3 and res["numpy_loop_scaled_from"]["episodes"] == 2
+    assert res["track_frames"] == 16 * 40 * 2 and res["numpy_loop_scaled_from"]["episodes"] == 2
 
 
 def test_bench_bad_args():

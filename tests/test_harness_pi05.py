@@ -52,11 +52,13 @@ def loop(tmp_path_factory):
     out = tmp_path_factory.mktemp("pi05") / "run"
     cfg = C.SweepConfig(tasks=(TASK,), episodes=1, seeds=(7,), batch=1, policy="pi05", checkpoint=CKPT,
                         backend="cpu", out=str(out))
-    res = sweep.run(cfg, progress=False)
+    try:
+        res = sweep.run(cfg, progress=False)
+    finally:
+        mp.undo()
     key = next(k for k, r in H._RUNNERS.items() if k[0] == TASK and isinstance(r, Pi05Runner))
     runner = H._RUNNERS.pop(key)     # compiled with the patched limit: not for other tests
-    yield out, res, runner, log
-    mp.undo()
+    return out, res, runner, log
 
 
 def test_episode_recorded_with_status(loop):

@@ -196,7 +196,7 @@ def _route(ex, est, obs):
 CUBE_HALF = objects.CUBE_HALF
 PEG_HALF = objects.PEG_HALF
 PAD_HALF_X = 0.0095      # finger pad half-width along the hand x axis
-HOOK_Z = 0.013           # held peg centre height while hooking
+HOOK_Z = 0.022           # held peg centre height while hooking (its bottom 1.2 cm above the table)
 PUSH_Z = 0.018           # TCP height while pushing with the closed fingers
 BACKOFF = 0.03
 

@@ -9,8 +9,9 @@ cube, the target and the midpoint.
 
 Demonstration (``DEMO_STEPS`` ticks): the scripted robot performs the manner on layout A
 (hook: pick the peg by its far end, hook; push: push; grasp: pick, place), returns home,
-then the scene is reset to layout B physically: cube and peg are carried (lift 10 cm,
-across, down) by PD wrenches and the target disc slides (mocap) to its new place.
+then the scene is reset to layout B physically: cube and peg are carried (lift 7 cm and
+17 cm, so their paths cannot meet in the air; across; down) by PD wrenches and the target
+disc slides (mocap) to its new place.
 
 Manner evidence (rollout): grasp = the cube grasped; hook = the peg grasped while touching
 the cube (cube centre within 3.2 cm of the peg's axis segment); push = nothing grasped,
@@ -46,7 +47,7 @@ PLACE = "place the {color} cube onto the target at <>"
 PUSH_T = "close the gripper and push the cube at <> to the target at <>"
 HOOK_T = "hook the cube at <> to the target at <> with the peg"
 PICK_PEG = "pick up the peg by grasping the {end} end at <>"
-RESET_RISE, RESET_TRAVEL, RESET_FALL, RESET_H = 10, 24, 10, 0.10
+RESET_RISE, RESET_TRAVEL, RESET_FALL, RESET_H, RESET_H_PEG = 10, 24, 10, 0.07, 0.17
 RESET_TICKS = RESET_RISE + RESET_TRAVEL + RESET_FALL + 8
 
 
@@ -134,7 +135,7 @@ class MoveCube(Task):
         t = ts.demo_t
         pc, vc, on_c = perceptual.carry_path(t, m["reset_t0"], m["cube_from"], ep.p["cube_b"], RESET_H,
                                              RESET_RISE, RESET_TRAVEL, RESET_FALL)
-        pp, vp, _ = perceptual.carry_path(t, m["reset_t0"], m["peg_from"], ep.p["peg_b"], RESET_H,
+        pp, vp, _ = perceptual.carry_path(t, m["reset_t0"], m["peg_from"], ep.p["peg_b"], RESET_H_PEG,
                                           RESET_RISE, RESET_TRAVEL, RESET_FALL)
         on = jnp.zeros(scene.nobj, bool).at[jnp.array([cube, peg])].set(on_c & ts.in_demo)
         ref = jnp.zeros((scene.nobj, 3)).at[cube].set(pc).at[peg].set(pp)

@@ -192,6 +192,10 @@ def test_pick_highlight_press_then_highlighted_cubes():
         S("pick", "A", "pick up the second highlighted cube at <>, which is red")]
     # the tracker view has no record of the highlights: nothing to ground after the press
     assert decide("tracker-only", lit, HL_INSTR, comp[:1], [], None) == []
+    # pressed, but the highlights have not appeared yet: wait and re-decide (a bounded number of times)
+    assert decide("ledger", plain, HL_INSTR, comp[:1], [], None) == [S("remain", None, "remain static")]
+    waits = comp[:1] + [done("remain", None, "remain static", 130 + 30 * k) for k in range(4)]
+    assert decide("ledger", plain, HL_INSTR, waits, [], None) == []
 
 
 REPICK_INSTR = ("watch the video carefully, then repeatedly pick up and put down the same block that was previously "

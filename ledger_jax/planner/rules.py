@@ -211,6 +211,9 @@ def plan_pick_xtimes(sc: Scene, instr: str) -> List[Step]:
     return steps
 
 
+MAX_HIGHLIGHT_WAITS = 4
+
+
 def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
     button = _button(sc)
     if button is None:
@@ -221,6 +224,12 @@ def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
     lit = sorted((o for o in sc.of_kind("cube") if any("highlight" in e[2] for e in o.events)),
                  key=lambda o: (min(e[0] for e in o.events if "highlight" in e[2]), o.id))
     if not lit:
+        # The highlights come a little after the press: wait (and re-decide) a bounded number of
+        # times before deferring to the policy's own memory.
+        waited = len(sc.done_of("remain"))
+        if not steps and sc.history and waited < MAX_HIGHLIGHT_WAITS:
+            sc.note(f"no highlighted cube recorded yet; waiting ({waited + 1} of {MAX_HIGHLIGHT_WAITS})")
+            return [_step("remain static", None)]
         sc.note("no highlighted cube recorded yet" + ("" if steps else "; deferring"))
         return steps
     picked = [o for c in sc.done_of("pick") for o in c.step.objs]

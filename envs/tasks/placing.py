@@ -118,7 +118,9 @@ class PlacingTask(Task):
         pick = C.pick_by_slot(C.PICK_IDX, cube, idx=0, color=col)
         place = C.pick_by_slot(C.PLACE_ON, ep.p["answer"], color=col)
         remain = C.pick_by_slot(C.REMAIN, -1)
-        i = jnp.select([(ts.status != base.RUNNING) | self.swapping(ep, ts), ts.stage == 0], [2, 0], 1)
+        # re-pick when the cube slipped out of the gripper before it was placed
+        holding = obs.grasped[cube]
+        i = jnp.select([(ts.status != base.RUNNING) | self.swapping(ep, ts), (ts.stage == 0) | ~holding], [2, 0], 1)
         return C.select(i, [pick, place, remain])
 
     def tracked(self, ep):

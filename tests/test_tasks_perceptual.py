@@ -336,15 +336,17 @@ def test_routestick_winding():
     def run(sign):
         th0 = np.arctan2(*(a - c)[::-1])
         ts = s.task.replace(stage=1, m=dict(s.task.m, cur=jnp.int32(r0), last_xy=jnp.asarray(a), started=True))
-        res = None
+        adv, fail, reason = False, False, "none"
         for f in np.linspace(0, 1, 13)[1:]:
             th = th0 + sign * np.pi * f
             p = c + np.linalg.norm(a - c) * np.array([np.cos(th), np.sin(th)])
             obs = s.obs.replace(tcp_pos=jnp.array([p[0], p[1], 0.03]))
             pr = task.progress(ep, ts, obs)
             ts = ts.replace(m=pr.m)
-            res = pr
-        return bool(res.advance), bool(res.fail), task.reasons[int(res.reason)]
+            adv = adv or bool(pr.advance)
+            if bool(pr.fail) and not fail:
+                fail, reason = True, task.reasons[int(pr.reason)]
+        return adv, fail, reason
 
     good = 1.0 if ccw else -1.0
     assert np.allclose(c + (c - a), b, atol=1e-5)

@@ -134,7 +134,7 @@ class InsertPeg(Task):
         yaw = perceptual.wrap_angle(m["yaw_from"] + g * perceptual.wrap_angle(yaw0 - m["yaw_from"]))
         on = jnp.zeros(scene.nobj, bool).at[peg].set(ts.in_demo & (u >= 0) & (u < RESET_TICKS))
         nobj = scene.nobj
-        wrench = events.pd_wrench(scene, obs, on, jnp.zeros((nobj, 3)).at[peg].set(ref),
+        wrench = perceptual.pd_wrench_principal(scene, obs, on, jnp.zeros((nobj, 3)).at[peg].set(ref),
                                   jnp.zeros((nobj, 3)).at[peg].set(vref), jnp.zeros(nobj).at[peg].set(yaw))
         return Live(wrench, ep.obj_pos, ep.geom_rgba)
 

@@ -146,7 +146,7 @@ class MoveCube(Task):
         yaw_peg = jnp.where(u >= 0, perceptual.wrap_angle(yaw_from + f * perceptual.wrap_angle(
             ep.p["peg_yaw_b"] - yaw_from)), yaw_from)
         yaws = quat_yaw(obs.obj_quat).at[peg].set(yaw_peg)
-        wrench = events.pd_wrench(scene, obs, on, ref, vref, yaws)
+        wrench = perceptual.pd_wrench_principal(scene, obs, on, ref, vref, yaws)
         # the target disc slides to its rollout place (mocap), and stays there afterwards
         tgt = m["target_from"] + (ep.p["target_b"] - m["target_from"]) * f
         moved = (u >= 0) | ~ts.in_demo

@@ -146,3 +146,30 @@ def holding_peg(obs: base.Obs, peg):
     s = jnp.clip(jnp.dot(obs.tcp_pos - c, a), -0.05, 0.05)
     on_axis = jnp.linalg.norm(obs.tcp_pos - (c + a * s)) < 0.02
     return obs.grasped[peg] | (on_axis & (obs.grip > 0.004) & (obs.grip < 0.07) & (c[2] > 0.02))
+
+
+def pd_wrench_principal(scene, obs: base.Obs, on, ref_pos, ref_vel, ref_yaw, tau=0.1, tau_r=0.2):
+    """``events.pd_wrench`` with the attitude gains per principal axis of each body.
+
+    ``events.pd_wrench`` scales the torque by the largest principal inertia; for a thin bar
+    (the peg: 12x smaller inertia about its long axis) the held torque over a 50 ms control
+    step then over-corrects about that axis and spins the bar up until the world diverges.
+    Here torque = R diag(I) R^T (rot / tau_r^2 - 1.6 w / tau_r) in the principal frame R."""
+    from envs.tasks.events import GRAVITY, body_mass_inertia
+    from envs.tasks.geometry import quat_mul, yaw_quat
+    m = scene.mj_model
+    mass, _ = body_mass_inertia(scene)
+    inertia = jnp.asarray(np.array(m.body_inertia[scene.obj_body], np.float32))      # [nobj, 3]
+    iquat = jnp.asarray(np.array(m.body_iquat[scene.obj_body], np.float32))
+    free = jnp.asarray(scene.obj_qpos_adr >= 0)
+    mm = jnp.asarray(mass)[:, None]
+    force = mm * ((ref_pos - obs.obj_pos) / tau ** 2 + 1.6 * (ref_vel - obs.obj_vel[:, :3]) / tau)
+    force = jnp.clip(force + mm * jnp.array([0.0, 0.0, GRAVITY]), -20.0, 20.0)
+    q_err = quat_mul(yaw_quat(ref_yaw), obs.obj_quat * jnp.array([1.0, -1.0, -1.0, -1.0]))
+    rot = 2.0 * q_err[:, 1:] * jnp.sign(q_err[:, :1] + 1e-9)
+    want = rot / tau_r ** 2 - 1.6 * obs.obj_vel[:, 3:] / tau_r
+    from envs.tasks.geometry import quat_to_mat
+    R = quat_to_mat(quat_mul(obs.obj_quat, iquat))                                    # [nobj, 3, 3]
+    local = jnp.einsum("nji,nj->ni", R, want) * inertia
+    torque = jnp.einsum("nij,nj->ni", R, local)
+    return jnp.where((on & free)[:, None], jnp.concatenate([force, torque], -1), 0.0)

@@ -189,9 +189,10 @@ class ContainerTask(Task):
         m = ts.m
         rev = (c >= m["reveal_t0"]) & (c < m["reveal_t0"] + REVEAL_TICKS + 6)
         sw = (c >= m["swap_t0"]) & (c < m["swap_t0"] + SWAP_TICKS * ep.p["n_swaps"] + 6)
-        pending = (ep.p["n_swaps"] > 0) & (m["swap_t0"] >= 10 ** 6) & (self.n_buttons >= 2)
+        # swaps scheduled (both buttons pressed) but not started yet: wait for them too
+        pending = (ep.p["n_swaps"] > 0) & (m["swap_t0"] < 10 ** 6) & (c < m["swap_t0"])
         phase_ok = ts.in_demo if self.live_in_demo else ~ts.in_demo
-        return phase_ok & (rev | sw | (pending & (m["press_t"][0] >= 0)))
+        return phase_ok & (rev | sw | pending)
 
     def demo_finished(self, ep, ts, obs):
         c = ts.demo_t

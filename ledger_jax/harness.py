@@ -171,7 +171,7 @@ class TaskRunner:
             slots = jnp.asarray(self._patch_slots)
             pos = s.obs.obj_pos[slots]
             hl_xy = self.env.renderer.project(pos, "front", s.phys.xpos, s.phys.xquat)
-            hl_on = (ep.obj_color[slots] == self._white) & ep.obj_active[slots] & (pos[:, 0] < 1.0)
+            hl_on = (ep.obj_color[slots] == self._white) & (pos[:, 0] < 1.0)   # not parked
         return TR.observe(self.env.renderer, self.scene, s.phys.xpos, s.phys.xquat, s.rgba, ref_rgba,
                           highlight_xy=hl_xy, highlight_on=hl_on, near_px=self.tcfg.near_px)
 

@@ -25,11 +25,13 @@ run() {  # name, limit_s, command...
 }
 names=("$@")
 has() { [ ${#names[@]} -eq 0 ] && return 0; for n in "${names[@]}"; do [ "$n" = "$1" ] && return 0; done; return 1; }
-has physics && run physics_mjx 240 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --json
+has physics && run physics_mjx 200 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --json
+has physics_nocc && run physics_mjx_nocc 150 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --scene cubes12_nocc --json
+has policy1 && run policy_gpu_b1_unroll 90 python3 -m ledger_jax.bench policy --config pi05 --batch 1 --unroll-expert --json
 has render && run render_mjx 150 python3 -m ledger_jax.bench render --backend mjx --worlds 2048 --res 256 --json
 has ledger && run ledger_gpu 90 python3 -m ledger_jax.bench ledger --backend gpu --json
 has policy && run policy_gpu 270 python3 -m ledger_jax.bench policy --config pi05 --json
 has episodes && run episodes_gpu 300 python3 -m ledger_jax.bench episodes --backend mjx --json
-has sweep && run sweep_gpu 420 python3 -m ledger_jax.sweep --tasks ${SWEEP_TASKS:-VideoUnmask} --episodes ${SWEEP_EPISODES:-64} \
+has sweep && run sweep_gpu ${SWEEP_LIMIT:-270} python3 -m ledger_jax.sweep --tasks ${SWEEP_TASKS:-VideoUnmask} --episodes ${SWEEP_EPISODES:-64} \
   --batch ${SWEEP_BATCH:-64} --backend mjx --out "$OUT/sweep" --no-progress
 exit 0

@@ -460,7 +460,8 @@ class TaskRunner:
                 else:
                     oracle_steps = []
             d = Decision(episode_id=i, prompt=prompt, tracked_ids=h.letters, gripper=gripper,
-                         oracle_steps=oracle_steps, accounting=h.accounting)
+                         oracle_steps=oracle_steps, accounting=h.accounting,
+                         image=self._annotated_frame(i, h, trk_i) if self.wants_image else None)
             h.decisions.append({"tick": int(view[2][i]) if h.completed else int(trk_i.t),
                                 "prompt_sha": hashlib.sha256(prompt.encode()).hexdigest()[:16]})
             decisions.append(d)
@@ -468,6 +469,22 @@ class TaskRunner:
         for j, i in enumerate(decide):
             host[i].pending = _index_future(fut, j)
         return True
+
+    @property
+    def wants_image(self) -> bool:
+        """Multimodal backends get the annotated front frame with every decision."""
+        return self.cfg.planner in ("openai", "anthropic")
+
+    def _annotated_frame(self, i: int, h: _Episode, trk_i) -> np.ndarray:
+        """# host: slot ``i``'s front frame, rendered now, each tracked object's letter at its track."""
+        from envs.render.video import annotate
+        if not hasattr(self, "_jit_render"):
+            r = self.env.renderer
+            self._jit_render = _jit(lambda xpos, xquat, rgba: r.render(xpos, xquat, rgba, "front")[0])
+        s = self.slots.s
+        rgb = np.asarray(jax.device_get(self._jit_render(s.phys.xpos[i], s.phys.xquat[i], s.rgba[i])))
+        n = len(h.letters)
+        return annotate(rgb, h.letters, np.asarray(trk_i.position)[:n], valid=np.asarray(trk_i.visible)[:n])
 
     @staticmethod
     def _gripper(h: _Episode, held_slots) -> Optional[str]:

@@ -123,3 +123,35 @@ def test_bad_inputs_are_named():
         sweep.run(_cfg("/tmp/never", policy="scripte"), progress=False)
     with pytest.raises(SystemExit):  # argparse names the flag
         sweep.main(["--episodes", "zero"])
+
+
+def test_llm_planner_through_the_sweep_on_loopback(tmp_path, monkeypatch):
+    """--planner openai against a real HTTP server on 127.0.0.1 (answering with the ledger rules): the
+    harness sends the prompt text and the annotated front frame, and the plan drives the episode."""
+    import base64
+
+    import numpy as np
+    from llm_server import FakeLLMServer
+
+    server = FakeLLMServer().start()
+    try:
+        monkeypatch.setenv("OPENAI_API_KEY", "test-key")
+        res = sweep.run(_cfg(tmp_path / "llm", episodes=1, batch=1, planner="openai", planner_model="fake-model",
+                             planner_base_url=server.openai_url), progress=False)
+        assert server.requests, "no request reached the server"
+        body = server.requests[0]["body"]
+        content = [p for m in body["messages"] if m["role"] == "user" for p in (m["content"] if isinstance(
+            m["content"], list) else [{"type": "text", "text": m["content"]}])]
+        texts = [p["text"] for p in content if p.get("type") == "text"]
+        images = [p["image_url"]["url"] for p in content if p.get("type") == "image_url"]
+        assert any(t.startswith("MEMORY:") for t in texts)
+        assert images and images[0].startswith("data:image/png;base64,")
+        import cv2
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(images[0].split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
+        assert img.shape == (256, 256, 3) and img.std() > 5          # a real rendered frame
+        rec = R.read_episodes(str(tmp_path / "llm" / "episodes.jsonl"))[0]
+        assert rec["decisions"][0]["status"] == "ok" and rec["llm_requests"] >= 1
+        assert rec["decisions"][0]["subgoal"].startswith("pick up the container at <")
+        assert res["tasks"][TASK]["episodes"] == 1
+    finally:
+        server.stop()

@@ -127,6 +127,7 @@ class _Episode:
     deferred: bool = False
     end_reason: Optional[str] = None
     started: float = 0.0
+    video: Optional[List[tuple]] = None        # per stepped control step: poses, colours, tracks (--videos)
 
 
 class TaskRunner:
@@ -153,6 +154,8 @@ class TaskRunner:
         self._white = vocab.COLORS.index("white")
         self.planner = planner
         self.mode = cfg.decision_loop
+        self.record_video = cfg.videos > 0
+        self.videos_left = cfg.videos
         self.B = cfg.batch
         self.K = cfg.chunk
         self._jit_chunk = _jit(self._chunk, donate_argnums=0)
@@ -249,6 +252,9 @@ class TaskRunner:
         o = s.obs
         rec = dict(in_demo=in_demo & ~frozen, q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos,
                    obj_quat=o.obj_quat, grasped=o.grasped, button_depth=o.button_depth)
+        if self.record_video:
+            rec["video"] = dict(stepped=~frozen, xpos=out.s.phys.xpos, xquat=out.s.phys.xquat, rgba=out.s.rgba,
+                                pos=out.trk.position, vis=out.trk.visible, cov=out.trk.covered_since)
         return out, rec
 
     # ------------------------------------------------------------------ device (batched units)
@@ -306,6 +312,8 @@ class TaskRunner:
                 self._before_chunk(host)
                 self.slots, rec = self._jit_chunk(self.slots)
                 self._collect_demo(host, rec)
+                if self.record_video:
+                    self._collect_video(host, rec["video"])
                 if DEBUG:
                     tt = jax.device_get(self.slots.s.task.t)
                     print(f"[harness] {self.task.name} chunk {time.time() - t_chunk:.2f}s t={tt.tolist()} "
@@ -359,6 +367,10 @@ class TaskRunner:
                                letters=TR.SimTracker.letters(len(ts)), descriptions=[desc[o] for o in ts],
                                track_slots=ts, demo_rows={} if self.task.has_demo else None,
                                accounting=Accounting(), started=time.time())
+        for i in take:
+            if self.videos_left > 0:
+                self.videos_left -= 1
+                host[i].video = []
         self._on_fill(take, host)
         return qi + len(take)
 
@@ -372,7 +384,7 @@ class TaskRunner:
             for i in rows:
                 m = in_demo[:, i]
                 for k, v in part.items():
-                    if k != "in_demo":
+                    if k not in ("in_demo", "video"):
                         host[i].demo_rows.setdefault(k, []).append(np.asarray(v)[:, i][m])
         # Transcripts for demonstrations that just ended (the episode now waits for its first decision).
         st = jax.device_get((self.slots.s.task.in_demo, self.slots.waiting))
@@ -380,6 +392,42 @@ class TaskRunner:
             h = host[i]
             if h is not None and h.demo_rows is not None and h.transcript is None and not st[0][i] and st[1][i]:
                 h.transcript = self._transcript(h)
+
+    def _collect_video(self, host, vrec):
+        """# host: keep the stepped frames' poses and tracks of the episodes being filmed (--videos)."""
+        rows = [i for i in range(self.B) if host[i] is not None and host[i].video is not None]
+        if not rows:
+            return
+        v = jax.device_get(vrec)
+        for i in rows:
+            for k in np.nonzero(np.asarray(v["stepped"])[:, i])[0]:
+                host[i].video.append(tuple(np.asarray(v[f])[k, i] for f in ("xpos", "xquat", "rgba", "pos", "vis", "cov")))
+
+    def _write_video(self, h: _Episode, every: int = 2) -> str:
+        """# host: MP4 of one episode: the annotated front frame and the ledger's objects beside it."""
+        import os
+
+        import cv2
+
+        from envs.render.video import annotate, write_mp4
+        if not hasattr(self, "_jit_render"):
+            r = self.env.renderer
+            self._jit_render = _jit(lambda xpos, xquat, rgba: r.render(xpos, xquat, rgba, "front")[0])
+        n = len(h.letters)
+        frames = []
+        for t, (xpos, xquat, rgba, pos, vis, cov) in enumerate(h.video[::every]):
+            rgb = annotate(np.asarray(self._jit_render(xpos, xquat, rgba)), h.letters, pos[:n], valid=vis[:n])
+            panel = np.full((rgb.shape[0], 320, 3), 24, np.uint8)
+            lines = [f"{self.task.name} seed {h.seed} ep {h.index}", f"tick {t * every + 1}"]
+            for k in range(n):
+                state = "covered" if cov[k] >= 0 else ("seen" if vis[k] else "lost")
+                lines.append(f"{h.letters[k]} {h.descriptions[k].split(' (')[0]}: [{pos[k][0]:.0f}, {pos[k][1]:.0f}] {state}")
+            for j, line in enumerate(lines[:20]):
+                cv2.putText(panel, line, (6, 16 + 12 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.36, (230, 230, 230), 1,
+                            cv2.LINE_AA)
+            frames.append(np.concatenate([rgb, panel], 1))
+        path = os.path.join(self.cfg.out, "videos", f"{self.task.name}_seed{h.seed}_ep{h.index}.mp4")
+        return write_mp4(np.stack(frames), path, fps=20.0 / every)
 
     def _transcript(self, h: _Episode) -> str:
         from envs.tasks.demo import DemoRecord, demo_events
@@ -598,6 +646,8 @@ class TaskRunner:
                 "completed": [{"subgoal": c.step.subgoal, "obj": c.step.obj, "t": c.t} for c in h.completed],
                 "wall_s": round(time.time() - h.started, 3),
             })
+            if h.video:
+                self._write_video(h)
             host[i] = None
         mask = np.zeros(self.B, bool)
         mask[idx] = True
@@ -654,11 +704,13 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     queue = list(queue)
     B = min(cfg.batch, len(queue)) if queue else cfg.batch
     key = (task.name, cfg.backend, B, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
-    key = key + (cfg.policy, cfg.checkpoint)
+    key = key + (cfg.policy, cfg.checkpoint, cfg.videos > 0)
     runner = _RUNNERS.get(key) if env is None else None
     if runner is None:
         runner = runner_class(cfg.policy)(task, dataclasses.replace(cfg, batch=B), planner, policy, env=env)
         if env is None:
             _RUNNERS[key] = runner
     runner.planner, runner.policy, runner.B = planner, policy, B
+    runner.cfg = dataclasses.replace(runner.cfg, out=cfg.out, videos=cfg.videos)
+    runner.videos_left = cfg.videos
     runner.run(queue, on_done, should_stop)

@@ -20,7 +20,7 @@ TASK = "VideoUnmask"
 
 
 def _cfg(out, **kw):
-    base = dict(tasks=(TASK,), episodes=3, seeds=(7,), batch=2, backend="cpu", out=str(out))
+    base = dict(tasks=(TASK,), episodes=3, seeds=(7,), batch=2, backend="cpu", out=str(out), videos=1)
     base.update(kw)
     return C.SweepConfig(**base)
 
@@ -57,6 +57,14 @@ def test_outputs_are_consistent(first_run):
     for f in ("table.md", "variance.md", "summary.png"):
         assert os.path.getsize(out / f) > 0
     assert "Video Umsk" in open(out / "table.md").read()
+    # --videos 1: the first episode is filmed (annotated front frame + ledger panel), every 2nd step.
+    import cv2
+    vids = sorted((out / "videos").glob("*.mp4"))
+    assert [v.name for v in vids] == [f"{TASK}_seed7_ep0.mp4"]
+    cap = cv2.VideoCapture(str(vids[0]))
+    n, w = int(cap.get(cv2.CAP_PROP_FRAME_COUNT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH))
+    ep0 = [r for r in recs if r["index"] == 0][0]
+    assert w == 256 + 320 and abs(n - (ep0["steps"] + ep0["demo_steps"]) / 2) <= 2
 
 
 def test_resume_runs_only_missing_episodes(first_run):

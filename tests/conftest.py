@@ -4,6 +4,9 @@ import os
 import pytest
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# mujoco picks its OpenGL backend when it is first imported: set it before any test imports mujoco
+# (tests/test_render.py compares against mujoco.Renderer through headless EGL).
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 
 def _has_accelerator() -> bool:

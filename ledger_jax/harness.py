@@ -65,6 +65,7 @@ class Slot:
     since_done: jax.Array    # int32: steps since the executor finished without a boundary event
     ref_rgba: jax.Array      # f32[ngeom, 4] colours at enumeration (appearance events)
     n_fallback: jax.Array    # int32: boundaries confirmed by the executor fallback
+    cand: Any = None         # bool[nobj]: object slots the tracker may enumerate (the task's tracked())
     pol: Any = None          # policy-specific state (None for the scripted executor)
 
 
@@ -128,6 +129,7 @@ class _Episode:
     end_reason: Optional[str] = None
     started: float = 0.0
     video: Optional[List[tuple]] = None        # per stepped control step: poses, colours, tracks (--videos)
+    desc_by_slot: Dict[int, str] = dataclasses.field(default_factory=dict)
 
 
 class TaskRunner:
@@ -189,7 +191,7 @@ class TaskRunner:
         z = jnp.int32(0)
         return Slot(ep=ep, s=s, est=est, trk=trk, bnd=bnd, active=jnp.bool_(True),
                     waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, ref_rgba=ref, n_fallback=z,
-                    pol=self._policy_fresh(ep, s))
+                    cand=jnp.asarray(cand, bool), pol=self._policy_fresh(ep, s))
 
     # ------------------------------------------------------------------ policy hooks
     # The scripted executor is the default low-level policy. A learned policy (pi05) subclasses
@@ -236,7 +238,8 @@ class TaskRunner:
             s2 = jax.tree.map(lambda a, b: jnp.where(over, a, b), env.end_demo(ep, s2), s2)
         else:
             over = jnp.bool_(False)
-        trk = self.tracker.step(sl.trk, self._observe(s2, ep, sl.ref_rgba))
+        o2 = self._observe(s2, ep, sl.ref_rgba)
+        trk = _discover(self.tracker.step(sl.trk, o2), sl.cand, o2.frac, self.tcfg.found_above)
         bnd, _ = BD.boundary_step(self.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
         rollout = ~in_demo
         since = jnp.where(rollout & step_done & ~bnd.done, sl.since_done + 1, 0)
@@ -366,7 +369,7 @@ class TaskRunner:
             host[i] = _Episode(seed=int(seeds[i]), index=int(idx[i]), instruction=self.task.instruction(ep_i),
                                letters=TR.SimTracker.letters(len(ts)), descriptions=[desc[o] for o in ts],
                                track_slots=ts, demo_rows={} if self.task.has_demo else None,
-                               accounting=Accounting(), started=time.time())
+                               accounting=Accounting(), started=time.time(), desc_by_slot=desc)
         for i in take:
             if self.videos_left > 0:
                 self.videos_left -= 1
@@ -463,6 +466,8 @@ class TaskRunner:
             return False
         slots = self.slots
         view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t))
+        for i in waiting:
+            self._refresh_tracks(host[i], np.asarray(view[0].obj[i]))
         # A completed step is recorded once per boundary.
         for i in waiting:
             h = host[i]
@@ -517,6 +522,14 @@ class TaskRunner:
         for j, i in enumerate(decide):
             host[i].pending = _index_future(fut, j)
         return True
+
+    def _refresh_tracks(self, h: _Episode, track_obj) -> None:
+        """# host: objects discovered after the first frame extend the letters (A, B, ... in track order)."""
+        ts = [int(o) for o in track_obj if o >= 0]
+        if ts != h.track_slots:
+            h.track_slots = ts
+            h.letters = TR.SimTracker.letters(len(ts))
+            h.descriptions = [h.desc_by_slot[o] for o in ts]
 
     @property
     def wants_image(self) -> bool:
@@ -652,6 +665,24 @@ class TaskRunner:
         mask = np.zeros(self.B, bool)
         mask[idx] = True
         self.slots = self._jit_stop(slots, jnp.asarray(mask))
+
+
+def _discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:
+    """Objects seen for the first time after the first frame (a cube revealed by a button press)
+    get the next free tracks, in slot order; their letters follow the first frame's."""
+    nobj = cand.shape[0]
+    used = trk.obj >= 0
+    tracked = jnp.zeros(nobj + 1, bool).at[jnp.where(used, trk.obj, nobj)].set(True)[:nobj]
+    new = cand & ~tracked & (frac >= found_above)
+    new_rank = jnp.cumsum(new) - 1
+    free_rank = jnp.cumsum(~used) - 1
+    slots = jnp.arange(nobj, dtype=jnp.int32)
+    hit = (~used)[:, None] & new[None, :] & (new_rank[None, :] == free_rank[:, None])
+    take = hit.any(1)
+    # Fill free tracks only in order (a track after an unused one never gets an object first).
+    take = take & (jnp.cumsum(~take & ~used) == 0)
+    obj = jnp.where(take, jnp.sum(jnp.where(hit, slots[None, :], 0), 1), trk.obj).astype(jnp.int32)
+    return trk.replace(obj=obj)
 
 
 def _jit(fn, **kw):

@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
+from envs.render.geometry import quat_to_mat  # noqa: F401  (one definition, shared with the renderer)
+
 FRONT_EYE = np.array([0.3, 0.0, 0.4], np.float32)
 FRONT_TARGET = np.array([0.0, 0.0, -0.2], np.float32)
 FRONT_FOVY = 90.0
@@ -45,17 +47,6 @@ def pixel_ray_front(yx):
     dy = (yx[..., 0] - IMAGE_HW[0] / 2) / _FOCAL
     d = _F + dx[..., None] * _R - dy[..., None] * _U
     return jnp.broadcast_to(FRONT_EYE, d.shape), d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def quat_to_mat(q):
-    """(w, x, y, z) -> 3x3 rotation (body -> world), batched over leading axes."""
-    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
-        jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
-        jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
 
 
 def quat_mul(a, b):

@@ -155,6 +155,10 @@ def test_button_unmask_plans_the_press_then_the_revealed_cube():
     comp = [done("press", "C", "press the first button at <>", 90)]
     assert decide("ledger", after, instr, comp, [], None) == [
         S("pick", "D", "pick up the container at <> that hides the red cube")]
+    # pressed, but the reveal has not shown the red cube yet: wait and re-decide, a bounded number of times
+    assert decide("ledger", before, instr, comp, [], None) == [S("remain", None, "remain static")]
+    waits = comp + [done("remain", None, "remain static", 100 + 30 * k) for k in range(4)]
+    assert decide("ledger", before, instr, waits, [], None) == []
 
 
 def test_button_unmask_swap_presses_both_buttons():

@@ -109,6 +109,9 @@ def _button(sc: Scene) -> Optional[ev.Obj]:
 
 
 # ----------------------------------------------------------------------------- families
+MAX_REVEAL_WAITS = 4
+
+
 def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     colors = re.findall(r"container hiding the (\w+) cube", instr)
     n_press = 2 if re.search(r"both buttons|two buttons", instr) else (1 if re.search(r"press the button", instr) else 0)
@@ -130,6 +133,11 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     for c in colors:
         cubes = sc.of_kind("cube", c)
         if not cubes:
+            waited = len(sc.done_of("remain"))
+            if not steps and n_press and waited < MAX_REVEAL_WAITS:
+                # Pressed, and the reveal has not shown the cube yet: wait and re-decide (bounded).
+                sc.note(f"the {c} cube is not tracked yet; waiting for the reveal ({waited + 1} of {MAX_REVEAL_WAITS})")
+                return [_step("remain static", None)]
             sc.note(f"the {c} cube is not tracked yet; planning up to it")
             break
         cube = cubes[0]

@@ -413,13 +413,10 @@ class TaskRunner:
         import cv2
 
         from envs.render.video import annotate, write_mp4
-        if not hasattr(self, "_jit_render"):
-            r = self.env.renderer
-            self._jit_render = _jit(lambda xpos, xquat, rgba: r.render(xpos, xquat, rgba, "front")[0])
         n = len(h.letters)
         frames = []
         for t, (xpos, xquat, rgba, pos, vis, cov) in enumerate(h.video[::every]):
-            rgb = annotate(np.asarray(self._jit_render(xpos, xquat, rgba)), h.letters, pos[:n], valid=vis[:n])
+            rgb = annotate(self._front_rgb(xpos, xquat, rgba), h.letters, pos[:n], valid=vis[:n])
             panel = np.full((rgb.shape[0], 320, 3), 24, np.uint8)
             lines = [f"{self.task.name} seed {h.seed} ep {h.index}", f"tick {t * every + 1}"]
             for k in range(n):
@@ -536,14 +533,18 @@ class TaskRunner:
         """Multimodal backends get the annotated front frame with every decision."""
         return self.cfg.planner in ("openai", "anthropic")
 
-    def _annotated_frame(self, i: int, h: _Episode, trk_i) -> np.ndarray:
-        """# host: slot ``i``'s front frame, rendered now, each tracked object's letter at its track."""
-        from envs.render.video import annotate
+    def _front_rgb(self, xpos, xquat, rgba) -> np.ndarray:
+        """# host: one world's front RGB frame (the render is jitted once per runner)."""
         if not hasattr(self, "_jit_render"):
             r = self.env.renderer
             self._jit_render = _jit(lambda xpos, xquat, rgba: r.render(xpos, xquat, rgba, "front")[0])
+        return np.asarray(jax.device_get(self._jit_render(xpos, xquat, rgba)))
+
+    def _annotated_frame(self, i: int, h: _Episode, trk_i) -> np.ndarray:
+        """# host: slot ``i``'s front frame, rendered now, each tracked object's letter at its track."""
+        from envs.render.video import annotate
         s = self.slots.s
-        rgb = np.asarray(jax.device_get(self._jit_render(s.phys.xpos[i], s.phys.xquat[i], s.rgba[i])))
+        rgb = self._front_rgb(s.phys.xpos[i], s.phys.xquat[i], s.rgba[i])
         n = len(h.letters)
         return annotate(rgb, h.letters, np.asarray(trk_i.position)[:n], valid=np.asarray(trk_i.visible)[:n])
 
@@ -617,8 +618,6 @@ class TaskRunner:
                 subs[i] = sub
                 event = step.event
                 h.current = step
-            if step is None:
-                subs[i] = sg._np(sg.empty())
             if res is not None or step is not None:
                 h.decisions[-1].setdefault("subgoal", sentence)
             mask[i] = True

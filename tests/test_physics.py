@@ -10,7 +10,7 @@ import pytest
 import sim_common
 from envs import controller
 from envs.physics import BACKENDS, check_state, enable_compilation_cache, make_physics, resolve_backend
-from envs.scene import SceneSpec, build_scene
+from envs.scene import SceneSpec, build_scene, default_state, place_objects
 
 
 def test_registry_and_errors():
@@ -131,3 +131,39 @@ def test_cpu_and_mjx_agree():
     assert not bool(a.diverged) and not bool(b.diverged)
     # and it got there: the motion is real, not both backends standing still
     assert np.linalg.norm(np.asarray(b.tcp_pos) - target) < 5e-3
+
+
+def _mjx_active_contacts(scene, qpos):
+    """(geom pairs, dist) of MJX's contacts with dist < 0 after one collision pass (sorted)."""
+    from mujoco import mjx
+    m = mjx.put_model(scene.mj_model, impl="jax")
+    d = mjx.make_data(m).replace(qpos=jnp.asarray(qpos, jnp.float32))
+    d = jax.jit(lambda d: mjx.collision(m, mjx.kinematics(m, d)))(d)
+    c = d._impl.contact
+    geom, dist = np.asarray(c.geom), np.asarray(c.dist)
+    act = dist < -1e-6
+    pairs = [tuple(sorted(g)) for g in geom[act]]
+    return sorted(zip(pairs, np.round(dist[act], 5))), len(dist)
+
+
+def test_mjx_max_geom_pairs_keeps_touching_pairs():
+    """SceneSpec.max_geom_pairs (MJX's narrow-phase budget per collision group): a tower of 3
+    cubes has 2 touching cube-cube pairs among 6 cube-cube + 8 finger-pad-cube box pairs. With a
+    budget of 2, MJX's touching pairs equal C MuJoCo's (which ignores the budget) while MJX emits
+    far fewer contact rows than with every pair."""
+    from mujoco.mjx._src.collision_driver import make_condim
+    scene = build_scene(SceneSpec(cube=4, max_geom_pairs=2))
+    q, mp, mq = default_state(scene)
+    pos = np.array([[-0.1, 0.1, 0.0199], [-0.1, 0.1, 0.0598], [-0.1, 0.1, 0.0997], [0.1, -0.2, 0.0199]], np.float32)
+    q, mp, mq = place_objects(scene, q, mp, mq, pos, np.tile([1.0, 0, 0, 0], (4, 1)).astype(np.float32),
+                              np.ones(4, bool))
+    got, nrows = _mjx_active_contacts(scene, q)
+    d = mujoco.MjData(scene.mj_model)
+    d.qpos[:] = q
+    mujoco.mj_forward(scene.mj_model, d)
+    c_pairs = {tuple(sorted((int(c.geom1), int(c.geom2)))) for c in d.contact[:d.ncon] if c.dist < -1e-6}
+    cube_geoms = set(np.concatenate([scene.obj_geoms[i] for i in range(4)]).tolist())
+    assert sum(all(g in cube_geoms for g in p) for p in c_pairs) == 2     # the two stacked pairs
+    assert {p for p, _ in got} == c_pairs
+    assert nrows == len(make_condim(scene.mj_model))
+    assert nrows < len(make_condim(build_scene(SceneSpec(cube=4, max_geom_pairs=-1)).mj_model))

@@ -87,7 +87,7 @@ class Renderer:
                  k_cull: Union[int, Dict[str, int], None] = None, k_shadow: int = 4, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
                  shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
-                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24):
+                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24, select: str = "nearest"):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
@@ -100,6 +100,9 @@ class Renderer:
         self.headlight = float(headlight)
         self.background = np.asarray(background, np.float32)
         self.tile_chunk = int(tile_chunk)
+        if select not in ("nearest", "first"):
+            raise ValueError(f"Renderer(select={select!r}): valid: nearest, first")
+        self.select = select   # overflowing tiles keep their nearest (top_k) or first-indexed candidates
         self.entity_names = names
         self.nentity = max(len(names), int(geom_entity.max()) + 1)
 
@@ -291,11 +294,15 @@ class Renderer:
         lo_y, hi_y = jnp.min(jnp.where(ok, y, big), -1), jnp.max(jnp.where(ok, y, -big), -1)
         return jnp.stack([lo_x, hi_x, lo_y, hi_y], -1), vis & ok.any(-1), z.min(-1)
 
-    def _candidates(self, grp, overlap, score, k):
+    def _candidates(self, grp, overlap, score, k, select="nearest"):
         """Per tile up to k candidate geoms of a group: (compact ids [T,k], valid [T,k])."""
         gids = jnp.asarray(grp.gids)
         if len(grp.gids) <= k:
             return jnp.broadcast_to(gids, overlap.shape), overlap
+        if select == "first":   # compaction by prefix count: no sort (cheap on GPUs)
+            rank = jnp.cumsum(overlap, -1) - 1                                    # [T,Gg]
+            hit = overlap[..., None, :] & (rank[..., None, :] == jnp.arange(k)[:, None])   # [T,k,Gg]
+            return gids[jnp.argmax(hit, -1)], hit.any(-1)
         vals, loc = jax.lax.top_k(jnp.where(overlap, score, -jnp.inf), k)
         return gids[loc], vals > -jnp.inf
 
@@ -327,7 +334,7 @@ class Renderer:
                 ov = overlap[:, grp.gids]
                 k = self.k_cull[G.TYPE_NAMES[grp.gtype]]
                 overflow = overflow + jnp.sum(ov.sum(-1) > k)
-                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], k))
+                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], k, self.select))
             else:
                 cand.append((jnp.broadcast_to(jnp.asarray(grp.gids), (ntiles, len(grp.gids))),
                              jnp.broadcast_to(vis[grp.gids], (ntiles, len(grp.gids)))))

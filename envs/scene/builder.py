@@ -21,6 +21,13 @@ CAMERA_RES = (256, 256)
 # towards -x) and 1.8 m beyond the arm's reach, in a grid with 0.35 m spacing.
 PARK_X0, PARK_Y0, PARK_SPACING, PARK_COLS = 2.0, -2.0, 0.35, 12
 MAX_OBJECTS = 32  # sanity bound on the total slot count
+# MJX only (C MuJoCo ignores the numeric): per collision-function group (box-box, capsule-box,
+# ...; planes excepted), run the narrow phase on the K geom pairs whose bounding spheres are
+# closest, not on every candidate pair. MJX has static shapes, so without it every one of the
+# 66 cube-cube pairs of a 12-cube scene emits 4 contact rows per substep whether or not the
+# cubes touch; with it only K pairs do. It drops contacts only when more than K pairs of one
+# group touch at once (tests/test_physics.py checks a scene at the bound against C MuJoCo).
+MJX_MAX_GEOM_PAIRS = 16
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +45,8 @@ class SceneSpec:
     # Free objects (cube, container, peg) collide with each other. Turn off for tasks that
     # never stack, pile or push objects into one another: it is MJX's most expensive contact set.
     object_contacts: bool = True
+    # MJX narrow-phase pair budget per collision group (see MJX_MAX_GEOM_PAIRS); -1 = every pair.
+    max_geom_pairs: int = MJX_MAX_GEOM_PAIRS
 
     def validate(self) -> "SceneSpec":
         for kind in objects.KINDS:
@@ -46,6 +55,10 @@ class SceneSpec:
                 raise ValueError(f"SceneSpec.{kind}: capacity must be an int >= 0, got {n!r}")
         if not isinstance(self.object_contacts, bool):
             raise ValueError(f"SceneSpec.object_contacts: must be a bool, got {self.object_contacts!r}")
+        if (not isinstance(self.max_geom_pairs, (int, np.integer)) or isinstance(self.max_geom_pairs, bool)
+                or (self.max_geom_pairs < 1 and self.max_geom_pairs != -1)):
+            raise ValueError(f"SceneSpec.max_geom_pairs: must be an int >= 1 or -1 (every pair), "
+                             f"got {self.max_geom_pairs!r}")
         if self.tool not in ("gripper", "stick"):
             raise ValueError(f"SceneSpec.tool: unknown tool {self.tool!r} (valid: gripper, stick)")
         total = sum(getattr(self, k) for k in objects.KINDS)
@@ -134,7 +147,10 @@ def scene_xml(spec: SceneSpec) -> str:
     tendon, equality, actuators = franka.robot_extras_xml(spec.tool)
     equality += "".join(objects.button_weld_xml(i) for i, k in enumerate(kinds) if k == "button")
     w, h = CAMERA_RES
+    custom = (f'<custom><numeric name="max_geom_pairs" data="{int(spec.max_geom_pairs)}"/></custom>'
+              if spec.max_geom_pairs > 0 else "")
     return f"""<mujoco model="ledger_franka">
+  {custom}
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{TIMESTEP}" iterations="{SOLVER_ITERATIONS}" ls_iterations="{LS_ITERATIONS}"
           integrator="implicitfast" cone="pyramidal">

@@ -72,7 +72,14 @@ def c_single_thread(scene, q, mp, mq, seconds=1.5):  # host
     return steps / (time.perf_counter() - t0), int(d.ncon)
 
 
-def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3):
+def _mjx_contacts(scene) -> int:
+    """MJX's static contact count per world (every one becomes solver rows each substep)."""
+    from mujoco.mjx._src.collision_driver import make_condim
+    return len(make_condim(scene.mj_model))
+
+
+def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
+        max_geom_pairs=None):
     import jax
     import jax.numpy as jnp
 
@@ -80,7 +87,10 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     from envs.scene import SceneSpec, build_scene
 
     enable_compilation_cache()
-    scene = build_scene(SceneSpec(**SCENES[scene_name]))
+    spec = dict(SCENES[scene_name])
+    if max_geom_pairs is not None:
+        spec["max_geom_pairs"] = max_geom_pairs
+    scene = build_scene(SceneSpec(**spec))
     q, mp, mq = _layout(scene)
     c_rate, ncon = c_single_thread(scene, q, mp, mq)
 
@@ -119,7 +129,8 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         "steps_per_s": phys, "control_steps_per_s": worlds * steps / best,
         "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
         "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
-        "ncon_single_world": ncon, "diverged_worlds": int(np.asarray(out.diverged).sum()),
+        "ncon_single_world": ncon, "max_geom_pairs": scene.spec.max_geom_pairs,
+        "mjx_contacts": _mjx_contacts(scene), "diverged_worlds": int(np.asarray(out.diverged).sum()),
     }
 
 
@@ -132,12 +143,14 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="cubes12", choices=sorted(SCENES))
     p.add_argument("--nthread", type=int, default=None, help="cpu backend threads (default: all cores)")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--max-geom-pairs", type=int, default=None,
+                   help="MJX narrow-phase pairs per collision group (-1 = every pair; default: the scene's)")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     a = p.parse_args(argv)
     if a.worlds < 1 or a.steps < 1:
         p.error("--worlds and --steps must be >= 1")
     try:
-        res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats)
+        res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

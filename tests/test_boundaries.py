@@ -246,3 +246,30 @@ def test_simulator_traces_pick_place_press():
         for k in truth:
             n[k] += len(truth[k])
     assert n[GRASP] >= 5 and n[RELEASE] >= 5 and n[PRESS] == len(data["episodes"])
+
+
+def test_release_step_reports_a_dropped_object():
+    """Holding (fingers blocked apart), the object slips out: the fingers shut, then open over
+    the goal. No release fires and the step is ``dropped``; a real release leaves it False.
+    (The aperture values are those of a BinFill cube that slipped out of the simulated gripper.)"""
+    step = jax.jit(functools.partial(boundary_step, CFG))
+
+    def run(ap):
+        ap = np.asarray(ap, np.float32)
+        tcp = np.tile([[0.0, 0.1, 0.15]], (len(ap), 1)).astype(np.float32)
+        s = boundary_init(CFG, MAX_AP, tcp[0])
+        s, _ = step(s, np.float32(0.037), tcp[0])
+        for _ in range(4):
+            s, _ = step(s, np.float32(0.037), tcp[0])
+        s = begin_step(s, RELEASE)
+        for a, p in zip(ap, tcp):
+            s, _ = step(s, a, p)
+        return s
+
+    slip = [0.036, 0.030, 0.012, 0.002, 0.0, 0.0, 0.0, 0.0, 0.02, 0.05, 0.067, 0.08, 0.08, 0.08, 0.08]
+    s = run(slip)
+    assert bool(s.dropped) and not bool(s.done)
+    s = run([0.037, 0.05, 0.073, 0.08, 0.08, 0.08, 0.08])
+    assert bool(s.done) and not bool(s.dropped)
+    s = begin_step(s, RELEASE)
+    assert not bool(s.dropped)

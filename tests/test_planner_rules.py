@@ -83,6 +83,37 @@ def test_bin_fill_mid_episode_holding_with_carried_plan():
     assert decide("ledger", m, BIN_INSTR, comp, [], None) == []
 
 
+def test_bin_fill_cube_dropped_on_the_way_is_picked_again():
+    """A cube picked and then lost before its put confirmed (the harness records no completion for a
+    release step whose object slipped out): it is not in the bin, so it is picked again and the
+    press waits. The old rule skipped every cube ever picked and pressed one red cube short."""
+    m = mem(*BIN_MEM["objects"])
+    m["objects"][0] = cube("A", "red", (95, 120))     # fell on the table on the way to the bin
+    comp = [done("pick", "A", "pick up the first red cube at <>", 50)]
+    rem = steps(("place", "E", "put it into the bin at <>"), ("pick", "B", "pick up the second red cube at <>"),
+                ("place", "E", "put it into the bin at <>"), ("pick", "C", "pick up the first blue cube at <>"),
+                ("place", "E", "put it into the bin at <>"), ("press", "F", "press the button at <> to stop"))
+    assert decide("ledger", m, BIN_INSTR, comp, rem, None) == [
+        S("pick", "B", "pick up the first red cube at <>"), S("place", "E", "put it into the bin at <>"),
+        S("pick", "A", "pick up the second red cube at <>"), S("place", "E", "put it into the bin at <>"),
+        S("pick", "C", "pick up the first blue cube at <>"), S("place", "E", "put it into the bin at <>"),
+        S("press", "F", "press the button at <> to stop")]
+
+
+def test_bin_fill_confirmed_put_but_cube_away_from_the_bin_is_not_counted():
+    """A put confirmed, yet the ledger shows the cube far from the bin (it bounced out or slipped):
+    the count comes from the ledger's evidence, not the confirmation alone."""
+    m = mem(*BIN_MEM["objects"])
+    m["objects"][0] = cube("A", "red", (95, 120))
+    m["objects"][1] = cube("B", "red", (162, 104))    # in the bin, off its centre (12.6 px)
+    comp = [done("pick", "A", "pick up the first red cube at <>", 50), done("place", "E", "put it into the bin at <>", 90),
+            done("pick", "B", "pick up the second red cube at <>", 130), done("place", "E", "put it into the bin at <>", 170)]
+    got = decide("ledger", m, BIN_INSTR, comp, None, None)
+    assert got == [S("pick", "A", "pick up the second red cube at <>"), S("place", "E", "put it into the bin at <>"),
+                   S("pick", "C", "pick up the first blue cube at <>"), S("place", "E", "put it into the bin at <>"),
+                   S("press", "F", "press the button at <> to stop")]
+
+
 PX_MEM = mem(cube("A", "red", (60, 150)), cube("B", "green", (90, 150)), obj("C", TARGET, (130, 120), [((1, 100), (130, 120))]),
              obj("D", BUTTON, (200, 120)))
 PX_INSTR = ("pick up the green cube and place it on the target, repeating this action three times, "

@@ -10,7 +10,10 @@ positions in metres) and the tool-centre point position (world metres, z up).
   ``persist_hold`` steps (longer) *and* the aperture no longer moving (change per step
   <= ``hold_still``: the fingers are blocked by an object), because a gripper closing on
   nothing passes through the hold band on its way to shut.
-- grasp = entering hold; release = hold -> open.
+- grasp = entering hold; release = hold -> open. A step awaiting a release whose fingers
+  go hold -> shut first lost its object on the way (it slipped out): ``dropped`` is set, and
+  that step did not do what it was for even if its boundary is confirmed later (the opening of
+  an empty gripper is no release).
 - press = a reach and retreat of the arm with the gripper shut: the TCP descends (vertical
   speed below -``press_speed``) by at least ``press_depth`` in total, and within
   ``press_window`` steps of its last descending step it rises (vertical speed above
@@ -90,6 +93,7 @@ class BoundaryState:
     step_start: jax.Array
     done: jax.Array
     done_t: jax.Array
+    dropped: jax.Array         # bool: awaiting a release, the held object was lost (hold -> shut) first
 
 
 def _raw_regime(cfg, a):
@@ -108,14 +112,15 @@ def boundary_init(cfg: BoundaryConfig, aperture, tcp) -> BoundaryState:
                          prev_tcp=tcp, depth=jnp.zeros((), jnp.float32), down_t=jnp.full((), -10 ** 6, jnp.int32),
                          rise_n=i0, moved=jnp.zeros((), bool),
                          settle_n=i0, awaited=jnp.full((), NONE, jnp.int32), step_start=i0,
-                         done=jnp.zeros((), bool), done_t=jnp.full((), -1, jnp.int32))
+                         done=jnp.zeros((), bool), done_t=jnp.full((), -1, jnp.int32),
+                         dropped=jnp.zeros((), bool))
 
 
 def begin_step(state: BoundaryState, event) -> BoundaryState:
     """Start a planned step that ends with ``event`` (code, see ``EVENTS``)."""
     return state.replace(awaited=jnp.asarray(event, jnp.int32), step_start=state.t,
                          done=jnp.zeros((), bool), done_t=jnp.full((), -1, jnp.int32),
-                         moved=jnp.zeros((), bool), settle_n=jnp.zeros((), jnp.int32))
+                         moved=jnp.zeros((), bool), settle_n=jnp.zeros((), jnp.int32), dropped=jnp.zeros((), bool))
 
 
 def boundary_step(cfg: BoundaryConfig, state: BoundaryState, aperture, tcp):
@@ -134,6 +139,7 @@ def boundary_step(cfg: BoundaryConfig, state: BoundaryState, aperture, tcp):
     regime = jnp.where(confirm, raw, state.regime)
     grasp = confirm & (raw == HOLD)
     release = confirm & (raw == OPEN) & (state.regime == HOLD)
+    lost = confirm & (raw == SHUT) & (state.regime == HOLD)
 
     # press: reach and retreat with the gripper shut
     vz = (tcp[2] - state.prev_tcp[2]) / cfg.dt
@@ -160,7 +166,8 @@ def boundary_step(cfg: BoundaryConfig, state: BoundaryState, aperture, tcp):
     new = BoundaryState(t=state.t + 1, max_ap=max_ap, prev_a=a, regime=regime, cand=raw, cand_n=cand_n,
                         prev_tcp=tcp, depth=depth, down_t=down_t, rise_n=rise_n, moved=moved,
                         settle_n=settle_n, awaited=state.awaited, step_start=state.step_start,
-                        done=state.done | hit, done_t=jnp.where(hit, state.t, state.done_t))
+                        done=state.done | hit, done_t=jnp.where(hit, state.t, state.done_t),
+                        dropped=state.dropped | (lost & (state.awaited == RELEASE) & ~state.done))
     return new, fired
 
 

@@ -152,7 +152,13 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     return steps
 
 
+BIN_FAR = 2.0   # x near_px: a cube this far from the bin's centre is out of it (the hole's corners lie within ~1.6)
+
+
 def plan_bin_fill(sc: Scene, instr: str) -> List[Step]:
+    """Counts from confirmed completions: a cube is in the bin once a put confirmed after its pick,
+    unless the ledger now shows it clearly away from the bin (it fell out or was dropped on the
+    way). A cube picked but never confirmed in the bin (its put did not complete) is picked again."""
     seg = instr.split("into the bin")[0]
     goals = [(_num(n), c) for n, c in re.findall(r"\b(\w+)\s+(\w+)\s+cubes?\b", seg) if _num(n) and c in vocab.COLORS]
     bins = sc.of_kind("bin")
@@ -161,16 +167,22 @@ def plan_bin_fill(sc: Scene, instr: str) -> List[Step]:
         sc.note("cannot read the counts, or no bin is tracked")
         return []
     the_bin = bins[0]
-    done_c: Dict[str, int] = {}
-    picked = set()
+    in_bin: List[str] = []
     last_pick: Optional[str] = None
     for c in sc.done:
         if c.step.action == "pick":
             last_pick = c.step.objs[0] if c.step.objs else None
-            picked.add(last_pick)
         elif c.step.action == "place" and last_pick is not None:
-            col = (sc.by_id(last_pick) or ev.Obj("", "", None, None, None, (), (), "")).color
-            done_c[col] = done_c.get(col, 0) + 1
+            cube = sc.by_id(last_pick)
+            if cube is not None and cube.pos is not None and not ev.colocated(cube.pos, the_bin.pos, BIN_FAR * sc.near_px):
+                sc.note(f"{cube.id}: its put was confirmed at t={c.t} but it lies away from the bin now; not counted")
+            elif last_pick not in in_bin:
+                in_bin.append(last_pick)
+            last_pick = None
+    done_c: Dict[str, int] = {}
+    for oid in in_bin:
+        col = (sc.by_id(oid) or ev.Obj("", "", None, None, None, (), (), "")).color
+        done_c[col] = done_c.get(col, 0) + 1
     steps: List[Step] = []
     if sc.view.gripper:
         steps.append(_step("put it into the bin at <>", the_bin.id))
@@ -182,13 +194,13 @@ def plan_bin_fill(sc: Scene, instr: str) -> List[Step]:
     for n, col in goals:
         have = done_c.get(col, 0)
         cands = [o for o in sc.of_kind("cube", col)
-                 if o.id not in picked and o.id != sc.view.gripper and not ev.colocated(o.pos, the_bin.pos, sc.near_px)]
+                 if o.id not in in_bin and o.id != sc.view.gripper and not ev.colocated(o.pos, the_bin.pos, sc.near_px)]
         for k, cube in enumerate(_order(cands, prefer)[: max(n - have, 0)]):
             steps.append(_step("pick up the {idx} {color} cube at <>", cube.id, idx=vocab.ordinal(have + k + 1), color=col))
             steps.append(_step("put it into the bin at <>", the_bin.id))
         if len(cands) < n - have:
             sc.note(f"only {len(cands)} {col} cube(s) left outside the bin for {n - have} more")
-        sc.note(f"{col}: {have} of {n} in the bin (confirmed)")
+        sc.note(f"{col}: {have} of {n} in the bin (confirmed" + (", the held one included)" if sc.view.gripper else ")"))
     steps.append(_step("press the button at <> to stop", button.id))
     return steps
 

@@ -126,6 +126,7 @@ class _Episode:
     accounting: Any = None
     pending: Optional[concurrent.futures.Future] = None
     deferred: bool = False
+    dropped_steps: int = 0                                           # steps whose held object slipped out
     end_reason: Optional[str] = None
     started: float = 0.0
     video: Optional[List[tuple]] = None        # per stepped control step: poses, colours, tracks (--videos)
@@ -462,15 +463,19 @@ class TaskRunner:
         if not waiting:
             return False
         slots = self.slots
-        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t))
+        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped))
         for i in waiting:
             self._refresh_tracks(host[i], np.asarray(view[0].obj[i]))
-        # A completed step is recorded once per boundary.
+        # A completed step is recorded once per boundary; a release step whose held object slipped
+        # out before the release (boundaries: ``dropped``) did not complete and is not recorded.
         for i in waiting:
             h = host[i]
             if h.current is not None:
                 from ledger_jax.planner import Completed
-                h.completed.append(Completed(h.current, int(view[2][i])))
+                if bool(view[3][i]):
+                    h.dropped_steps += 1
+                else:
+                    h.completed.append(Completed(h.current, int(view[2][i])))
                 h.current = None
         # Steps that need no planner call: a carried 'once' plan, or a deferral.
         decide = []
@@ -655,6 +660,7 @@ class TaskRunner:
                 "cache_hits": acc.cache_hits, "tokens_in": acc.tokens_in, "tokens_out": acc.tokens_out,
                 "planner_latency_s": round(acc.latency_s, 4), "invalid_replies": acc.invalid,
                 "privileged_steps": int(st[4][i]), "fallback_boundaries": int(st[5][i]),
+                "dropped_steps": h.dropped_steps,
                 "completed": [{"subgoal": c.step.subgoal, "obj": c.step.obj, "t": c.t} for c in h.completed],
                 "wall_s": round(time.time() - h.started, 3),
             })

@@ -10,7 +10,7 @@ import dataclasses
 import difflib
 import json
 import os
-from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterable, Mapping, Optional, Sequence, Tuple, Union
 
 try:  # Python 3.11+
     import tomllib
@@ -48,6 +48,7 @@ class SweepConfig:
     checkpoint: Optional[str] = None
     backend: str = "auto"
     batch: int = 16
+    devices: Union[int, str] = 1     # local devices the batch is sharded over; 'all' = every one
     decision_loop: str = "carry"
     out: str = "runs/smoke"
     resume: bool = False
@@ -70,12 +71,19 @@ class SweepConfig:
 
 
 FIELDS = {f.name: f for f in dataclasses.fields(SweepConfig)}
+OR_ALL = " or 'all'"
 
 
 def _coerce(name: str, value: Any) -> Any:
     """Convert a raw value (from TOML/JSON or a CLI string) to the field's type."""
     default = FIELDS[name].default
     try:
+        if name == "devices":
+            if isinstance(value, str) and value.strip().lower() == "all":
+                return "all"
+            if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                raise ValueError(value)
+            return int(value)
         if name in ("tasks",):
             if isinstance(value, str):
                 value = [v for v in value.replace(",", " ").split() if v]
@@ -101,7 +109,8 @@ def _coerce(name: str, value: Any) -> Any:
         return None if value is None else str(value)
     except (TypeError, ValueError):
         raise ConfigError(f"field {name!r}: cannot use {value!r} (expected {type(default).__name__}"
-                          f"{' list' if name in ('tasks', 'seeds') else ''})") from None
+                          f"{' list' if name in ('tasks', 'seeds') else ''}"
+                          f"{OR_ALL if name == 'devices' else ''})") from None
 
 
 def from_mapping(data: Mapping[str, Any], base: Optional[SweepConfig] = None, source: str = "config") -> SweepConfig:
@@ -168,6 +177,12 @@ def validate(cfg: SweepConfig) -> None:
     for field in ("videos", "max_reprompts", "episode_offset"):
         if getattr(cfg, field) < 0:
             raise ConfigError(f"field {field!r}: must be >= 0, got {getattr(cfg, field)}")
+    if cfg.devices != "all":
+        if not isinstance(cfg.devices, int) or isinstance(cfg.devices, bool) or cfg.devices < 1:
+            raise ConfigError(f"field 'devices': must be a count >= 1 or 'all', got {cfg.devices!r}")
+        if cfg.batch % cfg.devices:
+            raise ConfigError(f"field 'batch' ({cfg.batch}) must be a multiple of field 'devices' ({cfg.devices}): "
+                              f"every device steps batch/devices episodes")
     if not cfg.seeds:
         raise ConfigError("field 'seeds': needs at least one seed")
     if not cfg.tasks:

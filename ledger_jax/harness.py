@@ -25,6 +25,7 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import dataclasses
+import functools
 import hashlib
 import threading
 import time
@@ -38,6 +39,7 @@ from flax import struct
 from envs.tasks import base as TB
 from envs.tasks import subgoal as sg
 from envs.vocab import EVENTS
+from ledger_jax import sharding as SH
 from ledger_jax.ledger import boundaries as BD
 from ledger_jax.ledger import tracker as TR
 
@@ -161,10 +163,15 @@ class TaskRunner:
         self.videos_left = cfg.videos
         self.B = cfg.batch
         self.K = cfg.chunk
-        self._jit_chunk = _jit(self._chunk, donate_argnums=0)
-        self._jit_refill = _jit(self._refill, donate_argnums=0)
-        self._jit_begin = _jit(self._begin, donate_argnums=0)
-        self._jit_stop = _jit(self._stop, donate_argnums=0)
+        # Episodes sharded over the local devices (ledger_jax.sharding): every slot leaf is [B, ...]
+        # split in n_dev blocks; the batched units run per device on their block (shard_map).
+        self.n_dev = SH.resolve(getattr(cfg, "devices", 1), self.B)
+        self.mesh = SH.episode_mesh(self.n_dev)
+        shard = functools.partial(SH.over_episodes, mesh=self.mesh)
+        self._jit_chunk = _jit(shard(self._chunk, in_axes=(0,), out_axes=(0, 1)), donate_argnums=0)
+        self._jit_refill = _jit(shard(self._refill, in_axes=(0,) * 5, out_axes=0), donate_argnums=0)
+        self._jit_begin = _jit(shard(self._begin, in_axes=(0,) * 4, out_axes=0), donate_argnums=0)
+        self._jit_stop = _jit(shard(self._stop, in_axes=(0, 0), out_axes=0), donate_argnums=0)
         self._jit_oracle = _jit(jax.vmap(self.env.oracle))
         self._jit_episodes = _jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
 
@@ -289,9 +296,9 @@ class TaskRunner:
         queue = list(queue)
         if not queue:
             return
-        self.B = B = min(self.B, len(queue))
+        self.B = B = SH.round_up(min(self.B, len(queue)), self.n_dev)
         aplanner = _AsyncPlanner(self.planner)
-        self.slots = self._init_slots(B, queue[0])
+        self.slots = self._init_slots(B, queue[0], pad=len(queue) < B)
         host: List[Optional[_Episode]] = [None] * B
         qi = self._fill(host, queue, 0, list(range(B)))
         try:
@@ -326,16 +333,22 @@ class TaskRunner:
             aplanner.close()
 
     # -- slots
-    def _init_slots(self, B, first):
+    def _init_slots(self, B, first, pad=False):
         """Empty slots (zeros of the right shapes; ``_fill`` puts the episodes in), so ``_fresh``
-        compiles once, inside ``_refill``."""
+        compiles once, inside ``_refill``. ``pad``: some slots will never hold an episode (the batch
+        was rounded up to a multiple of the device count); they get a real, inactive episode state
+        instead of zeros, so the physics never steps a zero (unnormalised-quaternion) world."""
         seeds = jnp.full((B,), first[0], jnp.int32)
         idx = jnp.full((B,), first[1], jnp.int32)
         eps = self._jit_episodes(seeds, idx)
         cands = jnp.zeros((B, self.scene.nobj), bool)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
         shapes = jax.eval_shape(jax.vmap(self._fresh), eps, cands, keys)
-        return jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        slots = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        if pad:
+            every = jnp.ones((B,), bool)
+            slots = self._jit_stop(self._jit_refill(slots, every, eps, cands, keys), every)
+        return slots
 
     def _fill(self, host, queue, qi, free) -> int:
         """# host: put the next queued episodes into the ``free`` slots; returns the new queue position."""
@@ -738,12 +751,14 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
     split and decision loop, so further seeds or a resumed sweep in the same process reuse them."""
     queue = list(queue)
-    B = min(cfg.batch, len(queue)) if queue else cfg.batch
-    key = (task.name, cfg.backend, B, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
+    n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
+    B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
+    key = (task.name, cfg.backend, B, n_dev, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
     key = key + (cfg.policy, cfg.checkpoint, cfg.videos > 0)
     runner = _RUNNERS.get(key) if env is None else None
     if runner is None:
-        runner = runner_class(cfg.policy)(task, dataclasses.replace(cfg, batch=B), planner, policy, env=env)
+        runner = runner_class(cfg.policy)(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy,
+                                          env=env)
         if env is None:
             _RUNNERS[key] = runner
     runner.planner, runner.policy, runner.B = planner, policy, B

@@ -5,11 +5,16 @@ test episodes each, the scripted executor and the rule-based ``ledger`` planner,
 
 Outputs in ``--out``: episodes.jsonl (one line per finished episode, the source of truth for
 ``--resume``), results.json, table.md, variance.md, summary.png and optional MP4s.
+
+Several devices: ``--devices N`` shards each batch over N local devices (``ledger_jax.sharding``).
+Several hosts: one process per host with ``--coordinator HOST:PORT --num-hosts K --host-index i``
+(``ledger_jax.distributed``; docs/MULTIHOST.md); ``--merge`` gathers the hosts' part files by hand.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 import platform
 import signal
@@ -19,6 +24,7 @@ import time
 from typing import Any, Dict, List, Optional, Sequence
 
 from ledger_jax import config as C
+from ledger_jax import distributed as DI
 from ledger_jax import results as R
 
 
@@ -35,6 +41,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="policy checkpoint directory (pi05: an openpi params directory)")
     p.add_argument("--backend", help="physics backend: auto | cpu | mjx")
     p.add_argument("--batch", type=int, help="episodes stepped in parallel (continuous batching)")
+    p.add_argument("--devices", help="local devices the batch is sharded over (a count, or 'all'); "
+                                     "batch must be a multiple of it")
     p.add_argument("--decision-loop", dest="decision_loop", help="once | redecide | carry")
     p.add_argument("--out", help="output directory")
     p.add_argument("--resume", action="store_true", default=None, help="continue an interrupted sweep in --out")
@@ -44,13 +52,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner-base-url", dest="planner_base_url", help="LLM server base URL")
     p.add_argument("--planner-cache", dest="planner_cache", help="on-disk LLM reply cache directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g = p.add_argument_group("multi-host (one process per host; see docs/MULTIHOST.md)")
+    g.add_argument("--coordinator", help="HOST:PORT of process 0's coordination service "
+                                         "(default: $JAX_COORDINATOR_ADDRESS)")
+    g.add_argument("--num-hosts", dest="num_hosts", type=int, help="processes in the sweep ($JAX_NUM_PROCESSES)")
+    g.add_argument("--host-index", dest="host_index", type=int, help="this process, 0..K-1 ($JAX_PROCESS_ID)")
+    g.add_argument("--merge", action="store_true", help="only gather the part files in --out into episodes.jsonl "
+                                                        "and the derived files, then exit")
     return p
+
+
+HOST_FLAGS = ("config", "no_progress", "coordinator", "num_hosts", "host_index", "merge")
 
 
 def load_config(argv: Optional[Sequence[str]] = None) -> tuple[C.SweepConfig, argparse.Namespace]:
     args = build_parser().parse_args(argv)
     cfg = C.load_file(args.config) if args.config else C.SweepConfig()
-    overrides = {k: v for k, v in vars(args).items() if k not in ("config", "no_progress") and v is not None}
+    overrides = {k: v for k, v in vars(args).items() if k not in HOST_FLAGS and v is not None}
     if overrides:
         cfg = C.from_mapping(overrides, cfg, source="command line")
     return cfg, args
@@ -71,11 +89,20 @@ def _versions() -> Dict[str, str]:
     return out
 
 
-def _device() -> Dict[str, Any]:
+def _device(used: int = 1) -> Dict[str, Any]:
+    """The accelerator: ``count`` = every device JAX sees (all hosts), ``local`` = this process's,
+    ``used`` = the local devices the episodes are sharded over (``--devices``)."""
     import jax
-    d = jax.devices()[0]
+    d = jax.local_devices()[0]
     return {"platform": d.platform, "kind": getattr(d, "device_kind", str(d)), "count": jax.device_count(),
-            "host": platform.node()}
+            "local": jax.local_device_count(), "used": used, "host": platform.node()}
+
+
+def _throughput(n_episodes: int, wall_s: float, devices: int) -> Dict[str, Any]:
+    """Episodes/hour of this invocation (compile time included: ``bench scaling`` times a warm pass)."""
+    eph = 3600.0 * n_episodes / wall_s if wall_s > 0 else 0.0
+    return {"episodes": n_episodes, "wall_s": round(wall_s, 3), "devices": devices,
+            "episodes_per_hour": round(eph, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
 
 
 class _Progress:
@@ -122,14 +149,22 @@ def _check_stop():
         raise KeyboardInterrupt
 
 
-def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
-    """Run a sweep; returns the aggregated results (also written to ``cfg.out``)."""
+def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster] = None) -> Dict[str, Any]:
+    """Run a sweep; returns the aggregated results (also written to ``cfg.out``).
+
+    ``cluster``: this process's place in a multi-host sweep (``jax.distributed`` already initialised,
+    ``DI.initialize``); it runs its share of the episodes, appends them to its part file, and after
+    the barrier process 0 merges every part. The return value is then the merged results on process 0
+    and this host's own on the others."""
     import envs
     from envs.physics import enable_compilation_cache
     from ledger_jax import harness as H
+    from ledger_jax import sharding as SH
     from ledger_jax.planner import make_planner
 
+    cluster = cluster or DI.Cluster()
     enable_compilation_cache()
+    n_dev = SH.resolve(cfg.devices, cfg.batch)     # more than exist / batch not a multiple: named error now
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
     try:
         planner = make_planner(cfg.planner, **H.planner_kwargs(cfg))
@@ -142,22 +177,26 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
         raise C.ConfigError(f"field 'policy': {e}") from None
 
     os.makedirs(cfg.out, exist_ok=True)
-    ep_path = os.path.join(cfg.out, "episodes.jsonl")
-    if os.path.exists(ep_path) and not cfg.resume:
-        raise C.ConfigError(f"field 'out': {cfg.out} already holds episodes.jsonl; pass --resume to continue it "
-                            f"or choose another --out")
-    records = R.read_episodes(ep_path) if cfg.resume else []
+    ep_path = cluster.episodes_path(cfg.out)
+    held = [p for p in (os.path.join(cfg.out, "episodes.jsonl"), ep_path) if os.path.exists(p)]
+    if held and not cfg.resume:
+        raise C.ConfigError(f"field 'out': {cfg.out} already holds {os.path.basename(held[0])}; pass --resume to "
+                            f"continue it or choose another --out")
+    records = DI.read_all(cfg.out) if cfg.resume else []
     done_keys = {R.episode_key(r) for r in records}
     suites = {t: envs.TASKS[t].suite for t in task_names}
     suites.update({r["task"]: envs.TASKS[r["task"]].suite for r in records if r["task"] in envs.TASKS})
     indices = range(cfg.episode_offset, cfg.episode_offset + cfg.episodes)
-    pending = {t: [(s, i) for s in cfg.seeds for i in indices if (t, cfg.split, s, i) not in done_keys]
-               for t in task_names}
-    wanted = {(t, cfg.split, s, i) for t in task_names for s in cfg.seeds for i in indices}
+    # This host's share of every task's episode list (all of it on a single host), minus what is done.
+    wanted, pending = cluster.assign(task_names, cfg.split, cfg.seeds, indices, done_keys)
     in_scope = [r for r in records if R.episode_key(r) in wanted]
     total = len(wanted)
-    meta = {"config": cfg.to_dict(), "versions": _versions(), "device": _device(),
+    run_cfg = dataclasses.replace(cfg, devices=n_dev)
+    meta = {"config": cfg.to_dict(), "versions": _versions(), "device": _device(n_dev), "devices": n_dev,
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}"}
+    if cluster.multi:
+        meta.update(host_index=cluster.host_index, num_hosts=cluster.num_hosts)
+    n_before = len(records)
     method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}.get(cfg.planner, cfg.planner)
     bar = _Progress(total, len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
     t0 = time.time()
@@ -170,6 +209,10 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     def flush(final: bool = False):
         meta["wall_s"] = time.time() - t0
         meta["finished" if final else "updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev)
+        if cluster.multi:    # derived files come from the merge; each host keeps its own metadata
+            R.atomic_write(cluster.meta_path(cfg.out), json.dumps(meta, indent=2, default=R._json_default))
+            return R.aggregate(records, suites, meta)
         return R.write_all(cfg.out, records, suites, meta, method, plot=final)
 
     interrupted = False
@@ -180,7 +223,7 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
         for t in task_names:
             if not pending[t]:
                 continue
-            H.run_task(envs.TASKS[t], cfg, planner, policy, pending[t], on_done, should_stop=_check_stop)
+            H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done, should_stop=_check_stop)
             flush()
             _check_stop()
     except KeyboardInterrupt:
@@ -190,6 +233,12 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
             signal.signal(sig, h)
         bar.close()
         res = flush(final=True)
+        if cluster.multi:
+            DI.barrier()                      # every host is done (or stopped) and its files are whole
+            if cluster.is_main:
+                res = DI.merge(cfg.out, suites)
+        elif DI.part_files(cfg.out):          # a single-host resume of a multi-host directory
+            res = DI.merge(cfg.out, suites)
     if interrupted:
         print(f"\ninterrupted: {len(records)} finished episodes kept in {ep_path}; rerun with --resume",
               file=sys.stderr)
@@ -200,7 +249,18 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
 def main(argv: Optional[Sequence[str]] = None) -> int:
     try:
         cfg, args = load_config(argv)
-        res = run(cfg, progress=not args.no_progress)
+        if args.merge:
+            res = DI.merge(cfg.out)
+            print(f"merged {res['episodes']} episodes ({len(DI.part_files(cfg.out))} part files) into "
+                  f"{cfg.out}/episodes.jsonl")
+            return 0
+        cluster = DI.from_flags(args.coordinator, args.num_hosts, args.host_index)
+        DI.initialize(cluster)
+        res = run(cfg, progress=not args.no_progress, cluster=cluster)
+        if cluster.multi and not cluster.is_main:
+            print(f"host {cluster.host_index}: {res['episodes']} episodes in "
+                  f"{cluster.episodes_path(cfg.out)}; host 0 merges the results")
+            return 0
     except C.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

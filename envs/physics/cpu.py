@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import functools
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -41,12 +42,29 @@ class CpuStepper:  # host
         self.nthread = nthread or default_threads()
         # One MjData per chunk, owned here. (Not threading.local: XLA may run the callback on a
         # short-lived Eigen thread, and an MjData freed with that thread's state crashed Python.)
+        # Calls can overlap: with episodes sharded over N devices (ledger_jax.sharding) every device
+        # runs its own callback at the same time, so each chunk takes a free MjData from this pool
+        # (a new one when all are busy) and gives it back; none is ever shared by two chunks.
         self._datas = [mujoco.MjData(self.m) for _ in range(self.nthread)]
+        self._free = list(self._datas)
+        self._lock = threading.Lock()
         self._pool = ThreadPoolExecutor(self.nthread, thread_name_prefix="mujoco") if self.nthread > 1 else None
         self.geom_obj, self.geom_side = geom_tables(scene)
 
     def _run(self, chunk, lo, hi, nsub, inp, out):
-        m, d = self.m, self._datas[chunk]
+        with self._lock:
+            if not self._free:
+                self._datas.append(mujoco.MjData(self.m))
+                self._free.append(self._datas[-1])
+            d = self._free.pop()
+        try:
+            self._run_worlds(d, lo, hi, nsub, inp, out)
+        finally:
+            with self._lock:
+                self._free.append(d)
+
+    def _run_worlds(self, d, lo, hi, nsub, inp, out):
+        m = self.m
         qpos, qvel, warm, ctrl, xfrc, mpos, mquat, time, skip = inp
         nobj = self.scene.nobj
         for w in range(lo, hi):

@@ -51,10 +51,12 @@ TRACE_Z = 0.03           # stick-tip height while tracing / routing
 SAFE_Z = 0.16            # stick-tip height for transfers over the scene
 GRID_STEP = 0.1          # metres per "move {direction}" (the pattern grid)
 SNAP_R = 0.035
-PEG_GRASP_OFF = 0.022    # grasp point from the peg centre towards the named end (pads stay on that half)
+PEG_GRASP_OFF = 0.02     # grasp point from the peg centre towards the named end (pads stay on that half)
 INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
 CARRY_V = 0.22           # m/s while swinging a held cube (fast stops shake it loose)
 ROT_RATE = 0.10          # rad per control step of commanded hand yaw
+PEG_ROT_RATE = 0.05      # the same with a peg in hand (a 10 cm bar held off its centre)
+PEG_CARRY_V = 0.20       # m/s transit with a peg in hand (VMAX swings shook it out of the pads)
 BASE_XY = np.array([-0.615, 0.0], np.float32)
 
 _TID = {t.text: t.tid for t in vocab.TEMPLATES}
@@ -103,10 +105,10 @@ def _hand_yaw(ex, obs):
     return quat_yaw(quat_mul(obs.tcp_quat, jnp.asarray(ex.down_quat) * jnp.array([1.0, -1, -1, -1])))
 
 
-def _ramp_yaw(est, goal):
-    """Commanded yaw moving from the step-start yaw towards ``goal`` at ``ROT_RATE``."""
+def _ramp_yaw(est, goal, rate=ROT_RATE):
+    """Commanded yaw moving from the step-start yaw towards ``goal`` at ``rate`` rad/step."""
     d = _wrap(goal - est.aux[0])
-    return est.aux[0] + jnp.clip(d, -ROT_RATE * est.t, ROT_RATE * est.t)
+    return est.aux[0] + jnp.clip(d, -rate * est.t, rate * est.t)
 
 
 def _xyz(xy, z):
@@ -127,7 +129,28 @@ def _held_geometry(ex, est, obs):
     h = jnp.where(est.held >= 0, est.held, jnp.argmin(d))
     rel = obs.obj_pos[h] - obs.tcp_pos
     r = jnp.linalg.norm(rel[:2])
-    return _unit(rel[:2]), r, rel[2]
+    # clamped to what a bar held between the pads can be: a live offset from a dropped peg
+    # (z = target height - dz) would otherwise drive the TCP up without end
+    return _unit(rel[:2]), jnp.minimum(r, objects.PEG_HALF_LEN + 0.01), jnp.clip(rel[2], -0.03, 0.01)
+
+
+def _peg_lost(ex, est, obs):
+    """The held peg is no longer between the fingers (its axis segment > 3 cm from the TCP)."""
+    pegs = _kind_mask(ex, "peg")
+    d = jnp.where(pegs, jnp.linalg.norm(obs.obj_pos - obs.tcp_pos, axis=-1), jnp.inf)
+    h = jnp.where(est.held >= 0, est.held, jnp.argmin(d))
+    c = obs.obj_pos[h]
+    a = quat_to_mat(obs.obj_quat[h])[:, 0]
+    s = jnp.clip(jnp.dot(obs.tcp_pos - c, a), -objects.PEG_HALF_LEN, objects.PEG_HALF_LEN)
+    return jnp.linalg.norm(obs.tcp_pos - (c + a * s)) > 0.03
+
+
+def _abort_open(est, obs, wp):
+    """Waypoints that open the gripper where the TCP is and rise (the verb ends released),
+    used instead of ``wp`` once the held peg was lost."""
+    up = obs.tcp_pos.at[2].set(jnp.maximum(obs.tcp_pos[2], 0.12))
+    lost = _wp([(obs.tcp_pos, 1.0, 4, 1.0, VSLOW), (up, 1.0, 0, 0.03, VSLOW)], est.aux[0])
+    return lost
 
 
 # ----------------------------------------------------------------------------- move
@@ -219,15 +242,15 @@ def _hook(ex, est, obs):
     goal_b = yaw_now + _wrap(_angle(-perp) - _angle(f_now))
     use_a = jnp.abs(_wrap(goal_a - est.aux[0])) <= jnp.abs(_wrap(goal_b - est.aux[0]))
     f = jnp.where(use_a, perp, -perp)
-    yaw = _ramp_yaw(est, jnp.where(use_a, goal_a, goal_b))
+    yaw = _ramp_yaw(est, jnp.where(use_a, goal_a, goal_b), PEG_ROT_RATE)
     reach = r_c + 0.02                                     # contact point along the peg
     gap = CUBE_HALF + PEG_HALF + 0.004
     tcp_start = c - d * (gap + BACKOFF) - f * reach
     tcp_end = t - d * (CUBE_HALF + PEG_HALF) - f * reach
     z = HOOK_Z - dz
     back = tcp_end - d * BACKOFF
-    return _wp([
-        (_xyz(tcp_start, 0.10), -1.0, 8, 0.012, VMAX),
+    wp = _wp([
+        (_xyz(tcp_start, 0.10), -1.0, 8, 0.012, PEG_CARRY_V),
         (_xyz(tcp_start, z), -1.0, 2, 0.006, VSLOW),
         (_xyz(tcp_end, z), -1.0, 2, 0.01, 0.06),
         (_xyz(back, z), -1.0, 0, 0.01, VSLOW),
@@ -235,6 +258,7 @@ def _hook(ex, est, obs):
         (_xyz(back, 0.06), 1.0, 8, 0.03, VSLOW),
         (_xyz(back, 0.15), 1.0, 0, 0.02, VSLOW),
     ], yaw)
+    return _select(_peg_lost(ex, est, obs) & (est.phase < 5), _abort_open(est, obs, wp), wp)
 
 
 def _push(ex, est, obs):
@@ -267,20 +291,22 @@ def _insert(ex, est, obs):
     left = _slot_value(est, "side") == 0
     e = axis * jnp.sign(axis[1] + 1e-6) * jnp.where(left, 1.0, -1.0)   # from the centre to the entry
     f_now, r_c, dz = _held_geometry(ex, est, obs)
-    yaw = _ramp_yaw(est, _hand_yaw(ex, obs) + _wrap(_angle(-e) - _angle(f_now)))
+    yaw = _ramp_yaw(est, _hand_yaw(ex, obs) + _wrap(_angle(-e) - _angle(f_now)), PEG_ROT_RATE)
     hole_z = objects.BOXHOLE_H / 2
     z = hole_z - dz
-    centre_end = bpos[:2] + e * INSERT_DEPTH
     outside = bpos[:2] + e * (objects.BOXHOLE_OUTER + 2 * objects.PEG_HALF_LEN + 0.03)
     tcp_pre = outside + e * r_c
-    tcp_end = centre_end + e * r_c
-    return _wp([
-        (_xyz(tcp_pre, 0.14), -1.0, 6, 0.012, VMAX),
+    # pushed in until the peg centre is INSERT_DEPTH from the box centre, but the finger pads
+    # stay outside the box face (pads pressed into the face wedged the peg against the tunnel)
+    tcp_end = bpos[:2] + e * jnp.maximum(INSERT_DEPTH + r_c, objects.BOXHOLE_OUTER + PAD_HALF_X + 0.004)
+    wp = _wp([
+        (_xyz(tcp_pre, 0.14), -1.0, 6, 0.012, PEG_CARRY_V),
         (_xyz(tcp_pre, z), -1.0, 3, 0.005, VSLOW),
         (_xyz(tcp_end, z), -1.0, 2, 0.006, 0.05),
         (_xyz(tcp_end, z), 1.0, 8, 0.03, VSLOW),
         (_xyz(tcp_end, z + 0.10), 1.0, 0, 0.02, VSLOW),
     ], yaw)
+    return _select(_peg_lost(ex, est, obs) & (est.phase < 3), _abort_open(est, obs, wp), wp)
 
 
 # ----------------------------------------------------------------------------- pick / place overrides

@@ -18,7 +18,8 @@ Contact bits: see ``franka.py``.  Sizes (metres):
   on a vertical slide joint with a spring (300 N/m); press depth = the slide qpos (0..12 mm).
 * target: flat disc r 5 cm, 1 mm thick, visual only (cubes rest on the table through it).
 * bin: board with a square hole: 2 cm high frame, outer half 0.1, hole half 0.06.
-* peg: 2 x 5 cm two-tone bar (2 geoms), 2 cm square section, axis along local x.
+* peg: 2 x 5 cm two-tone bar (2 geoms), 2 cm square section, axis along local x; condim 4
+  (torsional friction: pads hold it against turning about the closing axis).
 * box_hole: tunnel along local y (a peg is inserted from the left or the right side):
   outer 8 cm x 8 cm x 6 cm, square hole of half 0.016 centred at z = 0.03.
 * stick: upright capsule r 1 cm, 12 cm tall.
@@ -36,6 +37,7 @@ BIN_OUTER, BIN_HOLE, BIN_H = 0.1, 0.06, 0.02
 PEG_HALF_LEN, PEG_HALF = 0.05, 0.01
 BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE = 0.04, 0.06, 0.016
 STICK_R, STICK_H = 0.01, 0.12
+PEG_ARMATURE = 2e-5
 
 REST_Z = {
     "cube": CUBE_HALF, "container": 0.0, "button": 0.0, "target": 0.0, "bin": 0.0,
@@ -57,6 +59,12 @@ _FREE_NO_OBJ = _FREE.replace('conaffinity="7"', 'conaffinity="3"')
 _FIXED = 'contype="8" conaffinity="6" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
 _CAP = 'contype="8" conaffinity="2" condim="3" friction="1 0.005 0.0001" solref="0.01 1" solimp="0.99 0.995 0.001"'
 _VIS = 'contype="0" conaffinity="0"'
+# The box with the tunnel: smooth (friction 0.3) and a little softer than the default, with
+# priority over whatever touches it, so a peg pushed in slides along the walls instead of
+# wedging between a finger pad and the tunnel's edge (a stiff pad-peg-box loop that the
+# 4-iteration solver resolved with a 300 rad/s kick).
+_BOXHOLE = ('contype="8" conaffinity="6" condim="3" priority="1" friction="0.3 0.005 0.0001" '
+            'solref="0.02 1" solimp="0.95 0.99 0.001"')
 
 
 def _rgba(c):
@@ -122,9 +130,17 @@ def object_xml(i: int, kind: str, pos, object_contacts: bool = True) -> str:
         return f'<body name="{n}" {p} mocap="true">{"".join(parts)}</body>'
     if kind == "peg":
         L, h = PEG_HALF_LEN, PEG_HALF
-        head = _box(n + "_head", (L / 2, h, h), (L / 2, 0, 0), c, free, 'density="600"')
-        tail = _box(n + "_tail", (L / 2, h, h), (-L / 2, 0, 0), PEG_SECOND_RGBA, free, 'density="600"')
-        return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{head}{tail}</body>'
+        # condim 4 with torsional friction 0.03 m (a ~2 cm pad patch at friction 1.5): without it
+        # the bar held off its centre crept about the closing axis under its own gravity torque
+        # (~0.2 degrees per control step with the arm at rest) and slid out of the pads
+        peg_col = free.replace('condim="3" friction="1 0.005 0.0001"', 'condim="4" friction="1 0.03 0.0001"')
+        head = _box(n + "_head", (L / 2, h, h), (L / 2, 0, 0), c, peg_col, 'density="600"')
+        tail = _box(n + "_tail", (L / 2, h, h), (-L / 2, 0, 0), PEG_SECOND_RGBA, peg_col, 'density="600"')
+        # armature 2e-5 kg m^2 on the free joint (adds 2e-5 kg to the 24 g translation, a 2 cm
+        # square bar's roll inertia is 1.6e-6): an edge impulse in the box's tunnel otherwise spun
+        # the released bar to ~100 rad/s in one 5 ms physics step (BADQACC)
+        return (f'<body name="{n}" {p}><joint name="{n}_free" type="free" armature="{PEG_ARMATURE:g}"/>'
+                f'{head}{tail}</body>')
     if kind == "box_hole":
         o, H, a = BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE
         zc = H / 2
@@ -132,10 +148,10 @@ def object_xml(i: int, kind: str, pos, object_contacts: bool = True) -> str:
         bottom = zc - a
         top = H - (zc + a)
         parts = [
-            _box(f"{n}_bottom", (o, o, bottom / 2), (0, 0, bottom / 2), c, _FIXED),
-            _box(f"{n}_top", (o, o, top / 2), (0, 0, H - top / 2), c, _FIXED),
-            _box(f"{n}_px", (side, o, a), (a + side, 0, zc), c, _FIXED),
-            _box(f"{n}_nx", (side, o, a), (-a - side, 0, zc), c, _FIXED),
+            _box(f"{n}_bottom", (o, o, bottom / 2), (0, 0, bottom / 2), c, _BOXHOLE),
+            _box(f"{n}_top", (o, o, top / 2), (0, 0, H - top / 2), c, _BOXHOLE),
+            _box(f"{n}_px", (side, o, a), (a + side, 0, zc), c, _BOXHOLE),
+            _box(f"{n}_nx", (side, o, a), (-a - side, 0, zc), c, _BOXHOLE),
         ]
         return f'<body name="{n}" {p} mocap="true">{"".join(parts)}</body>'
     if kind == "stick":

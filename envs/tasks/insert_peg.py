@@ -174,7 +174,12 @@ class InsertPeg(Task):
 
     def oracle(self, ep, ts, obs):
         p0, box = self.slots("peg")[0], self.slots("box_hole")[0]
-        subs = [sg.by_template(PICK_PEG, obj=(p0, -1), end=ep.p["end"]),
+        # "near"/"far" of the demonstrated physical end in the peg's *current* pose (a peg
+        # dropped and picked again may lie turned; the check is on the physical end)
+        head, tail, _ = peg_ends(obs, p0)
+        head_near = jnp.linalg.norm(head - BASE_XY) < jnp.linalg.norm(tail - BASE_XY)
+        end_now = jnp.where(head_near == (ep.p["phys_end"] > 0), 0, 1)
+        subs = [sg.by_template(PICK_PEG, obj=(p0, -1), end=end_now),
                 sg.by_template(INSERT, obj=(box, -1), side=ep.p["side"]),
                 sg.by_template("remain static")]
         i = jnp.where(perceptual.holding_peg(obs, p0), 1, 0)

@@ -154,7 +154,12 @@ def pd_wrench_principal(scene, obs: base.Obs, on, ref_pos, ref_vel, ref_yaw, tau
     ``events.pd_wrench`` scales the torque by the largest principal inertia; for a thin bar
     (the peg: 12x smaller inertia about its long axis) the held torque over a 50 ms control
     step then over-corrects about that axis and spins the bar up until the world diverges.
-    Here torque = R diag(I) R^T (rot / tau_r^2 - 1.6 w / tau_r) in the principal frame R."""
+    Here torque = R diag(I) R^T (rot / tau_r^2 - 1.6 w / tau_r) in the principal frame R.
+
+    ``obs.obj_vel[:, 3:]`` is the free joint's angular velocity, which MuJoCo (and MJX) give in
+    the body's *local* frame; it is rotated to the world frame before it damps the world
+    attitude error (used as a world vector it damps the wrong axes once the body has turned,
+    and a peg lying rolled over was spun up to 500 rad/s in free flight)."""
     from envs.tasks.events import GRAVITY, body_mass_inertia
     from envs.tasks.geometry import quat_mul, yaw_quat
     m = scene.mj_model
@@ -167,8 +172,9 @@ def pd_wrench_principal(scene, obs: base.Obs, on, ref_pos, ref_vel, ref_yaw, tau
     force = jnp.clip(force + mm * jnp.array([0.0, 0.0, GRAVITY]), -20.0, 20.0)
     q_err = quat_mul(yaw_quat(ref_yaw), obs.obj_quat * jnp.array([1.0, -1.0, -1.0, -1.0]))
     rot = 2.0 * q_err[:, 1:] * jnp.sign(q_err[:, :1] + 1e-9)
-    want = rot / tau_r ** 2 - 1.6 * obs.obj_vel[:, 3:] / tau_r
     from envs.tasks.geometry import quat_to_mat
+    w_world = jnp.einsum("nij,nj->ni", quat_to_mat(obs.obj_quat), obs.obj_vel[:, 3:])
+    want = rot / tau_r ** 2 - 1.6 * w_world / tau_r
     R = quat_to_mat(quat_mul(obs.obj_quat, iquat))                                    # [nobj, 3, 3]
     local = jnp.einsum("nji,nj->ni", R, want) * inertia
     torque = jnp.einsum("nij,nj->ni", R, local)

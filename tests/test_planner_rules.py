@@ -206,6 +206,27 @@ def test_button_unmask_swap_presses_both_buttons():
     assert decide("ledger", m, instr, comp, steps(*full[1:]), None) == full[1:]
 
 
+def test_button_unmask_swap_waits_while_the_covers_move():
+    """After both presses the swaps run live: a covered cube whose track left its last rest before
+    now (tracks follow their covers) is moving, so the planner remains static and re-decides
+    (bounded) instead of reaching for a container mid-swap; once every cube rests, it picks."""
+    instr = "first press both buttons on the table, then pick up the container hiding the blue cube"
+    buttons = [obj("D", BUTTON, (190, 100), [((1, 130), (190, 100))]),
+               obj("E", "button (blue button)", (190, 150), [((1, 130), (190, 150))])]
+    comp = [done("press", "D", "press the first button at <>", 63), done("press", "E", "press the second button at <>", 130)]
+    swapping = mem(cube("A", "red", (60, 120), [((50, 90), (60, 120))], covered=90),
+                   cube("C", "blue", (118, 126), [((50, 120), (140, 120))], covered=90), *buttons)
+    assert decide("ledger", swapping, instr, comp, [], None) == [S("remain", None, "remain static")]
+    waits = comp + [done("remain", None, "remain static", 160 + 30 * k) for k in range(10)]
+    assert decide("ledger", swapping, instr, waits, [], None) == [
+        S("pick", "C", "pick up the container at <> that hides the blue cube")]    # budget spent: go
+    still = mem(cube("A", "red", (100, 120), [((50, 90), (60, 120)), ((140, 190), (100, 120))], covered=90),
+                cube("C", "blue", (60, 120), [((50, 120), (140, 120)), ((141, 190), (60, 120))], covered=90),
+                *[dict(b, rests=[{"t": [1, 190], "position": b["position"]}]) for b in buttons])
+    assert decide("ledger", still, instr, comp + [done("remain", None, "remain static", 190)], [], None) == [
+        S("pick", "C", "pick up the container at <> that hides the blue cube")]
+
+
 # ----------------------------------------------------------------------------- Reference
 HL_INSTR = ("first press the button, then pick up all cubes that have been highlighteted with white areas on the table")
 

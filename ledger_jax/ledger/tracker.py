@@ -9,8 +9,10 @@ Device part (single episode, pure; ``vmap`` over episodes at the call site):
     the recovery gate "hidden by the robot arm or by another entity?". Arm: wait
     (``visible`` False, position held) for the object to reappear. Another entity:
     ``covered_since = t`` and the track follows the covering entity from then on, so a
-    covered object's position is where its cover is now (how swaps are captured). When the
-    object itself is seen again the cover is cleared. Stationary intervals and appearance
+    covered object's position is where its cover is now (how swaps are captured); while
+    covered, another object that becomes the occluder replaces the cover (the first one may
+    have been a neighbour passing in front). When the object itself is seen again the cover
+    is cleared. Stationary intervals and appearance
     event intervals are updated by the streaming form of :mod:`.intervals`.
   - A fault model (:class:`FaultModel`: position noise, dropped frames, identity swaps).
 Host part: :class:`SimTracker` enumerates objects in the first frame (letters A, B, ...,
@@ -215,7 +217,12 @@ def tracker_step(cfg: TrackerConfig, state: TrackState, obs: TrackObs, entity_ob
     other = need & gate(occ, need, state)
     cover_obj = entity_obj[jnp.maximum(occ, 0)]
     new_cover = other & (cover_obj >= 0)
-    follow = jnp.where(seen, -1, jnp.where(new_cover, cover_obj, follow))
+    # A covered track keeps checking what hides it: when another object (never the arm) is now the
+    # occluder, that one is the cover. The first occluder can be a neighbour passing in front (a
+    # container coming down in front of the cube's own, seen from the camera); once the scene
+    # settles the cube's own cover is what the rays hit. Its covered_since is kept.
+    recover = used & ~seen & covered & (occ >= 0) & (cover_obj >= 0) & (cover_obj != follow) & (cover_obj != o)
+    follow = jnp.where(seen, -1, jnp.where(new_cover | recover, cover_obj, follow))
     cov = jnp.where(seen, -1, jnp.where(new_cover, state.t, cov))
     covered = follow >= 0
     valid = seen | (used & covered)

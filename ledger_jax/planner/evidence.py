@@ -118,6 +118,21 @@ def first_move(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8) -> Op
     return None
 
 
+def now_tick(objs: Sequence[Obj]) -> Optional[int]:
+    """The memory's own clock: the latest rest end (a still object's open rest runs to the current
+    frame). Completion ticks are not used: a prompt may pair an older memory with later steps."""
+    ends = [r.end for o in objs for r in o.rests]
+    return max(ends) if ends else None
+
+
+def in_motion(o: Obj, now: Optional[int], slack: int = 3) -> bool:
+    """``o`` moved within the last ``slack`` ticks: its latest rest ended before now (or it has no
+    rest at all). A track that follows a cover through a swap is in motion for the swap's length."""
+    if now is None:
+        return False
+    return not o.rests or o.rests[-1].end < now - slack
+
+
 # ----------------------------------------------------------------------------- transcript
 _PRESS_SPLIT = re.compile(r"press timing,? answered separately:?", re.I)
 _VERBS = (

@@ -110,6 +110,7 @@ def _button(sc: Scene) -> Optional[ev.Obj]:
 
 # ----------------------------------------------------------------------------- families
 MAX_REVEAL_WAITS = 4
+MAX_MOTION_WAITS = 10   # remain steps (about 30 ticks each) while covers move: 3 swaps of 50 ticks fit
 
 
 def plan_unmask(sc: Scene, instr: str) -> List[Step]:
@@ -130,6 +131,17 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     if n_done < n_press:
         sc.note(f"the instruction needs {n_press} button press(es) but only {len(buttons)} button(s) are tracked")
         return []
+    if not steps and colors:
+        now = ev.now_tick(sc.objs)
+        moving = [o for o in sc.of_kind("cube") if o.id != held and ev.in_motion(o, now)]
+        waited = len(sc.done_of("remain"))
+        if moving and waited < MAX_MOTION_WAITS:
+            # Covers are still moving (a swap in progress): their cubes' positions are not final,
+            # and a container grasped mid-swap is the wrong one or a collision. Wait and re-decide.
+            sc.note(", ".join(f"{o.id} ({o.color} cube) moved since t={o.rests[-1].end if o.rests else '?'}"
+                              for o in moving) + f" (now t={now}): waiting until the scene is still "
+                    f"({waited + 1} of {MAX_MOTION_WAITS})")
+            return [_step("remain static", None)]
     for c in colors:
         cubes = sc.of_kind("cube", c)
         if not cubes:

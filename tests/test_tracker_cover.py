@@ -1,0 +1,36 @@
+"""The tracker's cover re-check: a covered track follows whichever object hides it now (never the arm)."""
+import numpy as np
+
+from ledger_jax.ledger.tracker import SimTracker, TrackObs
+from test_tracker import CFG, ENT, ENTITY_OBJ, IS_ARM, NOBJ, ARM, run
+
+T = 60
+
+
+def test_cover_is_rechecked_front_neighbour_then_own_container():
+    """Containers come down together: container 4 (in front, seen from the camera) hides cube 1
+    first, then cube 1's own container 3 settles over it and is what the rays hit. The arm passes
+    in front later: the cover is kept. Container 3 then slides away with the cube (a swap): the
+    track follows container 3, not the front neighbour it first saw."""
+    xy = np.zeros((T, NOBJ, 2), np.float32)
+    xy[:, 0] = [40.0, 100.0]
+    xy[:, 1] = [120.0, 90.0]
+    xy[:, 2] = [180.0, 140.0]
+    xy[:, 3] = [120.0, 88.0]
+    xy[:, 4] = [125.0, 110.0]
+    xy[40:, 3] = np.linspace([120.0, 88.0], [60.0, 70.0], T - 40)
+    frac = np.ones((T, NOBJ), np.float32)
+    occ = np.full((T, NOBJ), -1, np.int32)
+    frac[10:, 1] = 0.0
+    occ[10:14, 1] = ENT(4)            # the front neighbour first
+    occ[14:, 1] = ENT(3)              # then its own container
+    occ[25:30, 1] = ARM[0]            # the arm in front: keep the cover
+    obs = TrackObs(xy=xy, frac=frac, occluder=occ, appear=np.zeros((T, NOBJ, 2), bool))
+    tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
+    _, (P, V, C) = run(tr, obs, np.array([0, 1, 2, -1]))
+    P, V, C = np.asarray(P), np.asarray(V), np.asarray(C)
+    np.testing.assert_allclose(P[12, 1], [125.0, 110.0])     # follows the first occluder at first
+    np.testing.assert_allclose(P[20, 1], [120.0, 88.0])      # re-checked: its own container
+    np.testing.assert_allclose(P[27, 1], [120.0, 88.0])      # the arm does not take the cover
+    np.testing.assert_allclose(P[-1, 1], [60.0, 70.0])       # follows its own container's swap
+    assert (C[10:, 1] == 10).all() and V[10:, 1].all()       # covered since the first occlusion

@@ -36,6 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", help="train / val / test")
     p.add_argument("--episodes", type=int, help="episodes per task and seed")
     p.add_argument("--seeds", help="evaluation seeds, e.g. '7,42,0'")
+    p.add_argument("--episode-offset", dest="episode_offset", type=int, help="first episode index")
     p.add_argument("--planner", help="ledger | tracker-only | oracle | openai | anthropic")
     p.add_argument("--policy", help="scripted | pi05")
     p.add_argument("--checkpoint", help="policy checkpoint directory (pi05: an openpi params directory)")

@@ -42,6 +42,14 @@ def library():
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
+@pytest.fixture(scope="module")
+def library_pairs(library):
+    """The library scene drawn with pair-list culling (cull="pairs")."""
+    scene, xpos, xquat, data, _, _ = library
+    rend = Renderer(scene, 256, 256, cull="pairs")
+    return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
+
+
 def mujoco_seg_depth(scene, data, cam, size=256):
     """MuJoCo's segmentation (mapped to entities) and depth; skips the test without an OpenGL context."""
     try:
@@ -65,13 +73,15 @@ def mujoco_seg_depth(scene, data, cam, size=256):
     return seg, md, is_geom
 
 
-@pytest.mark.parametrize("which,cam", [("library", "front"), ("library", "wrist"), ("demo", "front")])
+@pytest.mark.parametrize("which,cam", [("library", "front"), ("library", "wrist"), ("demo", "front"),
+                                       ("library_pairs", "front"), ("library_pairs", "wrist")])
 def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
     scene, xpos, xquat, data, rend, frames = request.getfixturevalue(which)
     rgb, depth, seg, overflow = frames[cam]
     assert int(overflow) == 0
     # the scene has more geoms of some type than the per-tile capacity, so top_k culling is exercised
-    assert any(g.culled and len(g.gids) > rend.k_cull[G.TYPE_NAMES[g.gtype]] for g in rend.groups)
+    assert rend.cull == "pairs" or any(g.culled and len(g.gids) > rend.k_cull[G.TYPE_NAMES[g.gtype]]
+                                       for g in rend.groups)
     mseg, mdepth, is_geom = mujoco_seg_depth(scene, data, cam)
     # MuJoCo clips geometry nearer than znear (e.g. the fingertips in the wrist view); the ray
     # caster does not, so those pixels are left out of the comparison.
@@ -260,3 +270,24 @@ def test_every_primitive_matches_mj_ray(demo):
             assert abs(dist[i] - ref) < 1e-4, (i, m.geom_type[geomid[0]], dist[i], ref)
             types_hit.add(int(m.geom_type[geomid[0]]))
     assert types_hit == {G.PLANE, G.SPHERE, G.CAPSULE, G.ELLIPSOID, G.CYLINDER, G.BOX}
+
+
+def test_pair_culling_equals_tile_culling(library, library_pairs):
+    """Both culling schemes draw the same picture (tile culling with enough shadow candidates,
+    k_shadow=16, so neither drops a shadow caster); too small a pair capacity is counted."""
+    scene, xpos, xquat, _, _, pairs = library_pairs
+    tiles = _frames(Renderer(scene, 256, 256, k_shadow=16), xpos, xquat, scene.geom_rgba, CAMERAS)
+    for cam in CAMERAS:
+        (r0, d0, s0, o0), (r1, d1, s1, o1) = tiles[cam], pairs[cam]
+        assert int(o0) == 0 and int(o1) == 0
+        assert (s0 == s1).mean() > 0.999, cam
+        same = s0 == s1
+        np.testing.assert_allclose(d1[same], d0[same], rtol=2e-4, atol=1e-6)
+        assert (np.abs(r0.astype(int) - r1).max(-1)[same] > 2).mean() < 1e-3, cam
+    small = Renderer(scene, 256, 256, cull="pairs", pair_cap={"box": 8})
+    *_, overflow = _frames(small, xpos, xquat, scene.geom_rgba, ("front",))["front"]
+    assert int(overflow) > 0
+    with pytest.raises(ValueError, match="pair_cap: unknown key 'boxes'"):
+        Renderer(scene, cull="pairs", pair_cap={"boxes": 8})
+    with pytest.raises(ValueError, match="cull='pair'"):
+        Renderer(scene, cull="pair")

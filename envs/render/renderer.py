@@ -87,7 +87,8 @@ class Renderer:
                  k_cull: Union[int, Dict[str, int], None] = None, k_shadow: int = 4, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
                  shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
-                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24, select: str = "nearest"):
+                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24, select: str = "nearest",
+                 cull: str = "tiles", pair_cap: Union[int, Dict[str, int], None] = None):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
@@ -103,6 +104,10 @@ class Renderer:
         if select not in ("nearest", "first"):
             raise ValueError(f"Renderer(select={select!r}): valid: nearest, first")
         self.select = select   # overflowing tiles keep their nearest (top_k) or first-indexed candidates
+        if cull not in ("tiles", "pairs"):
+            raise ValueError(f"Renderer(cull={cull!r}): valid: tiles, pairs")
+        self.cull = cull
+        self.pair_cap = _pair_caps(pair_cap, int(tile))
         self.entity_names = names
         self.nentity = max(len(names), int(geom_entity.max()) + 1)
 
@@ -315,6 +320,8 @@ class Renderer:
         return self._render(xpos, xquat, geom_rgba, camera)
 
     def _render(self, xpos, xquat, geom_rgba, camera):
+        if self.cull == "pairs":
+            return self._render_pairs(xpos, xquat, geom_rgba, camera)
         cam = self.camera(camera)
         f = self.focal(cam)
         xpos, xquat = jnp.asarray(xpos, jnp.float32), jnp.asarray(xquat, jnp.float32)
@@ -418,6 +425,126 @@ class Renderer:
             shadow = shadow | jnp.any(valid[:, None] & jnp.isfinite(t), -1)
         return jnp.where(active, shadow, False).astype(jnp.float32)
 
+    # ------------------------------------------------------------------ pair-list culling
+    def _pairs(self, overlap, cap):
+        """Compact the True entries of ``overlap`` [T, Gg] into at most ``cap`` (tile, geom) work
+        items (prefix count + scatter; no sort): (tile [cap], local geom [cap], valid [cap], dropped)."""
+        ng = overlap.shape[1]
+        flat = overlap.reshape(-1)
+        pos = jnp.cumsum(flat) - 1
+        n = pos[-1] + 1
+        slot = jnp.where(flat & (pos < cap), pos, cap)
+        item = jnp.zeros(cap + 1, jnp.int32).at[slot].set(jnp.arange(flat.shape[0], dtype=jnp.int32))[:cap]
+        valid = jnp.arange(cap) < n
+        return item // ng, item % ng, valid, jnp.maximum(n - cap, 0)
+
+    def _pack(self, t, g):
+        """(t >= 0 float32, compact geom id) -> uint32 key whose min is the nearest hit (t keeps its
+        top ``32 - gbits`` bits: relative depth error < 2**-(23 - gbits)); misses -> 0xFFFFFFFF."""
+        bits = jax.lax.bitcast_convert_type(jnp.where(jnp.isfinite(t), t, 0.0).astype(jnp.float32), jnp.uint32)
+        key = (bits & jnp.uint32(~self._gmask & 0xFFFFFFFF)) | g.astype(jnp.uint32)
+        return jnp.where(jnp.isfinite(t), key, jnp.uint32(0xFFFFFFFF))
+
+    def _unpack(self, key):
+        hit = key != jnp.uint32(0xFFFFFFFF)
+        g = (key & jnp.uint32(self._gmask)).astype(jnp.int32)
+        t = jax.lax.bitcast_convert_type(key & jnp.uint32(~self._gmask & 0xFFFFFFFF), jnp.float32)
+        return hit, jnp.where(hit, g, 0), jnp.where(hit, t, jnp.inf)
+
+    @property
+    def _gmask(self) -> int:
+        return (1 << max(1, int(np.ceil(np.log2(len(self.geom_ids) + 1))))) - 1
+
+    def _render_pairs(self, xpos, xquat, geom_rgba, camera):
+        """``cull="pairs"``: per world, the (tile, geom) overlaps of each culled geom type are
+        compacted into a fixed-capacity work list (``pair_cap``); each item intersects its tile's
+        pixels with its geom and a scatter-min of packed (depth, geom) keys keeps the nearest hit.
+        Work is proportional to what the tiles actually overlap (about one geom per tile on the task
+        scenes) instead of to a per-tile worst case. Shadow rays use the same scheme in light space.
+        Overflowing items are dropped and counted."""
+        cam = self.camera(camera)
+        f = self.focal(cam)
+        xpos, xquat = jnp.asarray(xpos, jnp.float32), jnp.asarray(xquat, jnp.float32)
+        geom_rgba = jnp.asarray(geom_rgba, jnp.float32)
+        vis = self._visible(geom_rgba)
+        cpos, crot = self.camera_pose(cam, xpos, xquat)
+        c, r = self._geoms_in(cpos, crot, xpos, xquat)
+        bounds, on_screen, _ = self._screen_bounds(c, r, vis, f)
+        rect = jnp.asarray(self._tile_rect)
+        overlap = ((bounds[None, :, 1] >= rect[:, None, 0] - 0.5) & (bounds[None, :, 0] <= rect[:, None, 1] + 0.5)
+                   & (bounds[None, :, 3] >= rect[:, None, 2] - 0.5) & (bounds[None, :, 2] <= rect[:, None, 3] + 0.5)
+                   & on_screen[None])                                                   # [T, G]
+        size = jnp.asarray(self.g_size)
+        pu, pv = jnp.asarray(self._pix_u), jnp.asarray(self._pix_v)                     # [T, P]
+        d = jnp.stack([(pu - (self.width - 1) / 2) / f, -(pv - (self.height - 1) / 2) / f, -jnp.ones_like(pu)], -1)
+        ntiles, npix = pu.shape
+        keys = jnp.full((ntiles, npix), 0xFFFFFFFF, jnp.uint32)
+        dropped = jnp.int32(0)
+        for grp in self.groups:
+            gids = jnp.asarray(grp.gids)
+            if not grp.culled:    # planes and large geoms: every pixel
+                for j, g in enumerate(grp.gids):
+                    t = G.intersect(grp.gtype, G.mtv(r[g], -c[g]), G.mtv(r[g], d), size[g])
+                    keys = jnp.minimum(keys, self._pack(jnp.where(vis[g], t, jnp.inf), jnp.int32(g)))
+                continue
+            ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap[G.TYPE_NAMES[grp.gtype]])
+            dropped = dropped + drop
+            g = gids[gl]                                                                 # [cap]
+            rg = r[g]
+            t = G.intersect(grp.gtype, G.mtv(rg, -c[g])[:, None], G.mtv(rg[:, None], d[ti]), size[g][:, None])
+            t = jnp.where(valid[:, None], t, jnp.inf)                                    # [cap, P]
+            keys = keys.at[ti].min(self._pack(t, g[:, None]))
+        hit, gi, t = self._unpack(keys)                                                  # [T, P]
+        p = jnp.where(hit, t, 0.0)[..., None] * d
+        rg = r[gi]
+        n = G.mv(rg, G.local_normal(jnp.asarray(self.g_type)[gi], G.mtv(rg, p - c[gi]), size[gi]))
+        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        n = jnp.where(jnp.sum(n * d, -1, keepdims=True) > 0, -n, n)
+        light = crot.T @ jnp.asarray(self.to_light)
+        lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
+        if self.shadows:
+            sh, drop = self._shadowed_pairs(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis)
+            lam, dropped = lam * (1.0 - sh), dropped + drop
+        head = -jnp.sum(n * d, -1) * jax.lax.rsqrt(jnp.sum(d * d, -1))
+        rgba = geom_rgba[self.geom_ids]
+        col = rgba[gi, :3] * (self.ambient + self.diffuse * lam + self.headlight * head)[..., None]
+        col = jnp.where(hit[..., None], col, self.background)
+        rgb = jnp.clip(jnp.round(col * 255), 0, 255).astype(jnp.uint8)
+        depth = jnp.where(hit, t, self.far).astype(jnp.float32)
+        seg = jnp.where(hit, jnp.asarray(self.g_entity)[gi], 0).astype(jnp.int32)
+        return self._untile(rgb), self._untile(depth), self._untile(seg), dropped
+
+    def _shadowed_pairs(self, p, active, light, c, r, size, vis):
+        """Shadow rays of ``_render_pairs``: (1.0 where p [T,P,3] sees a culled geom towards the
+        light, dropped work items)."""
+        a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+        u = jnp.cross(light, a)
+        u = u / jnp.linalg.norm(u)
+        v = jnp.cross(light, u)
+        basis = jnp.stack([u, v, light], -1)
+        pp = p @ basis                                                                   # [T,P,3]
+        big = 1e9
+        lo = jnp.min(jnp.where(active[..., None], pp, big), 1)                           # [T,3]
+        hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
+        shadow = jnp.zeros(p.shape[:2], jnp.int32)
+        dropped = jnp.int32(0)
+        for grp in self.groups:
+            if not grp.culled:
+                continue
+            gc = c[grp.gids] @ basis
+            rad = jnp.asarray(self.g_radius[grp.gids])
+            ov = ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
+                  & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
+                  & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[grp.gids][None])       # [T, Gg]
+            ti, gl, valid, drop = self._pairs(ov, self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
+            dropped = dropped + drop
+            g = jnp.asarray(grp.gids)[gl]
+            rg = r[g]
+            t = G.intersect(grp.gtype, G.mtv(rg[:, None], p[ti] - c[g][:, None]),
+                            G.mtv(rg, jnp.broadcast_to(light, (g.shape[0], 3)))[:, None], size[g][:, None])
+            shadow = shadow.at[ti].max((valid[:, None] & jnp.isfinite(t)).astype(jnp.int32))
+        return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped
+
     def _untile(self, a):
         tile = self.tile
         a = a.reshape((self.nty, self.ntx, tile, tile) + a.shape[2:])
@@ -439,6 +566,34 @@ def _k_per_type(k_cull) -> Dict[str, int]:
         close = difflib.get_close_matches(bad[0], list(DEFAULT_K_CULL), n=len(DEFAULT_K_CULL), cutoff=0.0)
         raise ValueError(f"k_cull: unknown geom type {bad[0]!r} (valid: {', '.join(close)})")
     return {**DEFAULT_K_CULL, **{t: int(v) for t, v in k_cull.items()}}
+
+
+# Work items (tile, geom) per world for cull="pairs", at tile 8 (scaled by (8 / tile)**2), with
+# headroom over the most measured on the task scenes (primary: boxes 610 in the object-library
+# scene, cylinders 751 in PatternLock's grid; shadow rays: the arm's capsules 775 in RouteStick,
+# cylinders 793 in PatternLock). Shadow work is keyed ``shadow_<type>``.
+DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1024, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
+                    "shadow_box": 1536, "shadow_capsule": 1536, "shadow_cylinder": 1536, "shadow_sphere": 384,
+                    "shadow_ellipsoid": 128}
+
+
+def _pair_caps(cap, tile: int) -> Dict[str, int]:
+    """Per culled type (and ``shadow_<type>``) the work-item capacity of ``cull="pairs"``: the
+    defaults (scaled to the tile size), one int for all, or a dict overriding some."""
+    scale = (8.0 / tile) ** 2
+    out = {t: max(16, int(np.ceil(v * scale))) for t, v in DEFAULT_PAIR_CAP.items()}
+    if isinstance(cap, (int, np.integer)):
+        out = {t: int(cap) for t in out}
+    elif cap is not None:
+        bad = [t for t in cap if t not in DEFAULT_PAIR_CAP]
+        if bad:
+            close = difflib.get_close_matches(bad[0], list(DEFAULT_PAIR_CAP), n=len(DEFAULT_PAIR_CAP), cutoff=0.0)
+            raise ValueError(f"pair_cap: unknown key {bad[0]!r} (valid: {', '.join(close)})")
+        out.update({t: int(v) for t, v in cap.items()})
+    for t, v in out.items():
+        if v <= 0:
+            raise ValueError(f"pair_cap[{t!r}]={v}: must be a positive integer")
+    return out
 
 
 def _entity_samples(rend: Renderer, n: int):

@@ -206,6 +206,18 @@ def test_button_unmask_swap_presses_both_buttons():
     assert decide("ledger", m, instr, comp, steps(*full[1:]), None) == full[1:]
 
 
+def test_button_unmask_waits_while_the_named_cube_is_in_view():
+    """Just after the press the reveal has the containers up: the named cube is in view (no cover),
+    so there is no container over it to grasp yet. The planner waits (bounded) until one covers it."""
+    instr = "first press the button, then pick up the container hiding the red cube"
+    comp = [done("press", "C", LONE_PRESS, 63)]
+    revealed = mem(obj("C", BUTTON, (200, 130), [((1, 63), (200, 130))]), cube("D", "red", (120, 121), [((55, 63), (120, 121))]))
+    assert decide("ledger", revealed, instr, comp, [], None) == [S("remain", None, "remain static")]
+    waits = comp + [done("remain", None, "remain static", 93 + 30 * k) for k in range(10)]
+    assert decide("ledger", revealed, instr, waits, [], None) == [
+        S("pick", "D", "pick up the container at <> that hides the red cube")]
+
+
 def test_button_unmask_swap_waits_while_the_covers_move():
     """After both presses the swaps run live: a covered cube whose track left its last rest before
     now (tracks follow their covers) is moving, so the planner remains static and re-decides

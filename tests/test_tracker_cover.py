@@ -34,3 +34,34 @@ def test_cover_is_rechecked_front_neighbour_then_own_container():
     np.testing.assert_allclose(P[27, 1], [120.0, 88.0])      # the arm does not take the cover
     np.testing.assert_allclose(P[-1, 1], [60.0, 70.0])       # follows its own container's swap
     assert (C[10:, 1] == 10).all() and V[10:, 1].all()       # covered since the first occlusion
+
+
+def test_cover_is_the_object_over_it_not_the_taller_neighbour_in_front():
+    """Seen from the camera, container 4 in front hides cube 1 (it is the occluder throughout), but
+    the object directly over cube 1 (``cover``) is its own container 3, which then swaps away:
+    the track follows container 3. Without ``cover`` it would follow the occluder."""
+    xy = np.zeros((T, NOBJ, 2), np.float32)
+    xy[:, 0] = [40.0, 100.0]
+    xy[:, 1] = [120.0, 90.0]
+    xy[:, 2] = [180.0, 140.0]
+    xy[:, 3] = [120.0, 88.0]
+    xy[:, 4] = [125.0, 110.0]
+    xy[40:, 3] = np.linspace([120.0, 88.0], [60.0, 70.0], T - 40)
+    frac = np.ones((T, NOBJ), np.float32)
+    occ = np.full((T, NOBJ), -1, np.int32)
+    frac[10:, 1] = 0.0
+    occ[10:, 1] = ENT(4)
+    cover = np.full((T, NOBJ), -1, np.int32)
+    cover[12:, 1] = ENT(3)            # its own container reaches it two steps later
+    cover[30:33, 1] = ARM[1]          # the arm between it and the camera: ignored
+    tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
+    base = dict(xy=xy, frac=frac, occluder=occ, appear=np.zeros((T, NOBJ, 2), bool))
+    _, (P, V, C) = run(tr, TrackObs(**base, cover=cover), np.array([0, 1, 2, -1]))
+    P, C = np.asarray(P), np.asarray(C)
+    np.testing.assert_allclose(P[10, 1], [125.0, 110.0])     # nothing over it yet: the occluder
+    np.testing.assert_allclose(P[20, 1], [120.0, 88.0])
+    np.testing.assert_allclose(P[31, 1], [120.0, 88.0])
+    np.testing.assert_allclose(P[-1, 1], [60.0, 70.0])
+    assert (C[10:, 1] == 10).all()
+    _, (P0, _, _) = run(tr, TrackObs(**base), np.array([0, 1, 2, -1]))
+    np.testing.assert_allclose(np.asarray(P0)[-1, 1], [125.0, 110.0])

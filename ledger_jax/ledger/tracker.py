@@ -9,9 +9,9 @@ Device part (single episode, pure; ``vmap`` over episodes at the call site):
     the recovery gate "hidden by the robot arm or by another entity?". Arm: wait
     (``visible`` False, position held) for the object to reappear. Another entity:
     ``covered_since = t`` and the track follows the covering entity from then on, so a
-    covered object's position is where its cover is now (how swaps are captured); while
-    covered, another object that becomes the occluder replaces the cover (the first one may
-    have been a neighbour passing in front). When the object itself is seen again the cover
+    covered object's position is where its cover is now (how swaps are captured). The cover
+    is the object directly over it (a ray from the object towards the camera), re-checked while
+    covered, since the camera ray may meet a taller neighbour in front first. When the object itself is seen again the cover
     is cleared. Stationary intervals and appearance
     event intervals are updated by the streaming form of :mod:`.intervals`.
   - A fault model (:class:`FaultModel`: position noise, dropped frames, identity swaps).
@@ -85,11 +85,15 @@ class TrackObs:
 
     xy float[nobj, 2] image [x, y] of each object's centre; frac float[nobj] visible
     fraction; occluder int32[nobj] entity id in front of the hidden part (-1 none);
-    appear bool[nobj, K] appearance flags (K = len(APPEARANCE_KINDS))."""
+    appear bool[nobj, K] appearance flags (K = len(APPEARANCE_KINDS)); cover int32[nobj] (optional)
+    the first entity met going from the object towards the camera (the object's own geoms skipped):
+    what lies directly over it, where ``occluder`` is what the camera ray meets first (a taller
+    neighbour in front, seen from the camera, hides a cube as much as the container over it)."""
     xy: jax.Array
     frac: jax.Array
     occluder: jax.Array
     appear: jax.Array
+    cover: Optional[jax.Array] = None
 
 
 @struct.dataclass
@@ -130,7 +134,29 @@ def observe(renderer, scene, xpos, xquat, geom_rgba, ref_rgba, camera="front", h
     xy = renderer.project(centre, camera, xpos, xquat)
     frac, occ = renderer.visibility(xpos, xquat, jnp.asarray(scene.obj_entity), camera, geom_rgba)
     return TrackObs(xy=xy, frac=frac, occluder=occ,
-                    appear=appearance_flags(scene, xy, geom_rgba, ref_rgba, highlight_xy, highlight_on, near_px))
+                    appear=appearance_flags(scene, xy, geom_rgba, ref_rgba, highlight_xy, highlight_on, near_px),
+                    cover=cover_entities(renderer, scene, centre, xpos, xquat, geom_rgba, camera))
+
+
+def cover_entities(renderer, scene, centre, xpos, xquat, geom_rgba, camera="front"):
+    """int32[nobj]: per object, the entity hit by a ray from its centre towards the camera with its
+    own geoms skipped (-1: nothing over it)."""
+    own = jnp.asarray(_own_geoms(scene))
+    cam, _ = renderer.camera_pose(camera, xpos, xquat)
+    rgba = jnp.asarray(geom_rgba)
+
+    def first(c, own_i):
+        r = rgba.at[:, 3].set(jnp.where(own_i, 0.0, rgba[:, 3]))
+        return renderer.raycast(c, cam - c, xpos, xquat, r)[1]
+    return jax.vmap(first)(centre, own).reshape(-1).astype(jnp.int32)
+
+
+def _own_geoms(scene) -> np.ndarray:
+    """bool[nobj, ngeom]: the geoms of each object slot (static)."""
+    own = np.zeros((len(scene.obj_geoms), scene.mj_model.ngeom), bool)
+    for i, g in enumerate(scene.obj_geoms):
+        own[i, np.asarray(g, int)] = True
+    return own
 
 
 def appearance_flags(scene, xy, geom_rgba, ref_rgba, highlight_xy=None, highlight_on=None, near_px=12.8):
@@ -215,13 +241,17 @@ def tracker_step(cfg: TrackerConfig, state: TrackState, obs: TrackObs, entity_ob
     occ = obs.occluder[o]
     need = used & ~seen & ~covered
     other = need & gate(occ, need, state)
-    cover_obj = entity_obj[jnp.maximum(occ, 0)]
+    # The cover: what lies directly over the object (``obs.cover``) when that is an object, else the
+    # occluder. A covered track keeps checking it and follows the object over it now (never the
+    # arm): a container coming down in front of a cube's own is met first by the camera ray, and
+    # is the first occluder while the covers come down. Its covered_since is kept.
+    over = obs.occluder if obs.cover is None else obs.cover
+    over_e = over[o]
+    over_obj = entity_obj[jnp.maximum(over_e, 0)]
+    over_ok = (over_e >= 0) & (over_obj >= 0) & (over_obj != o)
+    cover_obj = jnp.where(over_ok, over_obj, entity_obj[jnp.maximum(occ, 0)])
     new_cover = other & (cover_obj >= 0)
-    # A covered track keeps checking what hides it: when another object (never the arm) is now the
-    # occluder, that one is the cover. The first occluder can be a neighbour passing in front (a
-    # container coming down in front of the cube's own, seen from the camera); once the scene
-    # settles the cube's own cover is what the rays hit. Its covered_since is kept.
-    recover = used & ~seen & covered & (occ >= 0) & (cover_obj >= 0) & (cover_obj != follow) & (cover_obj != o)
+    recover = used & ~seen & covered & over_ok & (over_obj != follow)
     follow = jnp.where(seen, -1, jnp.where(new_cover | recover, cover_obj, follow))
     cov = jnp.where(seen, -1, jnp.where(new_cover, state.t, cov))
     covered = follow >= 0

@@ -155,6 +155,13 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
         cube = cubes[0]
         if sc.done_of("pick", cube.id):
             continue
+        waited = len(sc.done_of("remain"))
+        if sc.history and not steps and cube.covered_since is None and cube.id != held and waited < MAX_MOTION_WAITS:
+            # The cube is in view: no container hides it now (a reveal still has the containers
+            # up). Grasping then reaches into the moving covers; wait until one comes down over it.
+            sc.note(f"{cube.id} ({c} cube) is in view, no container over it yet: waiting "
+                    f"({waited + 1} of {MAX_MOTION_WAITS})")
+            return [_step("remain static", None)]
         sc.note(f"{cube.id} ({c} cube): its position is where its cover sits now"
                 + (f", covered since t={cube.covered_since}" if cube.covered_since is not None else ""))
         if held:

@@ -299,6 +299,11 @@ class Executor:
         aux = jnp.zeros(8).at[0].set(yaw_now).at[1].set(offset).at[2].set(obs.tcp_pos[2])
         # A put-down / remain step latches the current spot; others latch on their grasp.
         anchor = jnp.where(held >= 0, obs.obj_pos[hs], obs.tcp_pos)
+        # A put-down lowers the held object straight below where the hand was *commanded*: the
+        # IK's error grows with height (~1.5 cm at a 0.3 m container lift), so the measured spot
+        # set a lifted container down 1.5 cm off, onto the cube it had hidden.
+        ik_err = jnp.where(est.t > 0, est.cmd_pos - obs.tcp_pos, 0.0).at[2].set(0.0)
+        anchor = jnp.where((cur.action == sg.A["put down"]) & (held >= 0), anchor + ik_err, anchor)
         anchor = jnp.where(cur.action == sg.A["remain"], obs.tcp_pos, anchor)
         return est.replace(cur=cur, phase=jnp.int32(0), phase_t=jnp.int32(0), t=jnp.int32(0), slot=slot,
                            point=point, held=held, anchor=anchor, cmd_pos=obs.tcp_pos, retries=jnp.int32(0),

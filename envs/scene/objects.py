@@ -67,6 +67,18 @@ _BOXHOLE = ('contype="8" conaffinity="6" condim="3" priority="1" friction="0.3 0
             'solref="0.02 1" solimp="0.95 0.99 0.001"')
 
 
+def _knob(free: str) -> str:
+    """Contact attributes of a container's knob: the default friction of the finger pads (1.5)
+    but a softer impedance (solimp 0.9 instead of 0.99), with priority over the pads. The
+    knob pinched between the two stiff pads ping-ponged: each pad's contact pushed the light
+    container (40 g, rotating about its base edge) clear of itself within one 5 ms substep,
+    into the other pad, and the 4-iteration solver turned the alternation into 10-1000 rad/s
+    spins (BADQACC). Measured on open-loop replays of 24 logged knob grasps: velocity spikes
+    > 1 m/s or rad/s in 21 of them before, 5 after; more container mass did not help."""
+    return (free.replace('friction="1 0.005 0.0001"', 'friction="1.5 0.005 0.0001"')
+                .replace('solimp="0.99 0.995 0.001"', 'solimp="0.9 0.95 0.001"') + ' priority="1"')
+
+
 def _rgba(c):
     return " ".join(f"{v:g}" for v in c)
 
@@ -95,7 +107,7 @@ def object_xml(i: int, kind: str, pos, object_contacts: bool = True) -> str:
             _box(f"{n}_wall_py", (a, t, hgt / 2), (0, a + t, hgt / 2), c, free, 'density="300"'),
             _box(f"{n}_wall_ny", (a, t, hgt / 2), (0, -a - t, hgt / 2), c, free, 'density="300"'),
             _box(f"{n}_top", (o, o, t), (0, 0, hgt + t), c, free, 'density="300"'),
-            _box(f"{n}_knob", (0.012, 0.012, 0.015), (0, 0, hgt + 2 * t + 0.015), c, free, 'density="300"'),
+            _box(f"{n}_knob", (0.012, 0.012, 0.015), (0, 0, hgt + 2 * t + 0.015), c, _knob(free), 'density="300"'),
         ]
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{"".join(walls)}</body>'
     if kind == "button":

@@ -9,7 +9,8 @@ Live events (PD wrenches, see ``envs.tasks.events``):
   (Video*: the demonstration starts with the containers up, so the first frame shows the
   cubes; Button*: the reveal starts 2 ticks after the first press);
 - swaps: a pair of containers exchange places over 50 ticks on mirrored curves that bow
-  to opposite sides (the bow is shrunk near third containers), raised 5 mm; the cube under
+  to opposite sides (between or around third containers, centres always >= SWAP_CLEAR
+  apart), raised 5 mm; the cube under
   each one is carried with it (raised 3 mm) so it stays covered. Swap s starts at
   ``swap_t0 + 50 s``.
 
@@ -36,6 +37,14 @@ SWAP_TICKS = 50
 REVEAL_H, REVEAL_RISE, REVEAL_HOLD, REVEAL_FALL = 0.12, 12, 14, 22
 REVEAL_TICKS = REVEAL_RISE + REVEAL_HOLD + REVEAL_FALL
 N_CUBES = 3
+# Swap geometry. Two containers (outer half-width 0.035 m, yaw +-0.25 rad) touch at a centre
+# distance of at most 2 * 0.035 * sqrt(2) = 0.099 m; swap paths keep SWAP_CLEAR between any two
+# centres (wall-wall contacts between the light PD-driven containers kicked them off their
+# cubes and blew worlds up). The triangle and square are sized so that a pair can pass between
+# the others: the third vertex is 0.866 side (triangle) / 0.707 side (square diagonal) from the
+# pair's line, which must be >= 1.5 SWAP_CLEAR.
+SWAP_CLEAR = 0.11
+TRIANGLE_SIDE, SQUARE_SIDE = 0.20, 0.24
 
 PICK_CONTAINER = "pick up the container at <> that hides the {color} cube"
 PUT_DOWN_CONTAINER = "put down the container"
@@ -59,9 +68,9 @@ def shape_layout(key, shape):
     """Swap layouts: shape 0 line (3), 1 triangle (3), 2 square (4). xy [4, 2] (unused last for 3)."""
     k1, k2 = jax.random.split(key)
     line = jnp.array([[0.0, -0.15], [0.0, 0.0], [0.0, 0.15], [0.0, 0.0]])
-    s = 0.18
+    s = TRIANGLE_SIDE
     tri = jnp.array([[-s * 0.433, -s / 2], [-s * 0.433, s / 2], [s * 0.433, 0.0], [0.0, 0.0]])
-    q = 0.10
+    q = SQUARE_SIDE / 2
     square = jnp.array([[-q, -q], [-q, q], [q, q], [q, -q]])
     xy = jnp.stack([line, tri, square])[shape]
     ang = jax.random.uniform(k1, (), minval=-0.3, maxval=0.3)
@@ -99,8 +108,10 @@ def swap_plan(key, xy0, n_active, n_swaps):
         along = jnp.abs(rel @ (d / (jnp.linalg.norm(d) + 1e-9)))
         near = others & (along < jnp.linalg.norm(d) / 2 + 0.05)
         clearance = jnp.min(jnp.where(near, across, 1.0))
-        # pass between the others when there is room, else around them (|bow - c| >= 0.075)
-        bow = jnp.where(clearance - 0.075 >= 0.05, jnp.minimum(clearance - 0.075, 0.08), clearance + 0.08)
+        # pass between the others when there is room (the pair itself passes 2 * bow apart),
+        # else around them; either way no two containers come closer than SWAP_CLEAR
+        between = jnp.minimum(clearance - SWAP_CLEAR, 0.08)
+        bow = jnp.where(between >= SWAP_CLEAR / 2, between, clearance + SWAP_CLEAR)
         on = s < n_swaps
         pos = jnp.where(on, pos.at[a].set(pb).at[b].set(pa), pos)
         pairs.append(jnp.stack([a, b]))

@@ -1,7 +1,7 @@
 """VideoUnmaskSwap (Permanence): follow the cubes through container swaps.
 
-Scene: 3 cubes; easy 3 containers in a line (0.15 m apart) or a triangle (side 0.18 m),
-medium and hard 4 in a square (side 0.20 m); layout rotated +-0.3 rad, shifted +-2 cm.
+Scene: 3 cubes; easy 3 containers in a line (0.15 m apart) or a triangle (side 0.20 m),
+medium and hard 4 in a square (side 0.24 m); layout rotated +-0.3 rad, shifted +-2 cm.
 The cubes sit under the first 3 containers (the 4th is empty).
 Demonstration (215 ticks): containers start up (cubes visible), come down by tick ~36, then
 1-2 (easy), 1-2 (medium) or 2-3 (hard) swaps of 50 ticks each starting at tick 42: the pair

@@ -79,6 +79,15 @@ def _knob(free: str) -> str:
                 .replace('solimp="0.99 0.995 0.001"', 'solimp="0.9 0.95 0.001"') + ' priority="1"')
 
 
+def _cube(free: str) -> str:
+    """A cube's contacts: softer impedance (solimp 0.9) that dominates every pair it is in
+    (solmix 100: MuJoCo/MJX mix solimp by solmix weight; friction stays the pair's maximum, so
+    pads hold with 1.5 and the table drags with 1). The same pad ping-pong as the knob
+    (``_knob``) shot cubes off at 20-140 m/s in VideoRepick demonstrations' grasps (open-loop
+    replays of 10 logged grasps: 4 spikes > 10 m/s before, none after)."""
+    return free.replace('solimp="0.99 0.995 0.001"', 'solimp="0.9 0.95 0.001"') + ' solmix="100"'
+
+
 def _rgba(c):
     return " ".join(f"{v:g}" for v in c)
 
@@ -96,7 +105,7 @@ def object_xml(i: int, kind: str, pos, object_contacts: bool = True) -> str:
     p = f'pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}"'
     if kind == "cube":
         h = CUBE_HALF
-        geom = _box(n + "_box", (h, h, h), (0, 0, 0), c, free, 'density="1000"')
+        geom = _box(n + "_box", (h, h, h), (0, 0, 0), c, _cube(free), 'density="1000"')
         return f'<body name="{n}" {p}><freejoint name="{n}_free"/>{geom}</body>'
     if kind == "container":
         a, t, hgt = CONTAINER_INNER, CONTAINER_WALL, CONTAINER_HEIGHT

@@ -17,6 +17,12 @@ must not grow are first shortened by one (``count - 1``): ``act`` then rewrites 
 frame with the same frame (the state did not change), so the query reads every distinct frame
 exactly once.
 
+Several devices (``--devices N``): the slots are sharded as in ``TaskRunner``; the policy's frame
+memory is split the same way over the episode axis and its parameters are replicated on every
+device, so the policy's jitted step (pure JAX, no callback) is partitioned by GSPMD along the
+batch: each device encodes and denoises its own episodes. Actions then differ from a 1-device
+run by float rounding only (~1e-6 measured on CPU, batch 8 over 2 devices).
+
 Robot state given to the policy: the 7 arm joint positions and the gripper as the action's
 convention (aperture 0..0.08 m mapped to -1 closed .. 1 open). Actions: absolute joint targets 7
 + gripper (``envs.controller.joint_action_to_ctrl``). Per-query keys come from (task, split,
@@ -36,9 +42,11 @@ import numpy as np
 from flax import struct
 
 from envs.tasks import base as TB
+from ledger_jax import sharding as SH
 from ledger_jax.harness import TaskRunner, _jit
 
 GRIP_MAX = 0.08          # m, summed finger aperture fully open (Obs.grip)
+_PLACED: dict = {}       # device count -> (model, model with parameters replicated on that many devices)
 
 
 @struct.dataclass
@@ -75,6 +83,7 @@ class Pi05Runner(TaskRunner):
             raise ValueError(f"policy 'pi05': {task.name} episodes add up to {need} memory frames but the "
                              f"frame memory holds {cap} (ModulatorConfig.capacity; random:CONFIG,capacity=N)")
         super().__init__(task, cfg, planner, policy, env=env)
+        self.model = self._on_mesh(self.model)
         self._task_key = zlib.crc32(f"{task.name}/{cfg.split}".encode()) & 0x7FFFFFFF
         self._jit_obs = _jit(jax.vmap(self._observe_policy))
         self._jit_set = _jit(self._set_chunks, donate_argnums=0)
@@ -94,6 +103,17 @@ class Pi05Runner(TaskRunner):
             raise ValueError("policy 'pi05': no loaded model (build the spec with policies.make_policy('pi05', "
                              "checkpoint=...))")
         return model
+
+    def _on_mesh(self, model):
+        """# host: the model with its parameters replicated on every device of the episode mesh. One
+        copy per (model, device count), shared by every task's runner (a 3B-parameter tree is not
+        copied again per task). One device: the model as it is."""
+        if self.n_dev == 1:
+            return model
+        held = _PLACED.get(self.n_dev)
+        if held is None or held[0] is not model:
+            held = _PLACED[self.n_dev] = (model, dataclasses.replace(model, params=SH.replicate(model.params, self.mesh)))
+        return held[1]
 
     # ------------------------------------------------------------------ device (single episode)
     def _policy_fresh(self, ep, s):
@@ -119,7 +139,7 @@ class Pi05Runner(TaskRunner):
     # ------------------------------------------------------------------ host
     def run(self, queue, on_done, should_stop=None) -> None:
         """# host: as ``TaskRunner.run``; the model is re-read from the spec (runners are cached)."""
-        self.model = self._model_of(self.policy)
+        self.model = self._on_mesh(self._model_of(self.policy))
         self.mem = None
         super().run(queue, on_done, should_stop)
 
@@ -127,7 +147,7 @@ class Pi05Runner(TaskRunner):
         """# host: new episodes in ``idx``: empty frame memory rows, no subgoal, per-episode keys."""
         B = self.B
         if self.mem is None or self.mem.count.shape[0] != B:
-            self.mem = self.model.init_memory(B)
+            self.mem = SH.put(self.model.init_memory(B), self.mesh)     # split over the episode axis
             self._sub: List[str] = [""] * B
             self._last_tick = np.full(B, -1, np.int64)
             self._seed = np.zeros(B, np.int32)

@@ -55,8 +55,10 @@ PEG_GRASP_OFF = 0.02     # grasp point from the peg centre towards the named end
 INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
 CARRY_V = 0.22           # m/s while swinging a held cube (fast stops shake it loose)
 ROT_RATE = 0.10          # rad per control step of commanded hand yaw
-PEG_ROT_RATE = 0.05      # the same with a peg in hand (a 10 cm bar held off its centre)
-PEG_CARRY_V = 0.20       # m/s transit with a peg in hand (VMAX swings shook it out of the pads)
+PEG_ROT_RATE = 0.06      # the same with a peg in hand (a 10 cm bar held off its centre)
+ALIGN_TOL = 0.08         # rad: a held peg is turned this close before it is lowered (hook, insert)
+PEG_LIFT_V = 0.08       # m/s lifting / lowering a held peg (the arm's joint steps jolt it)
+PEG_CARRY_V = 0.12       # m/s transit with a peg in hand (VMAX swings shook it out of the pads)
 BASE_XY = np.array([-0.615, 0.0], np.float32)
 
 _TID = {t.text: t.tid for t in vocab.TEMPLATES}
@@ -111,6 +113,24 @@ def _ramp_yaw(est, goal, rate=ROT_RATE):
     return est.aux[0] + jnp.clip(d, -rate * est.t, rate * est.t)
 
 
+Q7_LIMIT = 2.75          # |joint 7| the hand may turn to (range +-2.897, minus a margin)
+
+
+def _turn(obs, d):
+    """Signed hand-yaw turn for a wanted turn ``d`` (wrapped): the other way round (d -+ 2 pi)
+    when turning by ``d`` would take joint 7 past its range (hand yaw = -q7 + const) and the
+    other way does not; the IK would otherwise stop at the limit with the peg askew."""
+    q7 = obs.q[6]
+    alt = d - jnp.sign(d) * 2 * jnp.pi
+    bad = jnp.abs(q7 - d) > Q7_LIMIT
+    return jnp.where(bad & (jnp.abs(q7 - alt) <= Q7_LIMIT), alt, d)
+
+
+def _yaw_step(ex, obs, d, rate):
+    """Commanded yaw: the current hand yaw plus the limit-aware turn ``d``, rate limited."""
+    return _hand_yaw(ex, obs) + jnp.clip(_turn(obs, d), -rate, rate)
+
+
 def _xyz(xy, z):
     return jnp.array([xy[0], xy[1], z])
 
@@ -120,25 +140,33 @@ def _slot_xy(est, obs, i):
     return jnp.where(s >= 0, obs.obj_pos[jnp.maximum(s, 0), :2], est.point[i, :2])
 
 
-def _held_geometry(ex, est, obs):
-    """Held object's centre relative to the TCP: (free-end direction xy, distance xy, dz).
-    The held slot is the one latched at step start, else the peg nearest the TCP (a bar
-    held by one end can lose a pad contact for a step)."""
+def _held_slot(ex, est, obs):
+    """The held slot latched at step start, else the peg nearest the TCP."""
     pegs = _kind_mask(ex, "peg")
     d = jnp.where(pegs, jnp.linalg.norm(obs.obj_pos - obs.tcp_pos, axis=-1), jnp.inf)
-    h = jnp.where(est.held >= 0, est.held, jnp.argmin(d))
+    return jnp.where(est.held >= 0, est.held, jnp.argmin(d))
+
+
+def _held_geometry(ex, est, obs):
+    """Held peg relative to the TCP: (free-end direction xy = the peg's axis pointing away
+    from the TCP, distance of its centre along that axis, dz). The axis, not the direction
+    to the centre: with the grasp 1-2 cm from the centre a few mm of lateral offset turned
+    that direction by up to 30 degrees and the peg met the tunnel askew. The held slot is
+    the one latched at step start, else the peg nearest the TCP."""
+    h = _held_slot(ex, est, obs)
     rel = obs.obj_pos[h] - obs.tcp_pos
-    r = jnp.linalg.norm(rel[:2])
+    ax = _unit(quat_to_mat(obs.obj_quat[h])[:2, 0])
+    along = jnp.dot(rel[:2], ax)
+    f = ax * jnp.where(along >= 0, 1.0, -1.0)
+    r = jnp.abs(along)
     # clamped to what a bar held between the pads can be: a live offset from a dropped peg
     # (z = target height - dz) would otherwise drive the TCP up without end
-    return _unit(rel[:2]), jnp.minimum(r, objects.PEG_HALF_LEN + 0.01), jnp.clip(rel[2], -0.03, 0.01)
+    return f, jnp.minimum(r, objects.PEG_HALF_LEN), jnp.clip(rel[2], -0.03, 0.01)
 
 
 def _peg_lost(ex, est, obs):
     """The held peg is no longer between the fingers (its axis segment > 3 cm from the TCP)."""
-    pegs = _kind_mask(ex, "peg")
-    d = jnp.where(pegs, jnp.linalg.norm(obs.obj_pos - obs.tcp_pos, axis=-1), jnp.inf)
-    h = jnp.where(est.held >= 0, est.held, jnp.argmin(d))
+    h = _held_slot(ex, est, obs)
     c = obs.obj_pos[h]
     a = quat_to_mat(obs.obj_quat[h])[:, 0]
     s = jnp.clip(jnp.dot(obs.tcp_pos - c, a), -objects.PEG_HALF_LEN, objects.PEG_HALF_LEN)
@@ -237,12 +265,13 @@ def _hook(ex, est, obs):
     d, c, t = _push_dir(est, obs)
     f_now, r_c, dz = _held_geometry(ex, est, obs)
     perp = jnp.stack([-d[1], d[0]])
-    yaw_now = _hand_yaw(ex, obs)
-    goal_a = yaw_now + _wrap(_angle(perp) - _angle(f_now))
-    goal_b = yaw_now + _wrap(_angle(-perp) - _angle(f_now))
-    use_a = jnp.abs(_wrap(goal_a - est.aux[0])) <= jnp.abs(_wrap(goal_b - est.aux[0]))
+    d_a = _turn(obs, _wrap(_angle(perp) - _angle(f_now)))
+    d_b = _turn(obs, _wrap(_angle(-perp) - _angle(f_now)))
+    use_a = jnp.abs(d_a) <= jnp.abs(d_b)
     f = jnp.where(use_a, perp, -perp)
-    yaw = _ramp_yaw(est, jnp.where(use_a, goal_a, goal_b), PEG_ROT_RATE)
+    d_turn = jnp.where(use_a, d_a, d_b)
+    yaw = _yaw_step(ex, obs, d_turn, PEG_ROT_RATE)
+    hold = jnp.where(jnp.abs(d_turn) < ALIGN_TOL, 8, 10 ** 4)      # above the start until turned
     reach = r_c + 0.02                                     # contact point along the peg
     gap = CUBE_HALF + PEG_HALF + 0.004
     tcp_start = c - d * (gap + BACKOFF) - f * reach
@@ -250,8 +279,8 @@ def _hook(ex, est, obs):
     z = HOOK_Z - dz
     back = tcp_end - d * BACKOFF
     wp = _wp([
-        (_xyz(tcp_start, 0.10), -1.0, 8, 0.012, PEG_CARRY_V),
-        (_xyz(tcp_start, z), -1.0, 2, 0.006, VSLOW),
+        (_xyz(tcp_start, 0.10), -1.0, hold, 0.012, PEG_CARRY_V),
+        (_xyz(tcp_start, z), -1.0, 2, 0.006, PEG_LIFT_V),
         (_xyz(tcp_end, z), -1.0, 2, 0.01, 0.06),
         (_xyz(back, z), -1.0, 0, 0.01, VSLOW),
         (_xyz(back, 0.06), -1.0, 0, 0.012, VSLOW),
@@ -291,17 +320,24 @@ def _insert(ex, est, obs):
     left = _slot_value(est, "side") == 0
     e = axis * jnp.sign(axis[1] + 1e-6) * jnp.where(left, 1.0, -1.0)   # from the centre to the entry
     f_now, r_c, dz = _held_geometry(ex, est, obs)
-    yaw = _ramp_yaw(est, _hand_yaw(ex, obs) + _wrap(_angle(-e) - _angle(f_now)), PEG_ROT_RATE)
+    d_turn = _turn(obs, _wrap(_angle(-e) - _angle(f_now)))
+    yaw = _yaw_step(ex, obs, d_turn, PEG_ROT_RATE)
+    hold = jnp.where(jnp.abs(d_turn) < ALIGN_TOL, 6, 10 ** 4)       # outside the box until turned
     hole_z = objects.BOXHOLE_H / 2
-    z = hole_z - dz
+    # the leading end (not the centre) level with the tunnel: a bar tilted a few degrees in
+    # the pads otherwise met the tunnel's lip with its tip
+    h = _held_slot(ex, est, obs)
+    a3 = quat_to_mat(obs.obj_quat[h])[:, 0]
+    tip_dz = jnp.clip(a3[2] * jnp.sign(jnp.dot(a3[:2], f_now) + 1e-9) * objects.PEG_HALF_LEN, -0.012, 0.012)
+    z = hole_z - dz - tip_dz
     outside = bpos[:2] + e * (objects.BOXHOLE_OUTER + 2 * objects.PEG_HALF_LEN + 0.03)
     tcp_pre = outside + e * r_c
     # pushed in until the peg centre is INSERT_DEPTH from the box centre, but the finger pads
     # stay outside the box face (pads pressed into the face wedged the peg against the tunnel)
     tcp_end = bpos[:2] + e * jnp.maximum(INSERT_DEPTH + r_c, objects.BOXHOLE_OUTER + PAD_HALF_X + 0.004)
     wp = _wp([
-        (_xyz(tcp_pre, 0.14), -1.0, 6, 0.012, PEG_CARRY_V),
-        (_xyz(tcp_pre, z), -1.0, 3, 0.005, VSLOW),
+        (_xyz(tcp_pre, 0.14), -1.0, hold, 0.012, PEG_CARRY_V),
+        (_xyz(tcp_pre, z), -1.0, 3, 0.005, PEG_LIFT_V),
         (_xyz(tcp_end, z), -1.0, 2, 0.006, 0.05),
         (_xyz(tcp_end, z), 1.0, 8, 0.03, VSLOW),
         (_xyz(tcp_end, z + 0.10), 1.0, 0, 0.02, VSLOW),
@@ -331,7 +367,7 @@ def _peg_pick(ex, est, obs):
         (g.at[2].set(jnp.maximum(g[2] + 0.12, 0.18)), 1.0, 0, 0.012, VMAX),
         (g, 1.0, 2, 0.006, VSLOW),
         (g, -1.0, 10, 0.02, VSLOW),
-        (g.at[2].set(lift), -1.0, 2, 0.02, VSLOW),
+        (g.at[2].set(lift), -1.0, 2, 0.02, PEG_LIFT_V),
     ], yaw)
 
 

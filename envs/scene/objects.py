@@ -21,7 +21,8 @@ Contact bits: see ``franka.py``.  Sizes (metres):
 * peg: 2 x 5 cm two-tone bar (2 geoms), 2 cm square section, axis along local x; condim 4
   (torsional friction: pads hold it against turning about the closing axis).
 * box_hole: tunnel along local y (a peg is inserted from the left or the right side):
-  outer 8 cm x 8 cm x 6 cm, square hole of half 0.016 centred at z = 0.03.
+  outer 8 cm x 8 cm x 6 cm, square hole of half 0.019 centred at z = 0.03 (9 mm clearance
+  around the 2 cm peg: the primitive box has no chamfer to guide a peg held a few degrees off).
 * stick: upright capsule r 1 cm, 12 cm tall.
 """
 
@@ -35,7 +36,7 @@ BUTTON_TRAVEL, BUTTON_STIFFNESS = 0.012, 300.0
 TARGET_R = 0.05
 BIN_OUTER, BIN_HOLE, BIN_H = 0.1, 0.06, 0.02
 PEG_HALF_LEN, PEG_HALF = 0.05, 0.01
-BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE = 0.04, 0.06, 0.016
+BOXHOLE_OUTER, BOXHOLE_H, BOXHOLE_HOLE = 0.04, 0.06, 0.019
 STICK_R, STICK_H = 0.01, 0.12
 PEG_ARMATURE = 2e-5
 

@@ -16,14 +16,16 @@ the tunnel along its axis, carries it back (lift, across, down) and turns it to 
 heading. The physical end (head/tail) that was near/far is therefore the same again.
 
 Sub-checks (2 stages): peg 0 picked (grasped, z > 5 cm) by the demonstrated end (the end
-nearer the TCP when the grasp began); peg 0 released with its centre within 5 cm of the
+nearer the TCP when the grasp began; a grasp begins when the fingers close on a peg that was
+not in hand, ``perceptual.holding_peg``, so a pad-contact flicker does not re-latch it); peg 0 released with its centre within 5 cm of the
 tunnel centre, axis along the tunnel (|cos| > 0.8) and its grasped end on the demonstrated
 side. Failures: another peg picked (``wrong_peg``), peg 0 picked by the other end
 (``wrong_end``), peg 0 within 5 cm of the tunnel with the grasped end on the other side
 (``wrong_side``).
 
-Oracle: "pick up the peg by grasping the {near|far} end at <>" (peg 0), then "insert the
-peg from the {left|right} side at <>" (the box); a dropped peg is picked again.
+Oracle: "pick up the peg by grasping the {near|far} end at <>" (peg 0; near/far of the
+demonstrated physical end in the peg's current pose), then "insert the peg from the
+{left|right} side at <>" (the box); a dropped peg is picked again.
 Instruction: "watch the video carefully, then grasp the same end of the same peg you've
 picked before and insert it into the same side of the box".
 """
@@ -59,7 +61,7 @@ class InsertPeg(Task):
     name = "InsertPeg"
     suite = "Imitation"
     spec = SceneSpec(peg=N_PEGS, box_hole=1)
-    demo_steps = 460
+    demo_steps = 560
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_peg", "wrong_end", "wrong_side")
 
@@ -154,7 +156,9 @@ class InsertPeg(Task):
         start = held & ~m["was_held"]
         near_head = jnp.linalg.norm(obs.tcp_pos[:2] - head) < jnp.linalg.norm(obs.tcp_pos[:2] - tail)
         m["grasp_end"] = jnp.where(start, jnp.where(near_head, 1, -1), m["grasp_end"])
-        m["was_held"] = held
+        # a grasp begins when the fingers close on a peg that was not in hand: a one-step pad
+        # contact flicker of a bar still between the closed fingers is not a new grasp
+        m["was_held"] = perceptual.holding_peg(obs, p0)
         right_end = m["grasp_end"] == ep.p["phys_end"]
         picked = base.picked(obs, p0)
         hole = obs.obj_pos[box] + jnp.array([0.0, 0.0, objects.BOXHOLE_H / 2])

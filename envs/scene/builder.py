@@ -22,12 +22,14 @@ CAMERA_RES = (256, 256)
 PARK_X0, PARK_Y0, PARK_SPACING, PARK_COLS = 2.0, -2.0, 0.35, 12
 MAX_OBJECTS = 32  # sanity bound on the total slot count
 # MJX only (C MuJoCo ignores the numeric): per collision-function group (box-box, capsule-box,
-# ...; planes excepted), run the narrow phase on the K geom pairs whose bounding spheres are
-# closest, not on every candidate pair. MJX has static shapes, so without it every one of the
-# 66 cube-cube pairs of a 12-cube scene emits 4 contact rows per substep whether or not the
-# cubes touch; with it only K pairs do. It drops contacts only when more than K pairs of one
-# group touch at once (tests/test_physics.py checks a scene at the bound against C MuJoCo).
-MJX_MAX_GEOM_PAIRS = 16
+# ...; planes excepted), run the narrow phase on the K geom pairs whose bounding spheres overlap
+# most, not on every candidate pair. MJX has static shapes, so without it every candidate pair
+# emits its contact rows each substep whether or not the geoms touch (ButtonUnmask's containers
+# make 4,336 box-box pairs, 17,344 contacts). A touching pair always has overlapping bounding
+# spheres, so it is dropped only when more than K pairs of its group overlap more than it does;
+# the default leaves a wide margin for the task scenes (a covered cube and its container's walls
+# are ~6 such pairs). tests/test_physics.py checks a scene at the bound against C MuJoCo.
+MJX_MAX_GEOM_PAIRS = 64
 
 
 @dataclasses.dataclass(frozen=True)

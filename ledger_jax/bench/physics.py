@@ -15,11 +15,14 @@ import time
 
 import numpy as np
 
+# max_geom_pairs=16: MJX narrow phase on the 16 closest pairs per collision group (see
+# envs.scene.builder.MJX_MAX_GEOM_PAIRS); in these scenes at most ~14 box pairs ever touch at
+# once (a cube between the two finger pads and its neighbours). --max-geom-pairs -1 = every pair.
 SCENES = {
-    "cubes12": dict(cube=12),
-    "binfill": dict(cube=10, bin=1, button=1),
-    "cubes6": dict(cube=6),
-    "cubes12_nocc": dict(cube=12, object_contacts=False),  # no cube-cube contacts (MJX lever)
+    "cubes12": dict(cube=12, max_geom_pairs=16),
+    "binfill": dict(cube=10, bin=1, button=1, max_geom_pairs=16),
+    "cubes6": dict(cube=6, max_geom_pairs=16),
+    "cubes12_nocc": dict(cube=12, object_contacts=False, max_geom_pairs=16),  # no cube-cube contacts
 }
 
 

@@ -79,7 +79,7 @@ class MoveCube(Task):
     name = "MoveCube"
     suite = "Imitation"
     spec = SceneSpec(cube=1, target=1, peg=1)
-    demo_steps = 420
+    demo_steps = 480
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_manner",)
 

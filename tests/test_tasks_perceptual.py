@@ -304,6 +304,79 @@ def test_insertpeg_failures():
         assert (adv, fail) == ((True, False) if ok else (False, True)), (sgn, reason)
 
 
+def test_insertpeg_grasp_flicker_keeps_end():
+    """A pad-contact flicker of a bar still between the closed fingers is not a new grasp;
+    a grasp after a real release (fingers open) is, and is checked for its end again."""
+    env, ep, s = _state("InsertPeg", 10)
+    pegs = env.task.slots("peg")
+    from envs.tasks.insert_peg import peg_ends
+    head, tail, _ = peg_ends(s.obs, pegs[0])
+    good, bad = (head, tail) if int(ep.p["phys_end"]) == 1 else (tail, head)
+    lifted = _lift(s.obs, pegs[0]).replace(grip=jnp.float32(0.017))          # closed on the 2 cm bar
+    ts = s.task.replace(m=dict(s.task.m, was_held=jnp.bool_(False)))
+    m = _check(env, ep, ts, lifted.replace(tcp_pos=jnp.append(good, 0.12)))[3].m
+    flicker = lifted.replace(tcp_pos=jnp.append(good, 0.12), grasped=lifted.grasped.at[pegs[0]].set(False))
+    m = _check(env, ep, ts.replace(m=m), flicker)[3].m
+    slid = lifted.replace(tcp_pos=jnp.append(bad, 0.12))                      # contact back, bar slid
+    assert not _check(env, ep, ts.replace(m=m), slid)[1]
+    released = flicker.replace(grip=jnp.float32(0.08))
+    m = _check(env, ep, ts.replace(m=m), released)[3].m
+    assert _check(env, ep, ts.replace(m=m), slid)[1:3] == (True, "wrong_end")
+
+
+def test_insertpeg_oracle_names_the_demonstrated_end_in_the_current_pose():
+    env, ep, s = _state("InsertPeg", 10)
+    p0 = env.task.slots("peg")[0]
+    k = sg.SLOT_NAMES.index("end")
+    end = int(env.task.oracle(ep, s.task, s.obs).slots[k])
+    assert end == int(ep.p["end"])                       # the initial layout: the sampled word
+    q = np.asarray(s.obs.obj_quat[p0])                   # the peg turned 180 degrees about z
+    turned = np.array([-q[3], -q[2], q[1], q[0]], np.float32)   # (0, 0, 0, 1) * q
+    obs = s.obs.replace(obj_quat=s.obs.obj_quat.at[p0].set(turned))
+    assert int(env.task.oracle(ep, s.task, obs).slots[k]) == 1 - end
+
+
+def test_pd_wrench_principal_damps_the_world_angular_velocity():
+    """The free joint's angular velocity is body-local; the damping torque must oppose the
+    world one: -1.6 / tau_r * R diag(I) R^T w_world (NumPy reference, peg rolled 90 deg)."""
+    from envs.tasks import perceptual
+    env, ep, s = _state("InsertPeg", 10)
+    scene = env.scene
+    p0 = int(env.task.slots("peg")[0])
+    roll = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0], np.float32)       # 90 deg about x
+    w_local = np.array([0.0, 0.3, 1.0], np.float32)
+    obs = s.obs.replace(obj_quat=s.obs.obj_quat.at[p0].set(roll))
+    spin = obs.replace(obj_vel=obs.obj_vel.at[p0, 3:].set(w_local))
+    on = jnp.zeros(scene.nobj, bool).at[p0].set(True)
+    args = (on, obs.obj_pos, jnp.zeros((scene.nobj, 3)), jnp.zeros(scene.nobj))
+    damping = np.asarray(perceptual.pd_wrench_principal(scene, spin, *args) -
+                         perceptual.pd_wrench_principal(scene, obs, *args))[p0, 3:]
+
+    def mat(q):
+        w, x, y, z = q
+        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+    m = scene.mj_model
+    b = scene.obj_body[p0]
+    R_body = mat(roll)
+    R = R_body @ mat(m.body_iquat[b])
+    w_world = R_body @ w_local
+    assert not np.allclose(w_world, w_local, atol=0.1)   # the frames differ: the test can fail
+    want = R @ np.diag(m.body_inertia[b]) @ R.T @ (-1.6 * w_world / 0.2)
+    np.testing.assert_allclose(damping, want, rtol=1e-3, atol=1e-9)
+
+
+def test_peg_turn_stays_in_joint7_range():
+    from types import SimpleNamespace
+    from policies.scripted_motion import Q7_LIMIT, _turn
+    at = lambda q7: SimpleNamespace(q=jnp.zeros(7).at[6].set(q7))  # noqa: E731
+    assert abs(float(_turn(at(0.0), jnp.float32(-2.0))) + 2.0) < 1e-6            # short way fits
+    alt = float(_turn(at(2.5), jnp.float32(-2.0)))                                 # 2.5 + 2 > limit
+    assert abs(alt - (-2.0 + 2 * np.pi)) < 1e-5 and abs(2.5 - alt) <= Q7_LIMIT
+    assert abs(float(_turn(at(2.0), jnp.float32(-1.0))) + 1.0) < 1e-6             # neither fits: unchanged
+
+
 def test_patternlock_wrong_target():
     env, ep, s = _state("PatternLock", 45)
     task = env.task

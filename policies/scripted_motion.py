@@ -52,7 +52,7 @@ SAFE_Z = 0.16            # stick-tip height for transfers over the scene
 GRID_STEP = 0.1          # metres per "move {direction}" (the pattern grid)
 SNAP_R = 0.035
 PEG_GRASP_OFF = 0.02     # grasp point from the peg centre towards the named end (pads stay on that half)
-INSERT_DEPTH = 0.02      # peg centre this far from the box centre, on the entry side
+INSERT_DEPTH = 0.035     # peg centre this far from the box centre, on the entry side (checked: < 5 cm)
 CARRY_V = 0.22           # m/s while swinging a held cube (fast stops shake it loose)
 ROT_RATE = 0.10          # rad per control step of commanded hand yaw
 PEG_ROT_RATE = 0.06      # the same with a peg in hand (a 10 cm bar held off its centre)
@@ -357,14 +357,22 @@ def _peg_pick(ex, est, obs):
     sgn = jnp.where(head_near == want_near, 1.0, -1.0)
     g_live = jnp.concatenate([c[:2] + axis * sgn * PEG_GRASP_OFF, c[2:3] + 0.001])
     g = jnp.where(est.phase >= 2, est.anchor, g_live)
-    # hand x (across which the fingers do not close) along the peg axis
-    yaw_live = _wrap(_angle(axis) - jnp.pi / 2)
-    yaw_live = jnp.where(yaw_live > jnp.pi / 2, yaw_live - jnp.pi, jnp.where(yaw_live < -jnp.pi / 2,
-                                                                              yaw_live + jnp.pi, yaw_live))
-    yaw = jnp.where(est.phase >= 2, est.aux[0], yaw_live)
+    # hand x (across which the fingers do not close) along the peg axis: of the two such yaws
+    # (the fingers are symmetric) the nearer one joint 7 can reach, approached at ROT_RATE from
+    # the current hand yaw (the IK cannot undo a half turn in one step: its rotation error
+    # vanishes near 180 degrees, and a demo insert can leave joint 7 at its limit)
+    want = _wrap(_angle(axis) - jnp.pi / 2 - _hand_yaw(ex, obs))
+    turns = jnp.stack([_turn(obs, want), _turn(obs, _wrap(want + jnp.pi))])
+    ok = jnp.abs(obs.q[6] - turns) <= Q7_LIMIT
+    cost = jnp.where(ok, jnp.abs(turns), 10.0 + jnp.abs(turns))
+    d_turn = turns[jnp.argmin(cost)]
+    yaw = jnp.where(est.phase >= 2, est.aux[0], _yaw_step(ex, obs, d_turn, ROT_RATE))
     lift = jnp.asarray(ex.lift_z)[s]
+    # above the peg until the hand has turned to the grasp yaw: a hand still turning while it
+    # went down swept the open fingers 2 cm sideways into the peg and knocked it round
+    turned = jnp.abs(d_turn) < ALIGN_TOL
     return _wp([
-        (g.at[2].set(jnp.maximum(g[2] + 0.12, 0.18)), 1.0, 0, 0.012, VMAX),
+        (g.at[2].set(jnp.maximum(g[2] + 0.12, 0.18)), 1.0, jnp.where(turned, 0, 10 ** 4), 0.012, VMAX),
         (g, 1.0, 2, 0.006, VSLOW),
         (g, -1.0, 10, 0.02, VSLOW),
         (g.at[2].set(lift), -1.0, 2, 0.02, PEG_LIFT_V),

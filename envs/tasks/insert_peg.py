@@ -61,7 +61,7 @@ class InsertPeg(Task):
     name = "InsertPeg"
     suite = "Imitation"
     spec = SceneSpec(peg=N_PEGS, box_hole=1)
-    demo_steps = 560
+    demo_steps = 640
     demo_plan_len = 3
     FAIL_REASONS = ("wrong_peg", "wrong_end", "wrong_side")
 

@@ -24,11 +24,18 @@ Verbs
 - ``push`` "close the gripper and push the cube at <> to the target at <>": the closed
   fingers push the cube's back face along the cube->target line; then back off and open.
 - ``insert`` "insert the peg from the {side} side at <>": the held peg is turned so its
-  free end points into the box tunnel from that side, brought level with the tunnel,
-  pushed in until its centre is ``INSERT_DEPTH`` from the box centre, and released.
+  free end points into the box tunnel from that side, its leading end brought level with
+  the tunnel, pushed in until its centre is ``INSERT_DEPTH`` from the box centre (the
+  finger pads stay outside the box face), and released.
 - ``pick`` of a peg ("pick up the peg by grasping the {near|far} end at <>"): the fingers
   close across the peg ``PEG_GRASP_OFF`` from its centre towards the named end (near = the
   end closer to the robot base). Other picks keep the core verb.
+- With a peg in hand (hook, insert, peg pick) the motions are gentler than the core verbs'
+  (``PEG_LIFT_V``, ``PEG_CARRY_V``, ``PEG_ROT_RATE``: the arm's 20 Hz joint steps jolt a 24 g
+  bar held by friction), the hand yaw is turned from the *current* yaw, rate limited, the
+  way round that keeps joint 7 in range (``_turn``), and the hand is not lowered until it
+  has turned (``ALIGN_TOL``); the peg's live pose sets every target; a peg lost from the
+  fingers ends the verb with the gripper open (``_peg_lost``).
 - ``place`` "put it into the bin at <>": released 1 cm above the bin's frame over the
   freest of four spots of its hole (cubes already inside are seen), so cubes do not stack.
 """

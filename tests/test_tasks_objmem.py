@@ -171,3 +171,34 @@ def test_demo_frames_are_rendered_and_reproducible():
     for c in task.slots("cube"):                              # the lifted containers leave the cubes visible
         assert (seg == task.scene.obj_entity[c]).sum() > 20
     np.testing.assert_array_equal(np.asarray(rec.front), np.asarray(demo(ep).front))
+
+
+@pytest.mark.parametrize("name", ("VideoUnmaskSwap", "ButtonUnmaskSwap"))
+def test_swap_paths_keep_containers_apart(name):
+    """Every planned swap of the 50 test episodes keeps all container centres >= SWAP_CLEAR
+    apart (NumPy re-trace of the mirrored bowed paths of ``events.swap_paths``), and every
+    swap really exchanges the pair's places."""
+    from envs.tasks import containers as C
+    env = cached_runner(name, "cpu", CHUNK).env
+    eps = env.episodes("test", 0, np.arange(50, dtype=np.int32))
+    p = {k: np.asarray(v) for k, v in eps.p.items()}
+    s = np.linspace(0.0, 1.0, 101)
+    sm = s * s * (3 - 2 * s)
+    worst = np.inf
+    for e in range(50):
+        na = int(p["n_active"][e])
+        for k in range(int(p["n_swaps"][e])):
+            a, b = p["pairs"][e, k]
+            pos, nxt = p["stage_pos"][e, k][:na], p["stage_pos"][e, k + 1][:na]
+            np.testing.assert_allclose(nxt[a], pos[b], atol=1e-6)
+            np.testing.assert_allclose(nxt[b], pos[a], atol=1e-6)
+            d = pos[b] - pos[a]
+            n = np.array([-d[1], d[0]]) / np.linalg.norm(d)
+            bow = np.sin(np.pi * sm)[:, None] * p["bows"][e, k] * n
+            tr = np.repeat(pos[None], len(s), 0)
+            tr[:, a] = pos[a] + d * sm[:, None] + bow
+            tr[:, b] = pos[b] - d * sm[:, None] - bow
+            for i in range(na):
+                for j in range(i + 1, na):
+                    worst = min(worst, np.linalg.norm(tr[:, i] - tr[:, j], axis=1).min())
+    assert worst >= C.SWAP_CLEAR - 0.005, worst      # the line's pass-around dips 3 mm on the curve

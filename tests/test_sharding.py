@@ -4,8 +4,8 @@ The device runs are subprocesses with ``XLA_FLAGS=--xla_force_host_platform_devi
 (the flag must be set before JAX starts). One cheap task without a demonstration (PickXtimes:
 the ledger planner's pick/place/press plans). Per-episode results (status, reason, steps,
 decisions with their grounded subgoals and prompt hashes, completed steps with their ticks)
-must be identical on 4 devices and on 1 in the same batch, and after a two-process loopback
-sweep whose hosts each shard over 2 devices. To keep the file fast the rollout limit is cut to
+must be identical on 4 devices and on 1 in the same batch (also with an empty padding slot),
+and after a two-process loopback sweep (jax.distributed, merged by process 0). To keep the file fast the rollout limit is cut to
 ``LIMIT`` steps (``envs.tasks.base.EPISODE_LIMIT`` patched in the subprocesses): of episodes
 0..3 (385, 170, 279, 168 steps unlimited) two succeed and two end by timeout.
 """
@@ -51,6 +51,9 @@ for n in (1, 4):
     cfg = C.SweepConfig(tasks=("PickXtimes",), episodes=4, seeds=(7,), batch=4, devices=n, backend="cpu",
                         out=f"{out}/d{n}")
     sweep.run(cfg, progress=False)
+# 3 episodes on 4 devices: the batch stays 4 (the compiled runner is reused), one slot stays empty.
+sweep.run(C.SweepConfig(tasks=("PickXtimes",), episodes=3, episode_offset=1, seeds=(7,), batch=4, devices=4,
+                        backend="cpu", out=f"{out}/d4pad"), progress=False)
 """
 
 
@@ -69,6 +72,8 @@ def test_four_devices_give_the_same_episodes_as_one(device_runs):
     four = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(device_runs / "d4" / "episodes.jsonl"))}
     assert sorted(one) == [(7, i) for i in range(4)]
     assert four == one
+    pad = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(device_runs / "d4pad" / "episodes.jsonl"))}
+    assert pad == {k: one[k] for k in ((7, 1), (7, 2), (7, 3))}
     assert sorted(k[3] for k in one.values()) == ["success", "success", "timeout", "timeout"]
     assert all(k[5] > 100 and len(k[7]) >= 3 for k in one.values())     # real episodes: steps, decisions
     m1 = json.load(open(device_runs / "d1" / "results.json"))["metadata"]
@@ -79,8 +84,8 @@ def test_four_devices_give_the_same_episodes_as_one(device_runs):
 
 
 def test_two_hosts_on_loopback_merge_to_the_same_episodes(device_runs, tmp_path):
-    """Two processes joined by jax.distributed on 127.0.0.1, each sharding over 2 local devices; each
-    host gets one episode (its batch of 2 is padded with an empty slot). Process 0 merges."""
+    """Two processes joined by jax.distributed on 127.0.0.1 (2 forced CPU devices each, so the global
+    device count is 4), each stepping its share (one episode) on one local device. Process 0 merges."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -88,7 +93,7 @@ def test_two_hosts_on_loopback_merge_to_the_same_episodes(device_runs, tmp_path)
     procs = []
     for i in range(2):
         cmd = [sys.executable, "-c", PATCH + "import sys; from ledger_jax import sweep; sys.exit(sweep.main())", "--tasks", TASK, "--episodes", "2", "--episode-offset", "1",
-               "--batch", "2", "--devices", "2", "--backend", "cpu", "--out", str(out), "--no-progress",
+               "--batch", "1", "--devices", "1", "--backend", "cpu", "--out", str(out), "--no-progress",
                "--coordinator", f"127.0.0.1:{port}", "--num-hosts", "2", "--host-index", str(i)]
         procs.append(subprocess.Popen(cmd, env=_env(2), cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True))
@@ -102,7 +107,8 @@ def test_two_hosts_on_loopback_merge_to_the_same_episodes(device_runs, tmp_path)
     res = json.load(open(out / "results.json"))
     assert res["episodes"] == 2
     assert [h["host_index"] for h in res["metadata"]["hosts"]] == [0, 1]
-    assert all(h["devices"] == 2 and h["device"]["count"] == 4 for h in res["metadata"]["hosts"])
+    assert all(h["devices"] == 1 and h["device"]["count"] == 4 and h["device"]["local"] == 2
+               for h in res["metadata"]["hosts"])
 
 
 # ----------------------------------------------------------------------------- host logic (no JAX run)

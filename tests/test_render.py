@@ -32,13 +32,13 @@ def demo():
 
 @pytest.fixture(scope="module")
 def library():
-    """envs.scene's Franka scene with every object-library kind placed on the table."""
+    """envs.scene's Franka scene with every object-library kind placed on the table (tile culling)."""
     scene_mod = pytest.importorskip("envs.scene")
     from ledger_jax.bench.render import LIBRARY, forward, library_states
     scene = scene_mod.build_scene(scene_mod.SceneSpec(**LIBRARY, stick=1))
     data = forward(scene, *library_states(scene, 1, seed=1)[0])
     xpos, xquat = data.xpos.astype(np.float32), data.xquat.astype(np.float32)
-    rend = Renderer(scene, 256, 256)
+    rend = Renderer(scene, 256, 256, cull="tiles")
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
@@ -276,7 +276,7 @@ def test_pair_culling_equals_tile_culling(library, library_pairs):
     """Both culling schemes draw the same picture (tile culling with enough shadow candidates,
     k_shadow=16, so neither drops a shadow caster); too small a pair capacity is counted."""
     scene, xpos, xquat, _, _, pairs = library_pairs
-    tiles = _frames(Renderer(scene, 256, 256, k_shadow=16), xpos, xquat, scene.geom_rgba, CAMERAS)
+    tiles = _frames(Renderer(scene, 256, 256, cull="tiles", k_shadow=16), xpos, xquat, scene.geom_rgba, CAMERAS)
     for cam in CAMERAS:
         (r0, d0, s0, o0), (r1, d1, s1, o1) = tiles[cam], pairs[cam]
         assert int(o0) == 0 and int(o1) == 0

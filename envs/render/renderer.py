@@ -7,7 +7,10 @@ Design (why it is fast and memory-bounded):
 - Geoms are moved into the camera frame once per world. Primary rays then start at the origin
   with static directions ``(x, y, -1)``, so the ray parameter ``t`` *is* MuJoCo-style depth
   along the optical axis.
-- Culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
+- Culling (``cull="pairs"``, the default; see ``_render_pairs``): per world the (tile, geom)
+  overlaps are compacted into fixed-capacity work lists, so the work follows what each tile
+  really overlaps. The older scheme (``cull="tiles"``) is described next.
+- Tile culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
   screen-space bounding rectangle (its local bounding box clipped to the near plane, projected)
   is tested against every tile; each tile keeps its ``k_cull[type]`` nearest overlapping geoms of
   each type (``lax.top_k``). Pixels then test only their tile's candidates. Large geoms (planes, the table:
@@ -88,7 +91,7 @@ class Renderer:
                  shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24, select: str = "nearest",
-                 cull: str = "tiles", pair_cap: Union[int, Dict[str, int], None] = None):
+                 cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),

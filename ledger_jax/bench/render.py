@@ -91,7 +91,7 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shadows", action="store_true")
     ap.add_argument("--select", choices=("nearest", "first"), default="nearest",
                     help="which candidates an overflowing tile keeps (nearest: top_k; first: prefix count)")
-    ap.add_argument("--cull", choices=("tiles", "pairs"), default="tiles",
+    ap.add_argument("--cull", choices=("tiles", "pairs"), default="pairs",
                     help="tiles: fixed candidates per tile; pairs: compacted (tile, geom) work lists")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)

@@ -322,9 +322,9 @@ class Renderer:
         """As ``render`` plus the number of (tile, group) pairs whose candidates overflowed ``k_cull``."""
         return self._render(xpos, xquat, geom_rgba, camera)
 
-    def _render(self, xpos, xquat, geom_rgba, camera):
-        if self.cull == "pairs":
-            return self._render_pairs(xpos, xquat, geom_rgba, camera)
+    def _frame_setup(self, xpos, xquat, geom_rgba, camera):
+        """What both culling schemes start from: (focal, rgba, visible[G], camera rotation, geoms in
+        the camera frame (c [G,3], r [G,3,3]), tile-geom screen overlap [T,G], nearest depth [G])."""
         cam = self.camera(camera)
         f = self.focal(cam)
         xpos, xquat = jnp.asarray(xpos, jnp.float32), jnp.asarray(xquat, jnp.float32)
@@ -337,7 +337,13 @@ class Renderer:
         overlap = ((bounds[None, :, 1] >= rect[:, None, 0] - 0.5) & (bounds[None, :, 0] <= rect[:, None, 1] + 0.5)
                    & (bounds[None, :, 3] >= rect[:, None, 2] - 0.5) & (bounds[None, :, 2] <= rect[:, None, 3] + 0.5)
                    & on_screen[None])                                                   # [T, G]
-        ntiles = rect.shape[0]
+        return f, geom_rgba, vis, crot, c, r, overlap, near_z
+
+    def _render(self, xpos, xquat, geom_rgba, camera):
+        if self.cull == "pairs":
+            return self._render_pairs(xpos, xquat, geom_rgba, camera)
+        f, geom_rgba, vis, crot, c, r, overlap, near_z = self._frame_setup(xpos, xquat, geom_rgba, camera)
+        ntiles = overlap.shape[0]
         cand, overflow = [], jnp.int32(0)
         for grp in self.groups:
             if grp.culled:
@@ -465,18 +471,7 @@ class Renderer:
         Work is proportional to what the tiles actually overlap (about one geom per tile on the task
         scenes) instead of to a per-tile worst case. Shadow rays use the same scheme in light space.
         Overflowing items are dropped and counted."""
-        cam = self.camera(camera)
-        f = self.focal(cam)
-        xpos, xquat = jnp.asarray(xpos, jnp.float32), jnp.asarray(xquat, jnp.float32)
-        geom_rgba = jnp.asarray(geom_rgba, jnp.float32)
-        vis = self._visible(geom_rgba)
-        cpos, crot = self.camera_pose(cam, xpos, xquat)
-        c, r = self._geoms_in(cpos, crot, xpos, xquat)
-        bounds, on_screen, _ = self._screen_bounds(c, r, vis, f)
-        rect = jnp.asarray(self._tile_rect)
-        overlap = ((bounds[None, :, 1] >= rect[:, None, 0] - 0.5) & (bounds[None, :, 0] <= rect[:, None, 1] + 0.5)
-                   & (bounds[None, :, 3] >= rect[:, None, 2] - 0.5) & (bounds[None, :, 2] <= rect[:, None, 3] + 0.5)
-                   & on_screen[None])                                                   # [T, G]
+        f, geom_rgba, vis, crot, c, r, overlap, _ = self._frame_setup(xpos, xquat, geom_rgba, camera)
         size = jnp.asarray(self.g_size)
         pu, pv = jnp.asarray(self._pix_u), jnp.asarray(self._pix_v)                     # [T, P]
         d = jnp.stack([(pu - (self.width - 1) / 2) / f, -(pv - (self.height - 1) / 2) / f, -jnp.ones_like(pu)], -1)

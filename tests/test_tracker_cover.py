@@ -7,11 +7,10 @@ from test_tracker import CFG, ENT, ENTITY_OBJ, IS_ARM, NOBJ, ARM, run
 T = 60
 
 
-def test_cover_is_rechecked_front_neighbour_then_own_container():
-    """Containers come down together: container 4 (in front, seen from the camera) hides cube 1
-    first, then cube 1's own container 3 settles over it and is what the rays hit. The arm passes
-    in front later: the cover is kept. Container 3 then slides away with the cube (a swap): the
-    track follows container 3, not the front neighbour it first saw."""
+def _covered_cube_scene():
+    """Cube 1 between container 3 (its own, over it) and container 4 (in front, seen from the
+    camera); cube 1 is hidden from step 10; container 3 slides away from step 40 (a swap).
+    Returns (xy, frac, occluder) with no occluder set yet."""
     xy = np.zeros((T, NOBJ, 2), np.float32)
     xy[:, 0] = [40.0, 100.0]
     xy[:, 1] = [120.0, 90.0]
@@ -20,8 +19,16 @@ def test_cover_is_rechecked_front_neighbour_then_own_container():
     xy[:, 4] = [125.0, 110.0]
     xy[40:, 3] = np.linspace([120.0, 88.0], [60.0, 70.0], T - 40)
     frac = np.ones((T, NOBJ), np.float32)
-    occ = np.full((T, NOBJ), -1, np.int32)
     frac[10:, 1] = 0.0
+    return xy, frac, np.full((T, NOBJ), -1, np.int32)
+
+
+def test_cover_is_rechecked_front_neighbour_then_own_container():
+    """Containers come down together: container 4 (in front, seen from the camera) hides cube 1
+    first, then cube 1's own container 3 settles over it and is what the rays hit. The arm passes
+    in front later: the cover is kept. Container 3 then slides away with the cube (a swap): the
+    track follows container 3, not the front neighbour it first saw."""
+    xy, frac, occ = _covered_cube_scene()
     occ[10:14, 1] = ENT(4)            # the front neighbour first
     occ[14:, 1] = ENT(3)              # then its own container
     occ[25:30, 1] = ARM[0]            # the arm in front: keep the cover
@@ -40,16 +47,7 @@ def test_cover_is_the_object_over_it_not_the_taller_neighbour_in_front():
     """Seen from the camera, container 4 in front hides cube 1 (it is the occluder throughout), but
     the object directly over cube 1 (``cover``) is its own container 3, which then swaps away:
     the track follows container 3. Without ``cover`` it would follow the occluder."""
-    xy = np.zeros((T, NOBJ, 2), np.float32)
-    xy[:, 0] = [40.0, 100.0]
-    xy[:, 1] = [120.0, 90.0]
-    xy[:, 2] = [180.0, 140.0]
-    xy[:, 3] = [120.0, 88.0]
-    xy[:, 4] = [125.0, 110.0]
-    xy[40:, 3] = np.linspace([120.0, 88.0], [60.0, 70.0], T - 40)
-    frac = np.ones((T, NOBJ), np.float32)
-    occ = np.full((T, NOBJ), -1, np.int32)
-    frac[10:, 1] = 0.0
+    xy, frac, occ = _covered_cube_scene()
     occ[10:, 1] = ENT(4)
     cover = np.full((T, NOBJ), -1, np.int32)
     cover[12:, 1] = ENT(3)            # its own container reaches it two steps later

@@ -90,7 +90,7 @@ class Renderer:
                  k_cull: Union[int, Dict[str, int], None] = None, k_shadow: int = 4, dense_radius: float = 0.3, groups: Sequence[int] = (0, 1, 2),
                  shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
-                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24, select: str = "nearest",
+                 far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24,
                  cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
@@ -104,9 +104,6 @@ class Renderer:
         self.headlight = float(headlight)
         self.background = np.asarray(background, np.float32)
         self.tile_chunk = int(tile_chunk)
-        if select not in ("nearest", "first"):
-            raise ValueError(f"Renderer(select={select!r}): valid: nearest, first")
-        self.select = select   # overflowing tiles keep their nearest (top_k) or first-indexed candidates
         if cull not in ("tiles", "pairs"):
             raise ValueError(f"Renderer(cull={cull!r}): valid: tiles, pairs")
         self.cull = cull
@@ -124,6 +121,7 @@ class Renderer:
                              f"group not in groups={tuple(groups)})")
         gid = np.nonzero(keep)[0].astype(np.int32)
         self.geom_ids = gid                                   # compact -> MuJoCo geom id
+        self._gmask = (1 << max(1, int(np.ceil(np.log2(len(gid) + 1))))) - 1   # geom-id bits of a packed key
         self.g_type = m.geom_type[gid].astype(np.int32)
         self.g_size = m.geom_size[gid].astype(np.float32)
         self.g_pos = m.geom_pos[gid].astype(np.float32)
@@ -302,15 +300,11 @@ class Renderer:
         lo_y, hi_y = jnp.min(jnp.where(ok, y, big), -1), jnp.max(jnp.where(ok, y, -big), -1)
         return jnp.stack([lo_x, hi_x, lo_y, hi_y], -1), vis & ok.any(-1), z.min(-1)
 
-    def _candidates(self, grp, overlap, score, k, select="nearest"):
+    def _candidates(self, grp, overlap, score, k):
         """Per tile up to k candidate geoms of a group: (compact ids [T,k], valid [T,k])."""
         gids = jnp.asarray(grp.gids)
         if len(grp.gids) <= k:
             return jnp.broadcast_to(gids, overlap.shape), overlap
-        if select == "first":   # compaction by prefix count: no sort (cheap on GPUs)
-            rank = jnp.cumsum(overlap, -1) - 1                                    # [T,Gg]
-            hit = overlap[..., None, :] & (rank[..., None, :] == jnp.arange(k)[:, None])   # [T,k,Gg]
-            return gids[jnp.argmax(hit, -1)], hit.any(-1)
         vals, loc = jax.lax.top_k(jnp.where(overlap, score, -jnp.inf), k)
         return gids[loc], vals > -jnp.inf
 
@@ -350,7 +344,7 @@ class Renderer:
                 ov = overlap[:, grp.gids]
                 k = self.k_cull[G.TYPE_NAMES[grp.gtype]]
                 overflow = overflow + jnp.sum(ov.sum(-1) > k)
-                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], k, self.select))
+                cand.append(self._candidates(grp, ov, -near_z[grp.gids][None], k))
             else:
                 cand.append((jnp.broadcast_to(jnp.asarray(grp.gids), (ntiles, len(grp.gids))),
                              jnp.broadcast_to(vis[grp.gids], (ntiles, len(grp.gids)))))
@@ -406,26 +400,34 @@ class Renderer:
             best_g = jnp.where(better, jnp.take_along_axis(idx, k, -1), best_g)
         return best_t, best_g
 
-    def _shadowed(self, p, active, light, c, r, size, vis):
-        """1.0 where the ray from p [C,P,3] towards the light hits a culled (small) geom."""
+    def _light_overlap(self, p, active, light, c, vis):
+        """Shadow-ray culling in light space: per tile (row of p [T,P,3]) the bounds of its active
+        hit points across the light, against every geom's bounding sphere -> overlap bool [T, G]
+        (a geom also counts only if it is not wholly below the lowest point, towards the light)."""
         a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
         u = jnp.cross(light, a)
         u = u / jnp.linalg.norm(u)
         v = jnp.cross(light, u)
         basis = jnp.stack([u, v, light], -1)                              # [3,3]
-        pp = p @ basis                                                    # [C,P,3]
+        pp = p @ basis                                                    # [T,P,3]
         big = 1e9
-        lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [C,3]
+        lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
+        gc = c @ basis                                                    # [G,3]
+        rad = jnp.asarray(self.g_radius)
+        return ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
+                & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
+                & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[None])
+
+    def _shadowed(self, p, active, light, c, r, size, vis):
+        """1.0 where the ray from p [C,P,3] towards the light hits a culled (small) geom."""
+        overlap = self._light_overlap(p, active, light, c, vis)
         shadow = jnp.zeros(p.shape[:2], bool)
         for grp in self.groups:
             if not grp.culled:
                 continue
-            gc = c[grp.gids] @ basis                                      # [Gg,3]
+            ov = overlap[:, grp.gids]
             rad = jnp.asarray(self.g_radius[grp.gids])
-            ov = ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
-                  & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
-                  & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[grp.gids][None])
             idx, valid = self._candidates(grp, ov, rad[None], self.k_shadow)
             rk = r[idx]
             ol = G.mtv(rk[:, None], p[:, :, None] - c[idx][:, None])      # [C,P,K,3], fused
@@ -460,10 +462,6 @@ class Renderer:
         t = jax.lax.bitcast_convert_type(key & jnp.uint32(~self._gmask & 0xFFFFFFFF), jnp.float32)
         return hit, jnp.where(hit, g, 0), jnp.where(hit, t, jnp.inf)
 
-    @property
-    def _gmask(self) -> int:
-        return (1 << max(1, int(np.ceil(np.log2(len(self.geom_ids) + 1))))) - 1
-
     def _render_pairs(self, xpos, xquat, geom_rgba, camera):
         """``cull="pairs"``: per world, the (tile, geom) overlaps of each culled geom type are
         compacted into a fixed-capacity work list (``pair_cap``); each item intersects its tile's
@@ -481,7 +479,7 @@ class Renderer:
         for grp in self.groups:
             gids = jnp.asarray(grp.gids)
             if not grp.culled:    # planes and large geoms: every pixel
-                for j, g in enumerate(grp.gids):
+                for g in grp.gids:
                     t = G.intersect(grp.gtype, G.mtv(r[g], -c[g]), G.mtv(r[g], d), size[g])
                     keys = jnp.minimum(keys, self._pack(jnp.where(vis[g], t, jnp.inf), jnp.int32(g)))
                 continue
@@ -515,26 +513,13 @@ class Renderer:
     def _shadowed_pairs(self, p, active, light, c, r, size, vis):
         """Shadow rays of ``_render_pairs``: (1.0 where p [T,P,3] sees a culled geom towards the
         light, dropped work items)."""
-        a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-        u = jnp.cross(light, a)
-        u = u / jnp.linalg.norm(u)
-        v = jnp.cross(light, u)
-        basis = jnp.stack([u, v, light], -1)
-        pp = p @ basis                                                                   # [T,P,3]
-        big = 1e9
-        lo = jnp.min(jnp.where(active[..., None], pp, big), 1)                           # [T,3]
-        hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
+        overlap = self._light_overlap(p, active, light, c, vis)                         # [T, G]
         shadow = jnp.zeros(p.shape[:2], jnp.int32)
         dropped = jnp.int32(0)
         for grp in self.groups:
             if not grp.culled:
                 continue
-            gc = c[grp.gids] @ basis
-            rad = jnp.asarray(self.g_radius[grp.gids])
-            ov = ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
-                  & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
-                  & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[grp.gids][None])       # [T, Gg]
-            ti, gl, valid, drop = self._pairs(ov, self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
+            ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
             dropped = dropped + drop
             g = jnp.asarray(grp.gids)[gl]
             rg = r[g]

@@ -89,8 +89,6 @@ def main(argv=None) -> int:
     ap.add_argument("--k-shadow", type=int, default=4)
     ap.add_argument("--tile-chunk", type=int, default=64)
     ap.add_argument("--no-shadows", action="store_true")
-    ap.add_argument("--select", choices=("nearest", "first"), default="nearest",
-                    help="which candidates an overflowing tile keeps (nearest: top_k; first: prefix count)")
     ap.add_argument("--cull", choices=("tiles", "pairs"), default="pairs",
                     help="tiles: fixed candidates per tile; pairs: compacted (tile, geom) work lists")
     ap.add_argument("--json", action="store_true")
@@ -112,7 +110,7 @@ def main(argv=None) -> int:
         device = accel[0]
     scene = _scene(args.scene)
     rend = Renderer(scene, args.res, args.res, tile=args.tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
-                    tile_chunk=args.tile_chunk, shadows=not args.no_shadows, select=args.select,
+                    tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
                     cull=args.cull)
     rend.camera(args.camera)  # validates the name
     xpos, xquat = world_poses(scene, args.worlds)
@@ -139,7 +137,7 @@ def main(argv=None) -> int:
         "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": args.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
-        "tile_chunk": args.tile_chunk, "select": args.select, "cull": args.cull, "first_call_s": round(compile_s, 3),
+        "tile_chunk": args.tile_chunk, "cull": args.cull, "first_call_s": round(compile_s, 3),
         "step_s_best": round(best, 6), "step_s_median": round(float(np.median(times)), 6),
         "frames_per_s": round(fps, 1), "pixels_per_s": round(fps * args.res * args.res, 1),
         "overflow_tiles_max": int(np.max(np.asarray(out[2]))),

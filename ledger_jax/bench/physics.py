@@ -27,7 +27,7 @@ SCENES = {
 
 
 def _layout(scene):  # host
-    """Objects on the table in front of the robot, 8 cm apart (cubes resting in contact)."""
+    """Objects on the table in front of the robot, 8 cm apart (cubes resting on the table, not touching)."""
     from envs.scene import default_state, place_objects
     q, mp, mq = default_state(scene)
     n = scene.nobj

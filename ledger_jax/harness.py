@@ -297,6 +297,7 @@ class TaskRunner:
         if not queue:
             return
         self.B = B = SH.round_up(min(self.B, len(queue)), self.n_dev)
+        tm = self.timing = _Timing(B)
         aplanner = _AsyncPlanner(self.planner)
         self.slots = self._init_slots(B, queue[0], pad=len(queue) < B)
         host: List[Optional[_Episode]] = [None] * B
@@ -322,6 +323,7 @@ class TaskRunner:
                 t_chunk = time.time()
                 self._before_chunk(host)
                 self.slots, rec = self._jit_chunk(self.slots)
+                tm.chunk(int(runnable.sum()), self.K)
                 self._collect_demo(host, rec)
                 if self.record_video:
                     self._collect_video(host, rec["video"])
@@ -331,6 +333,7 @@ class TaskRunner:
                           f"status={st[2].tolist()} waiting={st[1].astype(int).tolist()}", file=sys.stderr)
         finally:
             aplanner.close()
+            tm.close()
 
     # -- slots
     def _init_slots(self, B, first, pad=False):
@@ -685,6 +688,52 @@ class TaskRunner:
         self.slots = self._jit_stop(slots, jnp.asarray(mask))
 
 
+class _Timing:
+    """# host: where one ``TaskRunner.run`` spent its wall time (reported per task in results.json).
+
+    ``compile_s``: JAX tracing, lowering and XLA compilation (or persistent-cache loads) seen by
+    ``jax.monitoring`` while the run was active; ``steady_s`` = wall - compile. ``chunks``: device
+    chunks launched; ``slot_steps``: control steps of slots that were runnable when their chunk
+    started (the rest of the batch was waiting for a plan, finished or empty)."""
+    _lock = threading.Lock()
+    _active: List["_Timing"] = []
+    _registered = False
+
+    def __init__(self, batch: int):
+        self.batch, self.t0 = batch, time.time()
+        self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
+        with _Timing._lock:
+            if not _Timing._registered:
+                jax.monitoring.register_event_duration_secs_listener(_Timing._listen)
+                _Timing._registered = True
+            _Timing._active.append(self)
+
+    @staticmethod
+    def _listen(event: str, duration: float, **_kw) -> None:
+        if event.startswith("/jax/core/compile/"):
+            for t in list(_Timing._active):
+                t.compile_s += duration
+
+    def chunk(self, runnable: int, K: int) -> None:
+        self.chunks += 1
+        self.control_steps += K
+        self.slot_steps += runnable * K
+
+    def close(self) -> None:
+        self.wall_s = time.time() - self.t0
+        with _Timing._lock:
+            if self in _Timing._active:
+                _Timing._active.remove(self)
+
+    def as_dict(self) -> Dict[str, Any]:
+        steady = max(self.wall_s - self.compile_s, 1e-9)
+        return {"batch": self.batch, "wall_s": round(self.wall_s, 3), "compile_s": round(self.compile_s, 3),
+                "steady_s": round(steady, 3), "chunks": self.chunks, "control_steps": self.control_steps,
+                "slot_steps": self.slot_steps,
+                "ms_per_control_step": round(1e3 * steady / max(self.control_steps, 1), 3),
+                "slot_steps_per_s": round(self.slot_steps / steady, 1)}
+
+
 def _discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:
     """Objects seen for the first time after the first frame (a cube revealed by a button press)
     get the next free tracks, in slot order; their letters follow the first frame's."""
@@ -745,8 +794,9 @@ def runner_class(policy_name: str):
     return TaskRunner
 
 
-def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> None:
-    """# host: run the (seed, index) episodes of ``queue`` for one task.
+def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> Dict[str, Any]:
+    """# host: run the (seed, index) episodes of ``queue`` for one task; returns its timing
+    (``_Timing.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
 
     Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
     split and decision loop, so further seeds or a resumed sweep in the same process reuse them."""
@@ -764,4 +814,16 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     runner.planner, runner.policy, runner.B = planner, policy, B
     runner.cfg = dataclasses.replace(runner.cfg, out=cfg.out, videos=cfg.videos)
     runner.videos_left = cfg.videos
-    runner.run(queue, on_done, should_stop)
+    runner.timing = None
+    finished = [0]
+
+    def counted(rec):
+        finished[0] += 1
+        on_done(rec)
+    try:
+        runner.run(queue, counted, should_stop)
+    finally:
+        timing = runner.timing.as_dict() if runner.timing is not None else {}
+        timing["episodes"] = finished[0]
+        runner.last_timing = timing
+    return timing

@@ -99,11 +99,16 @@ def _device(used: int = 1) -> Dict[str, Any]:
             "local": jax.local_device_count(), "used": used, "host": platform.node()}
 
 
-def _throughput(n_episodes: int, wall_s: float, devices: int) -> Dict[str, Any]:
-    """Episodes/hour of this invocation (compile time included: ``bench scaling`` times a warm pass)."""
+def _throughput(n_episodes: int, wall_s: float, devices: int, compile_s: float = 0.0) -> Dict[str, Any]:
+    """Episodes/hour of this invocation, compile time included (``episodes_per_hour``) and without
+    the JAX compile time the tasks' runs reported (``episodes_per_hour_steady``; ``bench scaling``
+    times a whole second pass on compiled runners instead)."""
     eph = 3600.0 * n_episodes / wall_s if wall_s > 0 else 0.0
+    steady = wall_s - compile_s
+    ephs = 3600.0 * n_episodes / steady if steady > 0 else 0.0
     return {"episodes": n_episodes, "wall_s": round(wall_s, 3), "devices": devices,
-            "episodes_per_hour": round(eph, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
+            "compile_s": round(compile_s, 3), "episodes_per_hour": round(eph, 1),
+            "episodes_per_hour_steady": round(ephs, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
 
 
 class _Progress:
@@ -207,10 +212,14 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         records.append(rec)
         bar.update(rec, rec["task"])
 
+    timing: Dict[str, Dict[str, Any]] = {}
+    meta["timing"] = timing   # per task: wall / compile / steady-state seconds, chunks (harness._Timing)
+
     def flush(final: bool = False):
         meta["wall_s"] = time.time() - t0
         meta["finished" if final else "updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev)
+        meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev,
+                                         sum(v.get("compile_s", 0.0) for v in timing.values()))
         if cluster.multi:    # derived files come from the merge; each host keeps its own metadata
             R.atomic_write(cluster.meta_path(cfg.out), json.dumps(meta, indent=2, default=R._json_default))
             return R.aggregate(records, suites, meta)
@@ -224,7 +233,8 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         for t in task_names:
             if not pending[t]:
                 continue
-            H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done, should_stop=_check_stop)
+            timing[t] = H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done,
+                                   should_stop=_check_stop)
             flush()
             _check_stop()
     except KeyboardInterrupt:
@@ -270,6 +280,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(open(os.path.join(cfg.out, "table.md")).read() if os.path.exists(os.path.join(cfg.out, "table.md")) else "")
     print(f"avg success {100 * res['avg']:.1f}% over {res['episodes']} episodes; "
           f"planner calls/episode {res['planner_calls_per_episode']:.2f}; results in {cfg.out}/")
+    tp = res.get("metadata", {}).get("throughput") or {}
+    if tp.get("episodes"):
+        print(f"this run: {tp['episodes']} episodes in {tp['wall_s']:.1f} s ({tp['compile_s']:.1f} s compiling): "
+              f"{tp['episodes_per_hour']:.0f} episodes/hour, {tp['episodes_per_hour_steady']:.0f} without compile")
     return 0
 
 

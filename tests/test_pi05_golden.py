@@ -62,6 +62,9 @@ def _all_stages(cfg, dtype):
         out["v_t_cached"] = M.cached_velocity(params, kv, pm, x_t, loss_time, cfg, dtype)
         out["sample_actions_1"] = M.denoise(params, kv, pm, sample_noise, cfg, dtype, 1)
         out["sample_actions_10"] = M.denoise(params, kv, pm, sample_noise, cfg, dtype, 10)
+        out["sample_actions_10_fused"] = M.denoise_fused(params, kv, pm, sample_noise, cfg, dtype, 10)
+        out["sample_actions_1_fused"] = M.denoise_fused(params, kv, pm, sample_noise, cfg, dtype, 1,
+                                                        unroll_steps=True)
         return out
     return jax.jit(run)
 
@@ -148,6 +151,15 @@ def test_suffix_positions_cached(golden):
                                   "sample_actions_1", "sample_actions_10"])
 def test_bf16_outputs_loose(port_bf16, golden, name):
     assert rel_err(port_bf16[name], golden[f"outputs_bf16compute/{name}"]) <= BF16_TOL
+
+
+@pytest.mark.parametrize("port, steps, tol, prefix", [("port_f32", 10, F32_TOL, "outputs"),
+                                                      ("port_f32", 1, F32_TOL, "outputs"),
+                                                      ("port_bf16", 10, BF16_TOL, "outputs_bf16compute")])
+def test_fused_denoise_matches_openpi(request, golden, port, steps, tol, prefix):
+    """``denoise_fused`` (precomputed adaRMS, merged projections) reproduces openpi's sampling."""
+    got = request.getfixturevalue(port)[f"sample_actions_{steps}_fused"]
+    assert rel_err(got, golden[f"{prefix}/sample_actions_{steps}"]) <= tol
 
 
 def test_check_can_fail(port_f32, golden):

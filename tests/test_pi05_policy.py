@@ -210,3 +210,15 @@ def test_unrolled_expert_matches_scanned(modulated, inputs):
     a, _ = _act(modulated, mem, inputs)
     b, _ = _act(unrolled, mem, inputs)
     np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)
+
+
+def test_fused_denoise_matches_reference_with_modulator(modulated, inputs):
+    """The fused denoising loop (also with unrolled steps) gives the reference loop's actions with the
+    modulator on (random, non-zero modulator weights in ``modulated``)."""
+    mem = modulated.add_frames(modulated.init_memory(3), inputs["demo"])
+    a, _ = _act(modulated, mem, inputs)
+    for unroll_steps in (False, True):
+        fused = Pi05Policy(modulated.cfg, modulated.params, modulated.norm_stats, dtype="float32",
+                           buckets=BUCKETS, fused_denoise=True, unroll_steps=unroll_steps)
+        b, _ = _act(fused, mem, inputs)
+        np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)

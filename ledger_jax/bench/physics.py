@@ -13,6 +13,7 @@ import json
 import sys
 import time
 
+import mujoco
 import numpy as np
 
 # max_geom_pairs=16: MJX narrow phase on the 16 closest pairs per collision group (see
@@ -81,8 +82,11 @@ def _mjx_contacts(scene) -> int:
     return len(make_condim(scene.mj_model))
 
 
+SOLVERS = {"newton": "mjSOL_NEWTON", "cg": "mjSOL_CG"}
+
+
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
-        max_geom_pairs=None):
+        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None):
     import jax
     import jax.numpy as jnp
 
@@ -94,6 +98,16 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     if max_geom_pairs is not None:
         spec["max_geom_pairs"] = max_geom_pairs
     scene = build_scene(SceneSpec(**spec))
+    opt = scene.mj_model.opt   # solver overrides apply to both the baseline and the backend
+    if solver is not None:
+        if solver.lower() not in SOLVERS:
+            raise ValueError(f"--solver: expected one of {sorted(SOLVERS)}, got {solver!r}")
+        opt.solver = getattr(mujoco.mjtSolver, SOLVERS[solver.lower()])
+    for name, v in (("iterations", iterations), ("ls_iterations", ls_iterations)):
+        if v is not None:
+            if v < 1:
+                raise ValueError(f"--{name.replace('_', '-')}: must be >= 1, got {v}")
+            setattr(opt, name, v)
     q, mp, mq = _layout(scene)
     c_rate, ncon = c_single_thread(scene, q, mp, mq)
 
@@ -123,17 +137,26 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         times.append(time.perf_counter() - t0)
     best = min(times)
     phys = worlds * steps * substeps / best
+    # physical sanity of the solver settings: how far the resting cubes moved (a solver that is too
+    # weak lets them sink into the table or pops them off it; the arm's sweep stays clear of them)
+    cubes = [i for i, k in enumerate(scene.obj_kind) if k == "cube" and scene.obj_qpos_adr[i] >= 0]
+    adr = np.asarray(scene.obj_qpos_adr)[cubes][:, None] + np.arange(3)[None, :]
+    drift = (np.linalg.norm(np.asarray(out.qpos)[:, adr] - q[adr][None], axis=-1) * 1e3 if cubes
+             else np.zeros((1, 1)))
     return {
         "bench": "physics", "backend": name, "device": str(jax.devices()[0].device_kind),
         "platform": jax.devices()[0].platform, "scene": scene_name, "nobj": scene.nobj,
         "worlds": worlds, "control_steps": steps, "substeps": substeps,
         "timestep": float(scene.mj_model.opt.timestep),
         "solver_iterations": int(scene.mj_model.opt.iterations),
+        "ls_iterations": int(scene.mj_model.opt.ls_iterations),
+        "solver": mujoco.mjtSolver(scene.mj_model.opt.solver).name,
         "steps_per_s": phys, "control_steps_per_s": worlds * steps / best,
         "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
         "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
         "ncon_single_world": ncon, "max_geom_pairs": scene.spec.max_geom_pairs,
         "mjx_contacts": _mjx_contacts(scene), "diverged_worlds": int(np.asarray(out.diverged).sum()),
+        "cube_drift_mm_max": round(float(np.nanmax(drift)), 3), "cube_drift_mm_mean": round(float(np.nanmean(drift)), 3),
     }
 
 
@@ -148,12 +171,16 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-geom-pairs", type=int, default=None,
                    help="MJX narrow-phase pairs per collision group (-1 = every pair; default: the scene's)")
+    p.add_argument("--solver", default=None, help="override the scene's constraint solver: newton or cg")
+    p.add_argument("--iterations", type=int, default=None, help="override the solver's iterations")
+    p.add_argument("--ls-iterations", type=int, default=None, help="override the line-search iterations")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     a = p.parse_args(argv)
     if a.worlds < 1 or a.steps < 1:
         p.error("--worlds and --steps must be >= 1")
     try:
-        res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs)
+        res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs,
+                  a.solver, a.iterations, a.ls_iterations)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 
@@ -37,6 +38,127 @@ def matmul_peak(jax, jnp, n: int, reps: int = 10) -> float:
     return 2 * n ** 3 / best / 1e12
 
 
+# step knobs a variant name may join with '+'
+KNOBS = {"unroll": "unroll_expert", "fused": "fused", "steps": "unroll_steps", "cudnn": "attn_impl"}
+
+
+def parse_variants(spec: str) -> list:
+    """'base;unroll;fused+unroll+steps' -> [{name, unroll_expert, fused, unroll_steps, attn_impl}]."""
+    out = []
+    for name in (v.strip() for v in spec.split(";")):
+        if not name:
+            continue
+        v = dict(name=name, unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla")
+        for knob in ([] if name == "base" else name.split("+")):
+            if knob not in KNOBS:
+                raise ValueError(f"--variants: unknown knob {knob!r} in {name!r}; valid: base, {', '.join(KNOBS)}")
+            v[KNOBS[knob]] = "cudnn" if knob == "cudnn" else True
+        if v["unroll_steps"] and not v["fused"]:
+            raise ValueError(f"--variants: {name!r}: 'steps' needs 'fused'")
+        out.append(v)
+    if not out:
+        raise ValueError("--variants: no variant given")
+    return out
+
+
+def summarize_trace(log_dir: str, calls: int, top: int = 15) -> dict:  # host
+    """Device kernels in a ``jax.profiler`` trace (``*.trace.json.gz``, Chrome trace format): per
+    call, the kernel count, summed kernel time and busy time (union of kernel intervals) on the
+    device's streams, and the kernels that took the most time."""
+    import glob
+    import gzip
+    paths = sorted(glob.glob(os.path.join(log_dir, "plugins", "profile", "*", "*.trace.json.gz")),
+                   key=os.path.getmtime)
+    if not paths:
+        return {"error": f"no *.trace.json.gz under {log_dir}"}
+    with gzip.open(paths[-1], "rt") as f:
+        events = json.load(f).get("traceEvents", [])
+    pname = {e["pid"]: e.get("args", {}).get("name", "") for e in events
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    dev = {pid for pid, n in pname.items() if "/device:" in n and "CPU" not in n.upper()}
+    kern = [e for e in events if e.get("ph") == "X" and e.get("pid") in dev and e.get("dur") is not None]
+    if not kern:
+        return {"error": "no device events in the trace", "processes": sorted(set(pname.values()))[:20]}
+    spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in kern)
+    busy, cur_s, cur_e = 0.0, spans[0][0], spans[0][1]
+    for a, b in spans[1:]:
+        if a > cur_e:
+            busy += cur_e - cur_s
+            cur_s, cur_e = a, b
+        else:
+            cur_e = max(cur_e, b)
+    busy += cur_e - cur_s
+    by_name: dict = {}
+    for e in kern:
+        n = by_name.setdefault(e["name"], [0, 0.0])
+        n[0] += 1
+        n[1] += float(e["dur"])
+    ranked = sorted(by_name.items(), key=lambda kv: -kv[1][1])[:top]
+    total = sum(float(e["dur"]) for e in kern)
+    return {"trace": paths[-1], "calls": calls, "kernels_per_call": round(len(kern) / calls, 1),
+            "kernel_ms_per_call": round(total / calls / 1e3, 3), "busy_ms_per_call": round(busy / calls / 1e3, 3),
+            "span_ms": round((spans[-1][1] - spans[0][0]) / 1e3, 3),
+            "top": [{"name": k[:120], "count_per_call": round(v[0] / calls, 1), "ms_per_call": round(v[1] / calls / 1e3, 4)}
+                    for k, v in ranked]}
+
+
+def _time(fn, args, iters):  # host: median wall time of ``iters`` calls (already compiled)
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        jax_block(fn(*args))
+        times.append(time.perf_counter() - t)
+    return times
+
+
+def jax_block(x):
+    import jax
+    return jax.block_until_ready(x)
+
+
+def breakdown(policy, cfg, dt, variant, call_args, iters) -> dict:
+    """Latency of the step's parts alone, each its own jit on the same inputs (ms, median)."""
+    import jax
+    import jax.numpy as jnp
+
+    from policies.pi05 import model as M
+    from policies.pi05 import modulator as MOD
+    from policies.pi05.params import MODULATOR_KEY
+    from policies.pi05.policy import _encode
+
+    params, memory, front, wrist, tokens, mask, keys = call_args
+    B = front.shape[0]
+    attn = variant["attn_impl"]
+    unroll = True if variant["unroll_expert"] else 1
+    enc = jax.jit(lambda p, f, w: jnp.split(_encode(p, jnp.concatenate([f, w], 0), cfg, dt), 2, 0))
+    img = enc(params, front, wrist)
+
+    def mem_fn(p, memory, tok0):
+        mp = p[MODULATOR_KEY]
+        memory = MOD.push(memory, MOD.frame_features(mp, tok0, cfg, dt), jnp.ones(B, bool))
+        return MOD.layer_inputs(mp, MOD.memory_tokens(mp, memory, cfg, dt), dt)
+    mem_j = jax.jit(mem_fn)
+    mod = mem_j(params, memory, img[0]) if policy.use_modulator else None
+    obs = M.Observation((None, None), (jnp.ones(B, bool), jnp.ones(B, bool)), tokens, mask)
+    pre = jax.jit(lambda p, im, o: M.fill_kv_cache(p, o, cfg, dt, im, attn_impl=attn)[1:])
+    kv, pm = pre(params, img, obs)
+    noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.action_horizon, cfg.action_dim)))(keys)
+    if variant["fused"]:
+        den = jax.jit(lambda p, kv, pm, n, m: M.denoise_fused(p, kv, pm, n, cfg, dt, policy.num_steps, m, unroll=unroll,
+                                                              unroll_steps=variant["unroll_steps"], attn_impl=attn))
+    else:
+        den = jax.jit(lambda p, kv, pm, n, m: M.denoise(p, kv, pm, n, cfg, dt, policy.num_steps, m, unroll=unroll))
+    parts = {"siglip_2cams": (enc, (params, front, wrist)), "prefix": (pre, (params, img, obs)),
+             "denoise": (den, (params, kv, pm, noise, mod))}
+    if policy.use_modulator:
+        parts["memory"] = (mem_j, (params, memory, img[0]))
+    out = {}
+    for name, (fn, a) in parts.items():
+        jax_block(fn(*a))
+        out[name + "_ms"] = round(1e3 * float(np.median(_time(fn, a, iters))), 3)
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ledger_jax.bench policy")
     ap.add_argument("--config", default="pi05")
@@ -49,6 +171,19 @@ def main(argv=None) -> int:
     ap.add_argument("--no-modulator", action="store_true")
     ap.add_argument("--unroll-expert", action="store_true",
                     help="unroll the action expert's layers inside the denoising loop (longer compile)")
+    ap.add_argument("--variants", default=None,
+                    help="';'-separated step variants timed in one process, each '+'-joined knobs of "
+                         f"{sorted(KNOBS)} or 'base' (e.g. 'base;unroll;fused+unroll+steps'); "
+                         "default: the knobs given by the other flags")
+    ap.add_argument("--fused-denoise", action="store_true", help="model.denoise_fused (fewer kernels per layer)")
+    ap.add_argument("--unroll-steps", action="store_true", help="unroll the Euler steps (with --fused-denoise)")
+    ap.add_argument("--attention", default="xla", choices=("xla", "cudnn"), help="attention kernel")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also time the step's parts alone (SigLIP, modulator memory, prefix, denoising), "
+                         "for the first variant")
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="trace 5 calls of the first variant with jax.profiler into DIR and summarise the "
+                         "device kernels (count, busy time, top kernels)")
     ap.add_argument("--json", action="store_true", help="print one JSON object last")
     args = ap.parse_args(argv)
 
@@ -85,11 +220,24 @@ def main(argv=None) -> int:
     cfg = policy.cfg  # action_horizon = CHUNK
     prefix_len = 2 * cfg.siglip.tokens + cfg.max_token_len
     flops = chunk_flops(cfg, prefix_len=prefix_len, num_steps=args.steps, modulator=modulator)
-    step = _jitted_step(cfg, policy.dtype, policy.num_steps, modulator, args.unroll_expert)
+    if args.variants:
+        try:
+            variants = parse_variants(args.variants)
+        except ValueError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    else:
+        knobs = [k for k, on in (("unroll", args.unroll_expert), ("fused", args.fused_denoise),
+                                 ("steps", args.unroll_steps), ("cudnn", args.attention == "cudnn")) if on]
+        variants = parse_variants("+".join(knobs) or "base")
     q01, q99 = jnp.full((ROBOT_DIM,), -1.0), jnp.full((ROBOT_DIM,), 1.0)
+    dt = jnp.dtype(args.dtype)
+    profile = None
 
     results = []
-    for B in batches:
+    for B, variant in ((b, v) for b in batches for v in variants):
+        step = _jitted_step(cfg, policy.dtype, policy.num_steps, modulator, variant["unroll_expert"],
+                            variant["fused"], variant["unroll_steps"], variant["attn_impl"])
         key = jax.random.key(B, impl="rbg")
         k1, k2, k3 = jax.random.split(key, 3)
         front = jax.random.randint(k1, (B, 256, 256, 3), 0, 256, jnp.int32).astype(jnp.uint8)
@@ -101,7 +249,12 @@ def main(argv=None) -> int:
         keys = jax.random.split(jax.random.key(1), B)
         call_args = (policy.params, memory, front, wrist, tokens, mask, keys)
         t = time.perf_counter()
-        compiled = step.lower(*call_args, q01=q01, q99=q99).compile()
+        try:
+            compiled = step.lower(*call_args, q01=q01, q99=q99).compile()
+        except Exception as e:  # noqa: BLE001 - a variant this card/runtime cannot build (e.g. cudnn)
+            _log(f"[policy] B={B} {variant['name']}: does not compile: {type(e).__name__}: {str(e)[:300]}")
+            results.append(dict(batch=B, variant=variant["name"], error=f"{type(e).__name__}: {str(e)[:300]}"))
+            continue
         compile_s = time.perf_counter() - t
         out = compiled(*call_args, q01=q01, q99=q99)
         jax.block_until_ready(out)
@@ -114,22 +267,44 @@ def main(argv=None) -> int:
             times.append(time.perf_counter() - t)
         med = float(np.median(times))
         tflops = B * flops["total"] / med / 1e12
-        row = dict(batch=B, compile_s=round(compile_s, 2), latency_ms=round(1e3 * med, 3),
+        row = dict(batch=B, variant=variant["name"], compile_s=round(compile_s, 2), latency_ms=round(1e3 * med, 3),
                    latency_ms_p10=round(1e3 * float(np.percentile(times, 10)), 3),
                    latency_ms_p90=round(1e3 * float(np.percentile(times, 90)), 3),
                    chunks_per_s=round(B / med, 3), tflops=round(tflops, 4),
                    fraction_of_bf16_matmul=round(tflops / peak, 4), iters=iters)
+        # the variants compute the same function: their actions against the first variant's (same inputs)
+        a = np.asarray(out[0], np.float64)
+        if variant is variants[0]:
+            first_actions = a
+        row["max_abs_diff_vs_first"] = float(np.abs(a - first_actions).max())
+        row["actions_abs_max"] = float(np.abs(first_actions).max())
+        if args.breakdown and variant is variants[0]:
+            row["breakdown"] = breakdown(policy, cfg, dt, variant, call_args, iters)
+        if args.profile and profile is None:
+            try:
+                import jax.profiler
+                with jax.profiler.trace(args.profile):
+                    for _ in range(5):
+                        jax.block_until_ready(compiled(*call_args, q01=q01, q99=q99))
+                profile = dict(batch=B, variant=variant["name"], **summarize_trace(args.profile, 5))
+            except Exception as e:  # noqa: BLE001 - a profiler that cannot start must not lose the timings
+                profile = dict(batch=B, variant=variant["name"], error=f"{type(e).__name__}: {str(e)[:300]}")
+            _log(f"[policy] profile {json.dumps(profile)}")
         results.append(row)
-        _log(f"[policy] B={B:4d}: compile {compile_s:6.1f} s  latency {1e3 * med:9.2f} ms  "
-             f"{B / med:8.2f} chunks/s  {tflops:7.1f} TFLOP/s  ({100 * tflops / peak:.1f}% of matmul)")
+        _log(f"[policy] row {json.dumps(row)}")
+        _log(f"[policy] B={B:4d} {variant['name']:>22}: compile {compile_s:6.1f} s  latency {1e3 * med:9.2f} ms  "
+             f"{B / med:8.2f} chunks/s  {tflops:7.1f} TFLOP/s  ({100 * tflops / peak:.1f}% of matmul)"
+             + (f"  parts {row['breakdown']}" if "breakdown" in row else ""))
         del out, compiled, memory, call_args
 
     report = dict(bench="policy", config=cfg.name, device=dev.device_kind, platform=dev.platform,
                   dtype=args.dtype, num_steps=args.steps, chunk=CHUNK, modulator=modulator,
-                  unroll_expert=args.unroll_expert,
+                  variants=[v["name"] for v in variants],
                   cameras=2, prefix_len=prefix_len, prompt_tokens=args.prompt_tokens,
                   memory_frames=args.memory_frames, params=n_params,
                   flops_per_chunk=flops, bf16_matmul_tflops=round(peak, 2), results=results)
+    if profile is not None:
+        report["profile"] = profile
     if args.json:
         print(json.dumps(report))
     else:

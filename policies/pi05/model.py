@@ -135,7 +135,8 @@ def modulate(h, m: ModLayer, dtype):
     return ((1 + d_gamma) * h + beta).astype(dtype)
 
 
-def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi05Config, dtype):
+def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi05Config, dtype,
+           attn_impl: str = "xla"):
     a = lp["attn"]
     pre, gates = [], []
     for i, x in enumerate(xs):
@@ -161,13 +162,7 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
     if kv is not None:
         k = jnp.concatenate([kv[0], k], axis=1)
         v = jnp.concatenate([kv[1], v], axis=1)
-    B, T, N, H = q.shape
-    K = k.shape[2]
-    q = q.reshape(B, T, K, N // K, H)
-    logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=F32)
-    logits = jnp.where(mask[:, None, None, :, :], logits, BIG_NEG)
-    probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
-    enc = jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(B, T, N, H)
+    enc = attention(q, k, v, mask, attn_impl)
     new_xs, start = [], 0
     for i, x in enumerate(xs):
         if x is None:
@@ -194,7 +189,7 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
 
 
 def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05Config, dtype,
-          kv_cache=None, mod: Optional[ModLayer] = None, unroll: int | bool = 1):
+          kv_cache=None, mod: Optional[ModLayer] = None, unroll: int | bool = 1, attn_impl: str = "xla"):
     """Both experts over their token lists (``None`` = expert not run); returns (outs, kv_cache).
 
     ``mask`` is bool [B, T, S] (S includes the cached prefix); ``kv_cache`` is (k, v) stacked over
@@ -207,7 +202,7 @@ def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05
 
     def body(xs, scanned):
         lp, kv, m = scanned
-        xs, kv_out = _block(lp, xs, kv, positions, mask, conds, m, cfg, dtype)
+        xs, kv_out = _block(lp, xs, kv, positions, mask, conds, m, cfg, dtype, attn_impl)
         return xs, kv_out
 
     xs, kv = jax.lax.scan(body, xs, (p_llm["layers"], kv_cache, mod), unroll=unroll)
@@ -304,12 +299,13 @@ def compute_loss(params, obs, actions, noise, time, cfg: Pi05Config, dtype, mod=
     return jnp.mean(jnp.square(v_t - u_t), axis=-1)
 
 
-def fill_kv_cache(params, obs, cfg: Pi05Config, dtype, image_tokens=None):
+def fill_kv_cache(params, obs, cfg: Pi05Config, dtype, image_tokens=None, attn_impl: str = "xla"):
     """Prefix-only pass. Returns (prefix_out, kv_cache, prefix_mask)."""
     pt, pm, par = embed_prefix(params, obs, cfg, dtype, image_tokens)
     attn = make_attn_mask(pm, par)
     positions = jnp.cumsum(pm, axis=1) - 1
-    (po, _), kv = gemma(params["PaliGemma"]["llm"], [pt, None], positions, attn, cfg=cfg, dtype=dtype)
+    (po, _), kv = gemma(params["PaliGemma"]["llm"], [pt, None], positions, attn, cfg=cfg, dtype=dtype,
+                        attn_impl=attn_impl)
     return po, kv, pm
 
 
@@ -348,3 +344,125 @@ def denoise(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, num_st
 def sample_actions(params, obs, noise, cfg: Pi05Config, dtype, num_steps=10, mod=None):
     _, kv, pm = fill_kv_cache(params, obs, cfg, dtype)
     return denoise(params, kv, pm, noise, cfg, dtype, num_steps, mod)
+
+
+# ----------------------------------------------------------------------------- fused denoising
+# The same Euler loop as ``denoise`` with fewer, larger kernels per action-expert layer (the B = 1
+# latency knob; ``denoise`` stays the reference the golden tests read):
+#   * the adaRMS (scale, shift, gate) of every step and layer come from the time alone, so they are
+#     computed before the loop in one matmul per norm (``denoise`` runs 3 small matmuls per layer
+#     and step);
+#   * q and kv projections are one matmul on weights concatenated once per call;
+#   * the two gating matmuls are one batched matmul.
+# Equal to ``denoise`` up to float rounding of the reassociated matmuls (tests/test_pi05_policy.py).
+
+
+def attention(q, k, v, mask, impl: str = "xla"):
+    """Grouped-query attention, q already scaled: q [B,T,N,H], k/v [B,S,K,H], mask bool [B,T,S].
+
+    ``impl="xla"``: the einsum/softmax of ``_block`` (float32 logits, openpi's fill value);
+    ``impl="cudnn"``: ``jax.nn.dot_product_attention``'s fused cuDNN kernel (GPU, bf16/fp16)."""
+    if impl == "cudnn":
+        return jax.nn.dot_product_attention(q, k, v, mask=mask[:, None], scale=1.0, implementation="cudnn")
+    if impl != "xla":
+        raise ValueError(f"attention impl: expected 'xla' or 'cudnn', got {impl!r}")
+    B, T, N, H = q.shape
+    K = k.shape[2]
+    q = q.reshape(B, T, K, N // K, H)
+    logits = jnp.einsum("BTKGH,BSKH->BKGTS", q, k, preferred_element_type=F32)
+    logits = jnp.where(mask[:, None, None, :, :], logits, BIG_NEG)
+    probs = jax.nn.softmax(logits, axis=-1).astype(q.dtype)
+    return jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(B, T, N, H)
+
+
+def _time_cond(params, times, cfg: Pi05Config):
+    """``embed_suffix``'s adaRMS condition for a vector of times [S] -> [S, W] (batch-free)."""
+    emb = posemb_sincos(times, cfg.expert.width)
+    emb = jax.nn.swish(linear_f32(emb, params["time_mlp_in"]))
+    return jax.nn.swish(linear_f32(emb, params["time_mlp_out"]))
+
+
+def _ada(cond, p, dtype):
+    """``rms_norm``'s ``dense(cond, Dense_0)`` for all steps [S, W] and stacked layers -> [S, L, 3W]
+    (or [S, 3W] for an unstacked norm)."""
+    k, b = p["Dense_0"]["kernel"].astype(dtype), p["Dense_0"]["bias"].astype(dtype)
+    if k.ndim == 2:
+        return jnp.dot(cond.astype(dtype), k) + b
+    return jnp.einsum("sw,lwk->slk", cond.astype(dtype), k) + b[None]
+
+
+def _norm_ada(x, mod):
+    """``rms_norm`` with a precomputed ``mod`` [3W] (scale, shift, gate)."""
+    dtype = x.dtype
+    var = jnp.mean(jnp.square(x.astype(F32)), axis=-1, keepdims=True)
+    normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
+    scale, shift, gate = jnp.split(mod[None, None, :], 3, axis=-1)
+    return (normed * (1 + scale) + shift).astype(dtype), gate
+
+
+def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, num_steps=10, mod=None,
+                  unroll=1, unroll_steps: bool = False, attn_impl: str = "xla"):
+    """``denoise`` with the per-layer work fused as described above; same arguments and result."""
+    p_llm = params["PaliGemma"]["llm"]
+    lp_all = p_llm["layers"]
+    E = cfg.expert
+    dt = -1.0 / num_steps
+    B, H_act = noise.shape[0], noise.shape[1]
+    # the time schedule exactly as the loop accumulates it (float32 time + dt)
+    times, t = [], jnp.asarray(1.0, F32)
+    for _ in range(num_steps):
+        times.append(t)
+        t = t + dt
+    times = jnp.stack(times)
+    cond = _time_cond(params, times, cfg)                                   # [S, W]
+    ada_attn = _ada(cond, lp_all["pre_attention_norm_1"], dtype)            # [S, L, 3W]
+    ada_ffw = _ada(cond, lp_all["pre_ffw_norm_1"], dtype)
+    ada_final = _ada(cond, p_llm["final_norm_1"], dtype)                    # [S, 3W]
+    a = lp_all["attn"]
+    wq = a["q_einsum_1"]["w"].astype(dtype)                                 # [L, N, D, H]
+    wkv = a["kv_einsum_1"]["w"].astype(dtype)                               # [L, 2, K, D, H]
+    L, N, D, H = wq.shape
+    K = wkv.shape[2]
+    wqkv = jnp.concatenate([wq.transpose(0, 2, 1, 3).reshape(L, D, N * H),
+                            wkv.transpose(0, 3, 1, 2, 4).reshape(L, D, 2 * K * H)], axis=-1)
+    layers = dict(wqkv=wqkv, wo=a["attn_vec_einsum_1"]["w"].astype(dtype),
+                  gate=lp_all["mlp_1"]["gating_einsum"].astype(dtype), lin=lp_all["mlp_1"]["linear"].astype(dtype))
+    # masks and positions of the suffix after the cached prefix (as ``cached_velocity``)
+    sm = jnp.ones((B, H_act), bool)
+    sar = jnp.array([True] + [False] * (H_act - 1))
+    full = jnp.concatenate([jnp.broadcast_to(prefix_mask[:, None, :], (B, H_act, prefix_mask.shape[1])),
+                            make_attn_mask(sm, sar)], axis=-1)
+    positions = suffix_positions(prefix_mask, sm)
+
+    def layer(x, scanned):
+        w, kv, m, aa, af = scanned
+        y, g = _norm_ada(x, aa)
+        qkv = jnp.dot(y, w["wqkv"])
+        q = qkv[..., :N * H].reshape(B, H_act, N, H)
+        k = qkv[..., N * H:(N + K) * H].reshape(B, H_act, K, H)
+        v = qkv[..., (N + K) * H:].reshape(B, H_act, K, H)
+        q = apply_rope(q, positions) * E.head_dim ** -0.5
+        k = apply_rope(k, positions)
+        k = jnp.concatenate([kv[0], k], axis=1)
+        v = jnp.concatenate([kv[1], v], axis=1)
+        enc = attention(q, k, v, full, attn_impl)
+        x = x + jnp.einsum("BTNH,NHD->BTD", enc, w["wo"]) * g
+        y, g = _norm_ada(x, af)
+        if m is not None:
+            y = modulate(y, m, dtype)
+        gu = jnp.einsum("btd,kdf->kbtf", y, w["gate"])
+        y = jnp.dot(gelu(gu[0]) * gu[1], w["lin"])
+        return x + y * g, None
+
+    def velocity(x_t, s):
+        x = linear_f32(x_t, params["action_in_proj"]).astype(dtype)
+        x, _ = jax.lax.scan(layer, x, (layers, kv_cache, mod, ada_attn[s], ada_ffw[s]), unroll=unroll)
+        x = _norm_ada(x, ada_final[s])[0]
+        return linear_f32(x, params["action_out_proj"])
+
+    if unroll_steps:
+        x_t = noise
+        for s in range(num_steps):
+            x_t = x_t + dt * velocity(x_t, s)
+        return x_t
+    return jax.lax.fori_loop(0, num_steps, lambda s, x_t: x_t + dt * velocity(x_t, s), noise)

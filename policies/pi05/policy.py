@@ -59,6 +59,9 @@ class Pi05Policy:
     buckets: Tuple[int, ...] = BUCKETS
     delta_joints: bool = False  # checkpoint trained on joint deltas: add the state back (openpi AbsoluteActions)
     unroll_expert: bool = False  # unroll the action expert's layers in the denoising loop (GPU latency knob)
+    fused_denoise: bool = False  # model.denoise_fused: fewer, larger kernels per expert layer (GPU latency knob)
+    unroll_steps: bool = False   # unroll the Euler steps (with fused_denoise)
+    attn_impl: str = "xla"       # "cudnn": jax.nn.dot_product_attention's fused kernel (GPU)
 
     def __post_init__(self):
         if self.cfg.action_horizon != CHUNK:
@@ -69,8 +72,13 @@ class Pi05Policy:
         a = self.norm_stats.stats["actions"]
         self._act_q01 = jnp.asarray(a["q01"][:ROBOT_DIM], jnp.float32)
         self._act_q99 = jnp.asarray(a["q99"][:ROBOT_DIM], jnp.float32)
+        if self.attn_impl not in ("xla", "cudnn"):
+            raise ValueError(f"attn_impl: expected 'xla' or 'cudnn', got {self.attn_impl!r}")
+        if self.unroll_steps and not self.fused_denoise:
+            raise ValueError("unroll_steps: needs fused_denoise=True")
         self._step = functools.partial(_jitted_step(self.cfg, self.dtype, self.num_steps, self.use_modulator,
-                                                    self.unroll_expert),
+                                                    self.unroll_expert, self.fused_denoise, self.unroll_steps,
+                                                    self.attn_impl),
                                        q01=self._act_q01, q99=self._act_q99)
         self._add = _jitted_add(self.cfg, self.dtype)
 
@@ -202,8 +210,10 @@ def _jitted_add(cfg: Pi05Config, dtype: str):
 
 @functools.lru_cache(maxsize=None)
 def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: bool,
-                 unroll_expert: bool = False):
+                 unroll_expert: bool = False, fused: bool = False, unroll_steps: bool = False,
+                 attn_impl: str = "xla"):
     dt = jnp.dtype(dtype)
+    unroll = True if unroll_expert else 1
 
     def step(params, memory, front, wrist, tokens, token_mask, keys, *, q01, q99):
         B = front.shape[0]
@@ -215,9 +225,13 @@ def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: boo
             mp = params[MODULATOR_KEY]
             memory = MOD.push(memory, MOD.frame_features(mp, image_tokens[0], cfg, dt), jnp.ones(B, bool))
             mod = MOD.layer_inputs(mp, MOD.memory_tokens(mp, memory, cfg, dt), dt)
-        _, kv, pm = M.fill_kv_cache(params, obs, cfg, dt, image_tokens)
+        _, kv, pm = M.fill_kv_cache(params, obs, cfg, dt, image_tokens, attn_impl=attn_impl)
         noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.action_horizon, cfg.action_dim)))(keys)
-        x0 = M.denoise(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=True if unroll_expert else 1)
+        if fused:
+            x0 = M.denoise_fused(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=unroll,
+                                 unroll_steps=unroll_steps, attn_impl=attn_impl)
+        else:
+            x0 = M.denoise(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=unroll)
         a = x0[..., :ROBOT_DIM].astype(jnp.float32)
         return (a + 1.0) / 2.0 * (q99 - q01 + 1e-6) + q01, memory
     return jax.jit(step)

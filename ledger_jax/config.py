@@ -49,6 +49,7 @@ class SweepConfig:
     backend: str = "auto"
     batch: int = 16
     devices: Union[int, str] = 1     # local devices the batch is sharded over; 'all' = every one
+    workers: int = 1                 # worker processes on this machine, one task each (ledger_jax.workers)
     decision_loop: str = "carry"
     out: str = "runs/smoke"
     resume: bool = False
@@ -183,6 +184,12 @@ def validate(cfg: SweepConfig) -> None:
         if cfg.batch % cfg.devices:
             raise ConfigError(f"field 'batch' ({cfg.batch}) must be a multiple of field 'devices' ({cfg.devices}): "
                               f"every device steps batch/devices episodes")
+    if cfg.workers < 1:
+        raise ConfigError(f"field 'workers': must be >= 1, got {cfg.workers}")
+    if cfg.workers > 1 and cfg.devices != 1:
+        raise ConfigError(f"field 'workers': {cfg.workers} worker processes share this machine's device, each "
+                          f"stepping its own task on one device; it cannot be combined with field 'devices' "
+                          f"({cfg.devices!r}): use devices = 1, or workers = 1 to shard over the devices")
     if not cfg.seeds:
         raise ConfigError("field 'seeds': needs at least one seed")
     if not cfg.tasks:

@@ -9,6 +9,8 @@ Outputs in ``--out``: episodes.jsonl (one line per finished episode, the source 
 Several devices: ``--devices N`` shards each batch over N local devices (``ledger_jax.sharding``).
 Several hosts: one process per host with ``--coordinator HOST:PORT --num-hosts K --host-index i``
 (``ledger_jax.distributed``; docs/MULTIHOST.md); ``--merge`` gathers the hosts' part files by hand.
+Several processes on one machine: ``--workers N`` runs the tasks in N child processes at once, one
+task each, sharing the device (``ledger_jax.workers``).
 """
 from __future__ import annotations
 
@@ -53,6 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner-base-url", dest="planner_base_url", help="LLM server base URL")
     p.add_argument("--planner-cache", dest="planner_cache", help="on-disk LLM reply cache directory")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--workers", type=int, help="worker processes on this machine, one task each, at most N at "
+                                               "once on the same device (ledger_jax.workers); 1 = one process")
+    p.add_argument("--worker-part", dest="worker_part", type=int, help=argparse.SUPPRESS)  # a --workers child
     g = p.add_argument_group("multi-host (one process per host; see docs/MULTIHOST.md)")
     g.add_argument("--coordinator", help="HOST:PORT of process 0's coordination service "
                                          "(default: $JAX_COORDINATOR_ADDRESS)")
@@ -63,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-HOST_FLAGS = ("config", "no_progress", "coordinator", "num_hosts", "host_index", "merge")
+HOST_FLAGS = ("config", "no_progress", "coordinator", "num_hosts", "host_index", "merge", "worker_part")
 
 
 def load_config(argv: Optional[Sequence[str]] = None) -> tuple[C.SweepConfig, argparse.Namespace]:
@@ -265,7 +270,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             print(f"merged {res['episodes']} episodes ({len(DI.part_files(cfg.out))} part files) into "
                   f"{cfg.out}/episodes.jsonl")
             return 0
+        if args.worker_part is not None:          # a child of a --workers sweep: its part file only
+            from ledger_jax import workers as W
+            res = run(cfg, progress=False, cluster=W.WorkerPart(part=args.worker_part))
+            print(f"worker part {args.worker_part}: {res['episodes']} episodes in {cfg.out}")
+            return 0
         cluster = DI.from_flags(args.coordinator, args.num_hosts, args.host_index)
+        if cfg.workers > 1:
+            return _main_workers(cfg, args, cluster)
         DI.initialize(cluster)
         res = run(cfg, progress=not args.no_progress, cluster=cluster)
         if cluster.multi and not cluster.is_main:
@@ -285,6 +297,30 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print(f"this run: {tp['episodes']} episodes in {tp['wall_s']:.1f} s ({tp['compile_s']:.1f} s compiling): "
               f"{tp['episodes_per_hour']:.0f} episodes/hour, {tp['episodes_per_hour_steady']:.0f} without compile")
     return 0
+
+
+def _main_workers(cfg: C.SweepConfig, args: argparse.Namespace, cluster: DI.Cluster) -> int:
+    """``--workers N``: the scheduler (``ledger_jax.workers``); exit 1 when a worker failed."""
+    from ledger_jax import workers as W
+    if cluster.multi:
+        raise C.ConfigError(f"field 'workers': --workers {cfg.workers} runs one machine's worker processes and "
+                            f"cannot be combined with a multi-host sweep (--num-hosts {cluster.num_hosts}); "
+                            f"use --devices per host, or workers = 1")
+    failed = []
+    try:
+        res = W.run(cfg, progress=not args.no_progress)
+    except W.WorkersFailed as e:
+        res, failed = e.results, e.failed
+    if res is not None:
+        print(open(os.path.join(cfg.out, "table.md")).read())
+        tp = res["metadata"]["throughput"]
+        print(f"avg success {100 * res['avg']:.1f}% over {res['episodes']} episodes; results in {cfg.out}/")
+        print(f"this run: {tp['episodes']} episodes in {tp['wall_s']:.1f} s with {cfg.workers} workers: "
+              f"{tp['episodes_per_hour']:.0f} episodes/hour (worker logs in {cfg.out}/logs/)")
+    for f in failed:
+        print(f"error: worker for task {f['task']} failed (exit {f['returncode']}); log: {f['log']}",
+              file=sys.stderr)
+    return 1 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,0 +1,329 @@
+"""``--workers N``: one sweep run by several worker processes on one machine (host code).
+
+Why: every task has its own scene and so its own compiled programs, and one task's batch is
+too small to fill a large GPU, so a one-process sweep spends most of its time compiling one
+task after another and stepping latency-bound chunks. N processes on the same device overlap
+their compiles (on the host's cores) and fill each other's gaps on the device.
+
+How: the sweep process becomes a scheduler. It resolves the task list and the pending episodes
+as ``sweep.run`` does, then starts one child per task with work left (``python -m
+ledger_jax.sweep`` with the same config, that task only and the hidden ``--worker-part I``),
+at most N at a time, the most expensive first (``task_cost``), and the next one when a child
+ends. A child is a ``WorkerPart``: it runs all of its task's pending episodes and appends them to
+``episodes.part-{I}.jsonl`` (and its metadata to ``meta.part-{I}.json``), with I the task's
+position in ``envs.TASKS``, so a part file always belongs to the same task and ``--resume`` works
+with any N (resume and merge read every part file: ``distributed.read_all``). When all children
+have ended the parent merges the parts into ``episodes.jsonl`` and writes the derived files.
+
+Children: no progress bar (the parent shows one over all tasks, fed by the new lines of the
+part files), ``XLA_PYTHON_CLIENT_PREALLOCATE=false`` unless set (the N processes share one
+device's memory), stdout and stderr appended to ``OUT/logs/<task>.log``.
+
+Stops and failures: SIGINT/SIGTERM to the parent forwards SIGTERM to the running children
+(each stops at its next chunk boundary, keeping its finished episodes), starts no new ones,
+waits, merges and raises ``KeyboardInterrupt`` (exit 130); a second signal kills the children
+at once (every finished episode is already fsynced in its part file). A child that exits
+non-zero is reported with its task and log; the others go on, everything finished is merged,
+and ``run`` raises ``WorkersFailed`` (exit 1).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from typing import Any, Dict, IO, List, Mapping, Optional, Sequence
+
+from ledger_jax import config as C
+from ledger_jax import distributed as DI
+from ledger_jax import results as R
+
+# How a child is started after ``sys.executable`` (tests put a prelude in front of sweep.main).
+CHILD_MAIN: List[str] = ["-m", "ledger_jax.sweep"]
+POLL_S = 0.5
+# Cost model for the start order: control steps per episode = its demonstration + a typical
+# rollout (closed-loop oracle runs on CPU: 75 to 410 steps after the demo, mean about 240).
+ROLLOUT_STEPS = 300
+STOP_CODES = (130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorkerPart(DI.Cluster):
+    """A child of a ``--workers`` sweep: every pending episode of its one task (no round robin),
+    appended to part file ``part``; the parent merges, so the child writes no derived files.
+    (``multi`` is what makes ``sweep.run`` write part files and its own metadata; no
+    ``jax.distributed`` is involved, and its barrier returns at once without a client.)"""
+    part: int = 0
+
+    @property
+    def multi(self) -> bool:
+        return True
+
+    @property
+    def is_main(self) -> bool:
+        return False
+
+    def share(self, items):
+        return list(items)
+
+    def episodes_path(self, out: str) -> str:
+        return os.path.join(out, f"episodes.part-{self.part}.jsonl")
+
+    def meta_path(self, out: str) -> str:
+        return os.path.join(out, f"meta.part-{self.part}.json")
+
+
+class WorkersFailed(RuntimeError):
+    """Some children exited non-zero. ``results``: the merged results of everything that did
+    finish (None when nothing did); ``failed``: their entries of ``metadata.worker_runs``."""
+
+    def __init__(self, failed: List[Dict[str, Any]], results: Optional[Dict[str, Any]]):
+        self.failed, self.results = failed, results
+        super().__init__("; ".join(f"worker for task {f['task']} failed (exit {f['returncode']}); log: {f['log']}"
+                                   for f in failed))
+
+
+def part_index(task: str, registry: Mapping[str, Any]) -> int:
+    """A task's part-file index: its position in the task registry (the same for every N)."""
+    return list(registry).index(task)
+
+
+def task_cost(spec: Any, pending: int) -> int:
+    """Static estimate of a task's work in control steps: pending episodes x (demonstration steps
+    + ``ROLLOUT_STEPS``). Demonstration tasks come first; compile time (similar for every task)
+    is left out."""
+    return pending * (int(getattr(spec, "demo_steps", 0)) + ROLLOUT_STEPS)
+
+
+def schedule(pending: Mapping[str, Sequence], registry: Mapping[str, Any]) -> List[str]:
+    """Tasks with pending episodes, most expensive first (ties: registry order)."""
+    order = list(registry)
+    todo = [t for t, eps in pending.items() if eps]
+    return sorted(todo, key=lambda t: (-task_cost(registry[t], len(pending[t])), order.index(t)))
+
+
+@dataclasses.dataclass
+class _Worker:
+    task: str
+    part: int
+    proc: subprocess.Popen
+    log: str
+    log_file: IO
+    started: float
+    offset: int            # bytes of the part file read so far (progress)
+    new: int = 0           # episodes this child appended
+    ended: Optional[float] = None
+
+
+def _tail(path: str, w: _Worker) -> List[Dict[str, Any]]:
+    """Complete records appended to ``path`` since the last call (a torn last line waits)."""
+    try:
+        with open(path, "rb") as f:
+            f.seek(w.offset)
+            data = f.read()
+    except FileNotFoundError:
+        return []
+    end = data.rfind(b"\n") + 1
+    w.offset += end
+    out = []
+    for line in data[:end].splitlines():
+        try:
+            out.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return out
+
+
+def _child_env() -> Dict[str, str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+    return env
+
+
+def _log_tail(path: str, n: int = 6) -> str:
+    try:
+        with open(path, errors="replace") as f:
+            return "".join(f.readlines()[-n:])
+    except OSError:
+        return ""
+
+
+def _check_planner_and_policy(cfg: C.SweepConfig) -> None:
+    """The checks ``sweep.run`` makes before any episode, without building the policy (a
+    checkpoint load belongs in the children; the parent never touches the device)."""
+    from ledger_jax import harness as H
+    from ledger_jax.planner import make_planner
+    import policies
+    try:
+        make_planner(cfg.planner, **H.planner_kwargs(cfg)).check()
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        raise C.ConfigError(f"field 'planner': {e}") from None
+    if cfg.policy not in policies.POLICIES:
+        raise C.ConfigError(f"field 'policy': unknown policy {cfg.policy!r}{C.suggest(cfg.policy, policies.POLICIES)} "
+                            f"(valid: {', '.join(policies.POLICIES)})")
+
+
+def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
+    """Run the sweep with ``cfg.workers`` child processes; returns the merged results (also
+    written to ``cfg.out``). Raises ``KeyboardInterrupt`` after a stop, ``WorkersFailed`` when a
+    child failed (both after merging what finished)."""
+    import envs
+    from ledger_jax import sweep as S
+
+    if cfg.workers < 1:
+        raise C.ConfigError(f"field 'workers': must be >= 1, got {cfg.workers}")
+    task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
+    _check_planner_and_policy(cfg)
+    os.makedirs(cfg.out, exist_ok=True)
+    held = [p for p in [os.path.join(cfg.out, "episodes.jsonl")] + DI.part_files(cfg.out) if os.path.exists(p)]
+    if held and not cfg.resume:
+        raise C.ConfigError(f"field 'out': {cfg.out} already holds {os.path.basename(held[0])}; pass --resume to "
+                            f"continue it or choose another --out")
+    records = DI.read_all(cfg.out) if cfg.resume else []
+    n_before = len(records)
+    indices = range(cfg.episode_offset, cfg.episode_offset + cfg.episodes)
+    wanted, pending = DI.Cluster().assign(task_names, cfg.split, cfg.seeds, indices,
+                                          {R.episode_key(r) for r in records})
+    in_scope = [r for r in records if R.episode_key(r) in wanted]
+    queue = schedule(pending, envs.TASKS)
+    suites = {t: envs.TASKS[t].suite for t in task_names}
+    suites.update({r["task"]: envs.TASKS[r["task"]].suite for r in records if r["task"] in envs.TASKS})
+
+    logs = os.path.join(cfg.out, "logs")
+    os.makedirs(logs, exist_ok=True)
+    child_cfg = os.path.abspath(os.path.join(logs, "worker-config.json"))
+    R.atomic_write(child_cfg, json.dumps(dataclasses.replace(cfg, workers=1, resume=True).to_dict(), indent=2))
+    env = _child_env()
+    bar = S._Progress(len(wanted), len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
+    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    t0 = time.time()
+    running: List[_Worker] = []
+    ended: List[_Worker] = []
+    signals = {"n": 0}
+    stop = threading.Event()
+
+    def on_signal(signum, frame):
+        signals["n"] += 1
+        stop.set()
+
+    def start(task: str) -> _Worker:
+        part = part_index(task, envs.TASKS)
+        log = os.path.join(logs, f"{task}.log")
+        f = open(log, "a")
+        f.write(f"=== {time.strftime('%Y-%m-%dT%H:%M:%S%z')} worker part {part} ({task}), "
+                f"{len(pending[task])} episodes ===\n")
+        f.flush()
+        path = os.path.join(cfg.out, f"episodes.part-{part}.jsonl")
+        offset = os.path.getsize(path) if os.path.exists(path) else 0
+        cmd = [sys.executable, *CHILD_MAIN, "--config", child_cfg, "--tasks", task, "--worker-part", str(part),
+               "--no-progress"]
+        proc = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        return _Worker(task, part, proc, log, f, time.time(), offset)
+
+    def collect(w: _Worker):
+        for rec in _tail(os.path.join(cfg.out, f"episodes.part-{w.part}.jsonl"), w):
+            if R.episode_key(rec) in wanted:
+                w.new += 1
+                bar.update(rec, rec["task"])
+
+    main_thread = threading.current_thread() is threading.main_thread()
+    prev = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
+    forwarded = 0
+    try:
+        while queue or running:
+            if stop.is_set():
+                queue.clear()
+                if forwarded < signals["n"]:
+                    # First signal: stop at the next chunk. Another one: kill now.
+                    sig = signal.SIGTERM if forwarded == 0 else signal.SIGKILL
+                    for w in running:
+                        if w.proc.poll() is None:
+                            w.proc.send_signal(sig)
+                    forwarded = signals["n"]
+            while queue and len(running) < cfg.workers:
+                running.append(start(queue.pop(0)))
+            stop.wait(POLL_S)
+            for w in list(running):
+                collect(w)
+                if w.proc.poll() is None:
+                    continue
+                w.ended = time.time()
+                w.log_file.close()
+                collect(w)
+                running.remove(w)
+                ended.append(w)
+                if w.proc.returncode != 0 and not (stop.is_set() and w.proc.returncode in STOP_CODES):
+                    print(f"\nworker for task {w.task} failed (exit {w.proc.returncode}); log: {w.log}\n"
+                          f"{_log_tail(w.log)}", file=sys.stderr)
+    finally:
+        for w in running:        # only on an error in this loop: leave no orphan behind
+            if w.proc.poll() is None:
+                w.proc.kill()
+            w.proc.wait()
+            w.log_file.close()
+        for s, h in prev.items():
+            signal.signal(s, h)
+        bar.close()
+
+    runs = [_run_entry(cfg.out, w, stop.is_set(), t0) for w in ended]
+    records = DI.read_all(cfg.out)
+    res = None
+    if records:
+        res = merge(cfg, records, suites, runs, started, time.time() - t0, len(records) - n_before)
+    if stop.is_set():
+        print(f"\ninterrupted: {len(records)} finished episodes kept in {cfg.out}; rerun with --resume",
+              file=sys.stderr)
+        raise KeyboardInterrupt
+    failed = [r for r in runs if r["status"] == "failed"]
+    if failed:
+        raise WorkersFailed(failed, res)
+    return res
+
+
+def _run_entry(out: str, w: _Worker, stopping: bool, t0: float) -> Dict[str, Any]:
+    """One child's line in ``metadata.worker_runs`` (``start_s`` / ``end_s``: seconds after the
+    parent started); its task timing and throughput from its own metadata file, when this child
+    wrote it (not one left by an earlier run)."""
+    rc = w.proc.returncode
+    status = "ok" if rc == 0 else "stopped" if stopping and rc in STOP_CODES else "failed"
+    entry = {"task": w.task, "part": w.part, "status": status, "returncode": rc, "log": w.log,
+             "episodes": w.new, "start_s": round(w.started - t0, 3), "end_s": round((w.ended or time.time()) - t0, 3)}
+    meta_path = os.path.join(out, f"meta.part-{w.part}.json")
+    try:
+        if os.path.getmtime(meta_path) >= w.started:
+            with open(meta_path) as f:
+                m = json.load(f)
+            entry.update(timing=m.get("timing", {}).get(w.task), throughput=m.get("throughput"),
+                         device=m.get("device"), versions=m.get("versions"))
+    except (OSError, json.JSONDecodeError):
+        pass
+    return entry
+
+
+def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str, str],
+          runs: List[Dict[str, Any]], started: str, wall_s: float, n_new: int) -> Dict[str, Any]:
+    """Merged ``episodes.jsonl`` and derived files, with the parent's metadata: the config (with
+    ``workers``), the run's wall time and episodes/hour, ``timing`` per task as a one-process
+    sweep writes it, and ``worker_runs`` (each child: status, log, timing, throughput). The
+    episode files are gathered by ``distributed.read_all`` / ``write_merged``, as ``--merge``
+    does; only the metadata differs from ``distributed.merge`` (there the first part's)."""
+    from ledger_jax import sweep as S
+    DI.write_merged(cfg.out, records)
+    first = next((r for r in runs if r.get("device")), {})
+    tp = S._throughput(n_new, wall_s, 1)
+    tp.pop("episodes_per_hour_steady")      # compiles of different workers overlap: no wall - compile
+    tp["workers"] = cfg.workers
+    tp["compile_s"] = round(sum((r.get("timing") or {}).get("compile_s", 0.0) for r in runs), 3)
+    meta = {"config": cfg.to_dict(), "versions": first.get("versions") or S._versions(),
+            "device": first.get("device"), "devices": 1, "workers": cfg.workers, "started": started,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
+            "wall_s": round(wall_s, 3), "throughput": tp,
+            "timing": {r["task"]: r["timing"] for r in runs if r.get("timing")},
+            "worker_runs": [{k: v for k, v in r.items() if k not in ("device", "versions", "timing")} for r in runs],
+            "merged_parts": [os.path.basename(p) for p in DI.part_files(cfg.out)]}
+    method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}.get(cfg.planner, cfg.planner)
+    return R.write_all(cfg.out, records, suites, meta, method, plot=True)

@@ -86,7 +86,7 @@ SOLVERS = {"newton": "mjSOL_NEWTON", "cg": "mjSOL_CG"}
 
 
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
-        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None):
+        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None):
     import jax
     import jax.numpy as jnp
 
@@ -137,13 +137,17 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         times.append(time.perf_counter() - t0)
     best = min(times)
     phys = worlds * steps * substeps / best
+    prof = None
+    if profile:
+        from ledger_jax.bench.profiling import profile_calls
+        prof = profile_calls(lambda: compiled(st0), profile, calls=1)
     # physical sanity of the solver settings: how far the resting cubes moved (a solver that is too
     # weak lets them sink into the table or pops them off it; the arm's sweep stays clear of them)
     cubes = [i for i, k in enumerate(scene.obj_kind) if k == "cube" and scene.obj_qpos_adr[i] >= 0]
     adr = np.asarray(scene.obj_qpos_adr)[cubes][:, None] + np.arange(3)[None, :]
     drift = (np.linalg.norm(np.asarray(out.qpos)[:, adr] - q[adr][None], axis=-1) * 1e3 if cubes
              else np.zeros((1, 1)))
-    return {
+    res = {
         "bench": "physics", "backend": name, "device": str(jax.devices()[0].device_kind),
         "platform": jax.devices()[0].platform, "scene": scene_name, "nobj": scene.nobj,
         "worlds": worlds, "control_steps": steps, "substeps": substeps,
@@ -158,6 +162,9 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         "mjx_contacts": _mjx_contacts(scene), "diverged_worlds": int(np.asarray(out.diverged).sum()),
         "cube_drift_mm_max": round(float(np.nanmax(drift)), 3), "cube_drift_mm_mean": round(float(np.nanmean(drift)), 3),
     }
+    if prof is not None:
+        res["profile"] = prof
+    return res
 
 
 def main(argv=None) -> int:
@@ -174,13 +181,15 @@ def main(argv=None) -> int:
     p.add_argument("--solver", default=None, help="override the scene's constraint solver: newton or cg")
     p.add_argument("--iterations", type=int, default=None, help="override the solver's iterations")
     p.add_argument("--ls-iterations", type=int, default=None, help="override the line-search iterations")
+    p.add_argument("--profile", default=None, metavar="DIR",
+                   help="trace one timed rollout with jax.profiler into DIR and summarise the device kernels")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
     a = p.parse_args(argv)
     if a.worlds < 1 or a.steps < 1:
         p.error("--worlds and --steps must be >= 1")
     try:
         res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs,
-                  a.solver, a.iterations, a.ls_iterations)
+                  a.solver, a.iterations, a.ls_iterations, a.profile)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -91,6 +91,8 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shadows", action="store_true")
     ap.add_argument("--cull", choices=("tiles", "pairs"), default="pairs",
                     help="tiles: fixed candidates per tile; pairs: compacted (tile, geom) work lists")
+    ap.add_argument("--profile", default=None, metavar="DIR",
+                    help="trace 3 calls with jax.profiler into DIR and summarise the device kernels")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -132,6 +134,10 @@ def main(argv=None) -> int:
         times.append(time.perf_counter() - t0)
     best = min(times)
     fps = args.worlds / best
+    profile = None
+    if args.profile:
+        from ledger_jax.bench.profiling import profile_calls
+        profile = profile_calls(lambda: fn(xpos, xquat, rgba), args.profile, calls=3)
     result = {
         "bench": "render", "backend": args.backend, "device": str(device),
         "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
@@ -142,6 +148,8 @@ def main(argv=None) -> int:
         "frames_per_s": round(fps, 1), "pixels_per_s": round(fps * args.res * args.res, 1),
         "overflow_tiles_max": int(np.max(np.asarray(out[2]))),
     }
+    if profile is not None:
+        result["profile"] = profile
     print(f"render[{args.backend}:{result['device_kind']}] {args.scene}/{args.camera} {args.worlds} worlds "
           f"{args.res}x{args.res}: {fps:,.0f} frames/s, {fps * args.res ** 2 / 1e9:.3f} Gpx/s "
           f"(first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)")

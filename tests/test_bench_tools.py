@@ -1,0 +1,54 @@
+"""The benches' own machinery: policy variant names, the profiler-trace summary, solver overrides."""
+import gzip
+import json
+import os
+
+import pytest
+
+from ledger_jax.bench.policy import parse_variants
+from ledger_jax.bench.profiling import summarize_trace
+
+
+def test_parse_variants_knobs_and_errors():
+    v = parse_variants("base; fused+unroll+steps ;unroll+cudnn")
+    assert [x["name"] for x in v] == ["base", "fused+unroll+steps", "unroll+cudnn"]
+    assert v[0] == dict(name="base", unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla")
+    assert v[1]["fused"] and v[1]["unroll_steps"] and v[1]["unroll_expert"] and v[1]["attn_impl"] == "xla"
+    assert v[2]["attn_impl"] == "cudnn" and not v[2]["fused"]
+    with pytest.raises(ValueError, match="unknown knob 'fuse'"):
+        parse_variants("fuse")
+    with pytest.raises(ValueError, match="'steps' needs 'fused'"):
+        parse_variants("steps")
+
+
+def _trace(tmp_path, events):
+    d = tmp_path / "plugins" / "profile" / "run1"
+    d.mkdir(parents=True)
+    with gzip.open(d / "host.trace.json.gz", "wt") as f:
+        json.dump({"traceEvents": events}, f)
+    return str(tmp_path)
+
+
+def test_summarize_trace_counts_busy_time_and_top_kernels(tmp_path):
+    meta = [{"ph": "M", "name": "process_name", "pid": 1, "args": {"name": "/device:GPU:0"}},
+            {"ph": "M", "name": "process_name", "pid": 2, "args": {"name": "/host:CPU"}}]
+    kern = [{"ph": "X", "pid": 1, "tid": 1, "name": "gemm", "ts": 0, "dur": 100},
+            {"ph": "X", "pid": 1, "tid": 2, "name": "gemm", "ts": 50, "dur": 100},   # overlaps the first
+            {"ph": "X", "pid": 1, "tid": 1, "name": "softmax", "ts": 300, "dur": 20},
+            {"ph": "X", "pid": 2, "tid": 1, "name": "python", "ts": 0, "dur": 10_000}]  # host: ignored
+    s = summarize_trace(_trace(tmp_path, meta + kern), calls=2)
+    assert s["kernels_per_call"] == 1.5
+    assert s["kernel_ms_per_call"] == pytest.approx(0.110)      # (100 + 100 + 20) us / 2
+    assert s["busy_ms_per_call"] == pytest.approx(0.085)        # union (150 + 20) us / 2
+    assert s["span_ms"] == pytest.approx(0.320)
+    assert [t["name"] for t in s["top"]] == ["gemm", "softmax"]
+    assert summarize_trace(_trace(tmp_path / "x", meta[1:] + kern[3:]), 1)["error"].startswith("no device")
+
+
+def test_physics_bench_applies_solver_overrides():
+    from ledger_jax.bench.physics import run
+    res = run("cpu", worlds=2, steps=2, scene_name="cubes6", repeats=1, iterations=1, ls_iterations=3)
+    assert (res["solver_iterations"], res["ls_iterations"], res["solver"]) == (1, 3, "mjSOL_NEWTON")
+    assert res["cube_drift_mm_max"] < 1.0          # resting cubes stay where they were put
+    with pytest.raises(ValueError, match="--solver"):
+        run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, solver="pgs")

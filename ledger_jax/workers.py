@@ -167,6 +167,72 @@ def _check_planner_and_policy(cfg: C.SweepConfig) -> None:
                             f"(valid: {', '.join(policies.POLICIES)})")
 
 
+class _Pool:
+    """# host: the running children, at most ``n`` at once; their part files feed the progress bar."""
+
+    def __init__(self, cfg: C.SweepConfig, n_pending: Mapping[str, int], wanted, bar, registry):
+        self.cfg, self.n_pending, self.wanted, self.bar, self.registry = cfg, n_pending, wanted, bar, registry
+        self.logs = os.path.join(cfg.out, "logs")
+        os.makedirs(self.logs, exist_ok=True)
+        self.child_cfg = os.path.abspath(os.path.join(self.logs, "worker-config.json"))
+        R.atomic_write(self.child_cfg, json.dumps(dataclasses.replace(cfg, workers=1, resume=True).to_dict(), indent=2))
+        self.env = _child_env()
+        self.running: List[_Worker] = []
+        self.ended: List[_Worker] = []
+
+    def _part_file(self, part: int) -> str:
+        return os.path.join(self.cfg.out, f"episodes.part-{part}.jsonl")
+
+    def start(self, task: str) -> None:
+        part = part_index(task, self.registry)
+        log = os.path.join(self.logs, f"{task}.log")
+        f = open(log, "a")
+        f.write(f"=== {time.strftime('%Y-%m-%dT%H:%M:%S%z')} worker part {part} ({task}), "
+                f"{self.n_pending[task]} episodes ===\n")
+        f.flush()
+        path = self._part_file(part)
+        offset = os.path.getsize(path) if os.path.exists(path) else 0
+        cmd = [sys.executable, *CHILD_MAIN, "--config", self.child_cfg, "--tasks", task,
+               "--worker-part", str(part), "--no-progress"]
+        proc = subprocess.Popen(cmd, env=self.env, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        self.running.append(_Worker(task, part, proc, log, f, time.time(), offset))
+
+    def _collect(self, w: _Worker) -> None:
+        for rec in _tail(self._part_file(w.part), w):
+            if R.episode_key(rec) in self.wanted:
+                w.new += 1
+                self.bar.update(rec, rec["task"])
+
+    def poll(self, stopping: bool) -> None:
+        """Progress of every running child; the ended ones move to ``ended`` (a failure is
+        reported at once, with the end of its log)."""
+        for w in list(self.running):
+            self._collect(w)
+            if w.proc.poll() is None:
+                continue
+            w.ended = time.time()
+            w.log_file.close()
+            self._collect(w)
+            self.running.remove(w)
+            self.ended.append(w)
+            if w.proc.returncode != 0 and not (stopping and w.proc.returncode in STOP_CODES):
+                print(f"\nworker for task {w.task} failed (exit {w.proc.returncode}); log: {w.log}\n"
+                      f"{_log_tail(w.log)}", file=sys.stderr)
+
+    def signal_all(self, sig: int) -> None:
+        for w in self.running:
+            if w.proc.poll() is None:
+                w.proc.send_signal(sig)
+
+    def kill_all(self) -> None:
+        """Leave no orphan behind (only after an error in the scheduler itself)."""
+        for w in self.running:
+            if w.proc.poll() is None:
+                w.proc.kill()
+            w.proc.wait()
+            w.log_file.close()
+
+
 def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     """Run the sweep with ``cfg.workers`` child processes; returns the merged results (also
     written to ``cfg.out``). Raises ``KeyboardInterrupt`` after a stop, ``WorkersFailed`` when a
@@ -174,8 +240,7 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     import envs
     from ledger_jax import sweep as S
 
-    if cfg.workers < 1:
-        raise C.ConfigError(f"field 'workers': must be >= 1, got {cfg.workers}")
+    C.validate(cfg)
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
     _check_planner_and_policy(cfg)
     os.makedirs(cfg.out, exist_ok=True)
@@ -193,87 +258,38 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     suites = {t: envs.TASKS[t].suite for t in task_names}
     suites.update({r["task"]: envs.TASKS[r["task"]].suite for r in records if r["task"] in envs.TASKS})
 
-    logs = os.path.join(cfg.out, "logs")
-    os.makedirs(logs, exist_ok=True)
-    child_cfg = os.path.abspath(os.path.join(logs, "worker-config.json"))
-    R.atomic_write(child_cfg, json.dumps(dataclasses.replace(cfg, workers=1, resume=True).to_dict(), indent=2))
-    env = _child_env()
     bar = S._Progress(len(wanted), len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
-    started = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-    t0 = time.time()
-    running: List[_Worker] = []
-    ended: List[_Worker] = []
-    signals = {"n": 0}
-    stop = threading.Event()
+    pool = _Pool(cfg, {t: len(v) for t, v in pending.items()}, wanted, bar, envs.TASKS)
+    started, t0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), time.time()
+    stop, signals = threading.Event(), [0]
 
     def on_signal(signum, frame):
-        signals["n"] += 1
+        signals[0] += 1
         stop.set()
-
-    def start(task: str) -> _Worker:
-        part = part_index(task, envs.TASKS)
-        log = os.path.join(logs, f"{task}.log")
-        f = open(log, "a")
-        f.write(f"=== {time.strftime('%Y-%m-%dT%H:%M:%S%z')} worker part {part} ({task}), "
-                f"{len(pending[task])} episodes ===\n")
-        f.flush()
-        path = os.path.join(cfg.out, f"episodes.part-{part}.jsonl")
-        offset = os.path.getsize(path) if os.path.exists(path) else 0
-        cmd = [sys.executable, *CHILD_MAIN, "--config", child_cfg, "--tasks", task, "--worker-part", str(part),
-               "--no-progress"]
-        proc = subprocess.Popen(cmd, env=env, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
-        return _Worker(task, part, proc, log, f, time.time(), offset)
-
-    def collect(w: _Worker):
-        for rec in _tail(os.path.join(cfg.out, f"episodes.part-{w.part}.jsonl"), w):
-            if R.episode_key(rec) in wanted:
-                w.new += 1
-                bar.update(rec, rec["task"])
 
     main_thread = threading.current_thread() is threading.main_thread()
     prev = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
     forwarded = 0
     try:
-        while queue or running:
+        while queue or pool.running:
             if stop.is_set():
                 queue.clear()
-                if forwarded < signals["n"]:
-                    # First signal: stop at the next chunk. Another one: kill now.
-                    sig = signal.SIGTERM if forwarded == 0 else signal.SIGKILL
-                    for w in running:
-                        if w.proc.poll() is None:
-                            w.proc.send_signal(sig)
-                    forwarded = signals["n"]
-            while queue and len(running) < cfg.workers:
-                running.append(start(queue.pop(0)))
+                if forwarded < signals[0]:      # first signal: stop at the next chunk; another: kill now
+                    pool.signal_all(signal.SIGTERM if forwarded == 0 else signal.SIGKILL)
+                    forwarded = signals[0]
+            while queue and len(pool.running) < cfg.workers:
+                pool.start(queue.pop(0))
             stop.wait(POLL_S)
-            for w in list(running):
-                collect(w)
-                if w.proc.poll() is None:
-                    continue
-                w.ended = time.time()
-                w.log_file.close()
-                collect(w)
-                running.remove(w)
-                ended.append(w)
-                if w.proc.returncode != 0 and not (stop.is_set() and w.proc.returncode in STOP_CODES):
-                    print(f"\nworker for task {w.task} failed (exit {w.proc.returncode}); log: {w.log}\n"
-                          f"{_log_tail(w.log)}", file=sys.stderr)
+            pool.poll(stop.is_set())
     finally:
-        for w in running:        # only on an error in this loop: leave no orphan behind
-            if w.proc.poll() is None:
-                w.proc.kill()
-            w.proc.wait()
-            w.log_file.close()
+        pool.kill_all()
         for s, h in prev.items():
             signal.signal(s, h)
         bar.close()
 
-    runs = [_run_entry(cfg.out, w, stop.is_set(), t0) for w in ended]
+    runs = [_run_entry(cfg.out, w, stop.is_set(), t0) for w in pool.ended]
     records = DI.read_all(cfg.out)
-    res = None
-    if records:
-        res = merge(cfg, records, suites, runs, started, time.time() - t0, len(records) - n_before)
+    res = merge(cfg, records, suites, runs, started, time.time() - t0, len(records) - n_before) if records else None
     if stop.is_set():
         print(f"\ninterrupted: {len(records)} finished episodes kept in {cfg.out}; rerun with --resume",
               file=sys.stderr)

@@ -1,0 +1,210 @@
+"""``--workers N`` (``ledger_jax.workers``): a scheduler process and one child process per task.
+
+Real run (one module fixture, CPU physics, 1 episode per task, batch 1): ``sweep.main`` with
+``--workers 2`` over PickXtimes, SwingXtimes and StopCube, where the StopCube child is made to
+crash at start (injected through ``workers.CHILD_MAIN``: it raises before importing anything). PickXtimes and
+SwingXtimes run at once in two children; StopCube starts when one ends and fails. Meanwhile a
+one-process sweep (workers = 1) of PickXtimes and SwingXtimes runs in a subprocess as the
+reference: the merged per-episode records must equal it.
+
+Scheduler-only checks (resume, stop) use fake children (a few lines of Python, no JAX) that
+append a real record to their part file, so they cost no compile.
+"""
+import contextlib
+import io
+import json
+import os
+import shutil
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from ledger_jax import config as C
+from ledger_jax import results as R
+from ledger_jax import sweep
+from ledger_jax import workers as W
+
+TASKS = ("PickXtimes", "SwingXtimes")
+BAD = "StopCube"
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMON = ["--episodes", "1", "--batch", "1", "--backend", "cpu", "--no-progress"]
+CRASH = textwrap.dedent(f"""
+    import sys
+    if {BAD!r} in sys.argv:
+        raise RuntimeError("injected worker failure")
+    from ledger_jax import sweep
+    sys.exit(sweep.main())
+""")
+
+
+def _key(r):
+    return (r["task"], r["seed"], r["index"], r["status"], r["reason"], r["steps"], r["demo_steps"],
+            tuple((d.get("subgoal"), d.get("status"), d.get("prompt_sha")) for d in r["decisions"]),
+            tuple((c["subgoal"], c["obj"], c["t"]) for c in r["completed"]))
+
+
+@pytest.fixture(scope="module")
+def real(tmp_path_factory):
+    root = tmp_path_factory.mktemp("workers")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
+    ref = subprocess.Popen([sys.executable, "-m", "ledger_jax.sweep", "--tasks", ",".join(TASKS), *COMMON,
+                            "--out", str(root / "ref")], env=env, cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.STDOUT, text=True)
+    err = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("JAX_PLATFORMS", "cpu")
+        mp.setattr(W, "CHILD_MAIN", ["-c", CRASH])
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+            rc = sweep.main(["--tasks", ",".join(TASKS + (BAD,)), *COMMON, "--workers", "2",
+                             "--out", str(root / "w2")])
+    log = ref.communicate(timeout=900)[0]
+    assert ref.returncode == 0, log[-3000:]
+    return {"root": root, "out": root / "w2", "rc": rc, "stderr": err.getvalue(),
+            "ref": {R.episode_key(r): r for r in R.read_episodes(str(root / "ref" / "episodes.jsonl"))}}
+
+
+def test_two_workers_give_the_one_process_records_merged(real):
+    out = real["out"]
+    merged = R.read_episodes(str(out / "episodes.jsonl"))
+    assert sorted(_key(r) for r in merged) == sorted(_key(r) for r in real["ref"].values())
+    assert {r["task"] for r in merged} == set(TASKS) and all(r["steps"] > 100 for r in merged)
+    # One part file per task, named by its position in envs.TASKS (the same for any N).
+    import envs
+    for t in TASKS:
+        part = R.read_episodes(str(out / f"episodes.part-{list(envs.TASKS).index(t)}.jsonl"))
+        assert [r["task"] for r in part] == [t]
+    res = json.load(open(out / "results.json"))
+    assert set(res["tasks"]) == set(TASKS) and res["episodes"] == 2
+    assert res["suites"]["Counting"] == pytest.approx(sum(r["status"] == "success" for r in merged) / 2)
+    table = open(out / "table.md").read()
+    assert "Pick Xtimes" in table and "Swing Xtimes" in table
+    m = res["metadata"]
+    assert m["workers"] == 2 and m["config"]["workers"] == 2 and m["config"]["tasks"] == list(TASKS + (BAD,))
+    assert m["throughput"]["episodes"] == 2 and m["throughput"]["wall_s"] > 0
+    assert set(m["timing"]) == set(TASKS)                 # the children's per-task timing
+    # Each child ran the parent's config: only its task, workers and resume differ.
+    same = lambda c: {k: v for k, v in c.items() if k not in ("tasks", "workers", "resume")}
+    child = json.load(open(out / "meta.part-1.json"))["config"]
+    assert same(child) == same(m["config"]) and (child["tasks"], child["workers"]) == (["PickXtimes"], 1)
+    for t in TASKS:
+        assert m["timing"][t]["episodes"] == 1 and m["timing"][t]["chunks"] > 0
+    runs = {r["task"]: r for r in m["worker_runs"]}
+    assert [runs[t]["status"] for t in TASKS] == ["ok", "ok"] and all(runs[t]["episodes"] == 1 for t in TASKS)
+    # The two ran at once; the third waited for a free worker.
+    a, b, c = runs["PickXtimes"], runs["SwingXtimes"], runs[BAD]
+    assert b["start_s"] < a["end_s"] and a["start_s"] < b["end_s"]
+    assert c["start_s"] >= min(a["end_s"], b["end_s"])
+
+
+def test_a_failed_worker_is_reported_and_the_others_merged(real):
+    out = real["out"]
+    assert real["rc"] == 1
+    log = str(out / "logs" / f"{BAD}.log")
+    assert f"worker for task {BAD} failed (exit 1); log: {log}" in real["stderr"]
+    assert "injected worker failure" in open(log).read()
+    run = [r for r in json.load(open(out / "results.json"))["metadata"]["worker_runs"] if r["task"] == BAD]
+    assert [(r["status"], r["returncode"], r["episodes"]) for r in run] == [("failed", 1, 0)]
+    assert "injected worker failure" not in open(out / "logs" / "PickXtimes.log").read()
+
+
+# ----------------------------------------------------------------------------- fake children (no JAX)
+FAKE = textwrap.dedent("""
+    import json, os, signal, sys, time
+    argv = sys.argv[1:]
+    task, part = argv[argv.index("--tasks") + 1], int(argv[argv.index("--worker-part") + 1])
+    out = json.load(open(argv[argv.index("--config") + 1]))["out"]
+    stopped = []
+    signal.signal(signal.SIGTERM, lambda s, f: stopped.append(s))
+    rec = json.load(open(os.environ["FAKE_RECORDS"]))[task]
+    with open(os.path.join(out, f"episodes.part-{part}.jsonl"), "a") as f:
+        f.write(json.dumps(rec) + "\\n")
+    if os.environ.get("FAKE_MODE") == "stop":
+        if task == "SwingXtimes":    # the stop comes once the other child is ready (its record is written)
+            other = os.path.join(out, "episodes.part-1.jsonl")
+            while not (os.path.exists(other) and os.path.getsize(other)):
+                time.sleep(0.02)
+            os.kill(os.getppid(), signal.SIGTERM)
+        t0 = time.time()
+        while not stopped and time.time() - t0 < 60:
+            time.sleep(0.05)
+        print("fake worker got SIGTERM" if stopped else "fake worker never got SIGTERM")
+        sys.exit(130)
+""")
+
+
+@pytest.fixture
+def fake(real, tmp_path, monkeypatch):
+    recs = {r["task"]: r for r in real["ref"].values()}
+    recs[BAD] = dict(recs["PickXtimes"], task=BAD)
+    path = tmp_path / "records.json"
+    path.write_text(json.dumps(recs))
+    monkeypatch.setenv("FAKE_RECORDS", str(path))
+    monkeypatch.setattr(W, "CHILD_MAIN", ["-c", FAKE])
+    return recs
+
+
+def _cfg(out, **kw):
+    return C.SweepConfig(tasks=TASKS + (BAD,), episodes=1, batch=1, backend="cpu", out=str(out), **kw)
+
+
+def test_resume_starts_only_the_tasks_left(real, fake, tmp_path):
+    """A directory whose part files hold PickXtimes and StopCube: a resume with another N starts
+    only SwingXtimes; a second resume starts nothing; the merge keeps every record once."""
+    out = tmp_path / "resume"
+    out.mkdir()
+    for t, p in (("PickXtimes", 1), (BAD, 3)):
+        R.append_episode(str(out / f"episodes.part-{p}.jsonl"), fake[t])
+    with pytest.raises(C.ConfigError, match="field 'out'.*--resume"):
+        W.run(_cfg(out, workers=3), progress=False)
+    res = W.run(_cfg(out, workers=3, resume=True), progress=False)
+    assert sorted(os.listdir(out / "logs")) == ["SwingXtimes.log", "worker-config.json"]
+    assert [r["task"] for r in res["metadata"]["worker_runs"]] == ["SwingXtimes"]
+    merged = R.read_episodes(str(out / "episodes.jsonl"))
+    assert sorted(_key(r) for r in merged) == sorted(_key(fake[t]) for t in TASKS + (BAD,))
+    res = W.run(_cfg(out, workers=2, resume=True), progress=False)
+    assert res["metadata"]["worker_runs"] == [] and res["episodes"] == 3
+
+
+def test_stop_forwards_sigterm_waits_and_merges(fake, tmp_path, monkeypatch):
+    """SIGTERM to the scheduler (sent by one of its children): the running children get SIGTERM,
+    the queued task never starts, what they finished is merged, then KeyboardInterrupt."""
+    monkeypatch.setenv("FAKE_MODE", "stop")
+    out = tmp_path / "stop"
+    with pytest.raises(KeyboardInterrupt):
+        W.run(_cfg(out, workers=2), progress=False)
+    for t in TASKS:
+        assert "fake worker got SIGTERM" in open(out / "logs" / f"{t}.log").read()
+    assert not (out / "logs" / f"{BAD}.log").exists()
+    res = json.load(open(out / "results.json"))
+    assert set(res["tasks"]) == set(TASKS)
+    assert [(r["task"], r["status"]) for r in res["metadata"]["worker_runs"]] in (
+        [(t, "stopped") for t in TASKS], [(t, "stopped") for t in reversed(TASKS)])
+
+
+# ----------------------------------------------------------------------------- config (no processes)
+def test_bad_workers_values_name_the_field(tmp_path, capsys):
+    for bad in (0, -2):
+        with pytest.raises(C.ConfigError, match="field 'workers': must be >= 1"):
+            C.from_mapping({"workers": bad})
+    with pytest.raises(C.ConfigError, match="field 'workers'"):
+        C.from_mapping({"workers": "two"})
+    for devices in (2, "all"):
+        with pytest.raises(C.ConfigError, match="field 'workers'.*field 'devices'"):
+            C.from_mapping({"workers": 2, "devices": devices, "batch": 2})
+    assert C.from_mapping({"workers": 4}).workers == 4 and C.SweepConfig().workers == 1
+    rc = sweep.main(["--workers", "2", "--num-hosts", "2", "--host-index", "0", "--coordinator", "127.0.0.1:1",
+                     "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "field 'workers'" in err and "--num-hosts 2" in err
+
+
+def test_most_expensive_tasks_start_first():
+    import envs
+    pending = {t: [(7, 0)] for t in ("PickXtimes", "InsertPeg", "VideoUnmask", "SwingXtimes")}
+    pending["BinFill"] = []
+    assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "VideoUnmask", "PickXtimes", "SwingXtimes"]
+    pending["SwingXtimes"] = [(7, i) for i in range(10)]          # ten rollouts outweigh one demo
+    assert W.schedule(pending, envs.TASKS)[0] == "SwingXtimes"
+    assert W.part_index("PickXtimes", envs.TASKS) == 1

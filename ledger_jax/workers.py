@@ -216,8 +216,11 @@ class _Pool:
             self.running.remove(w)
             self.ended.append(w)
             if w.proc.returncode != 0 and not (stopping and w.proc.returncode in STOP_CODES):
-                print(f"\nworker for task {w.task} failed (exit {w.proc.returncode}); log: {w.log}\n"
-                      f"{_log_tail(w.log)}", file=sys.stderr)
+                msg = f"worker for task {w.task} failed (exit {w.proc.returncode}); log: {w.log}\n{_log_tail(w.log)}"
+                if self.bar.bar is not None:
+                    self.bar.bar.write(msg, file=sys.stderr)
+                else:
+                    print(msg, file=sys.stderr)
 
     def signal_all(self, sig: int) -> None:
         for w in self.running:
@@ -310,7 +313,7 @@ def _run_entry(out: str, w: _Worker, stopping: bool, t0: float) -> Dict[str, Any
              "episodes": w.new, "start_s": round(w.started - t0, 3), "end_s": round((w.ended or time.time()) - t0, 3)}
     meta_path = os.path.join(out, f"meta.part-{w.part}.json")
     try:
-        if os.path.getmtime(meta_path) >= w.started:
+        if os.path.getmtime(meta_path) >= w.started - 2:     # 2 s: coarse file-system clocks
             with open(meta_path) as f:
                 m = json.load(f)
             entry.update(timing=m.get("timing", {}).get(w.task), throughput=m.get("throughput"),

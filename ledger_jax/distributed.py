@@ -153,11 +153,13 @@ def read_metas(out: str) -> List[Dict[str, Any]]:
     return sorted(metas, key=lambda m: m.get("host_index", 0))
 
 
-def merge(out: str, suites: Optional[Mapping[str, str]] = None, plot: bool = True) -> Dict[str, Any]:
+def merge(out: str, suites: Optional[Mapping[str, str]] = None, plot: bool = True,
+          metadata: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
     """Gather every part of ``out`` into ``episodes.jsonl`` and the derived files; returns results.
 
-    Metadata: host 0's (config, versions, device, ...) plus ``hosts``: each host's metadata
-    (devices, episodes run, wall time, episodes/hour)."""
+    Metadata: ``metadata`` (the merging run's own, e.g. a single-process ``--resume`` of a
+    multi-part directory), else host 0's (config, versions, device, ...); plus ``hosts``: each
+    part's metadata (devices, episodes run, wall time, episodes/hour)."""
     if not os.path.isdir(out):
         raise ConfigError(f"field 'out': {out} is not a directory")
     records = read_all(out)
@@ -165,7 +167,7 @@ def merge(out: str, suites: Optional[Mapping[str, str]] = None, plot: bool = Tru
         raise ConfigError(f"field 'out': no finished episodes in {out} (no episodes.jsonl, no episodes.part-*.jsonl)")
     write_merged(out, records)
     metas = read_metas(out)
-    meta: Dict[str, Any] = dict(metas[0]) if metas else {}
+    meta: Dict[str, Any] = dict(metadata) if metadata is not None else (dict(metas[0]) if metas else {})
     meta.pop("host_index", None)
     meta["hosts"] = [{k: m.get(k) for k in ("host_index", "num_hosts", "device", "devices", "throughput", "wall_s")}
                      for m in metas]

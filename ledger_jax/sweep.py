@@ -254,7 +254,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
             if cluster.is_main:
                 res = DI.merge(cfg.out, suites)
         elif DI.part_files(cfg.out):          # a single-host resume of a multi-host directory
-            res = DI.merge(cfg.out, suites)
+            res = DI.merge(cfg.out, suites, metadata=meta)
     if interrupted:
         print(f"\ninterrupted: {len(records)} finished episodes kept in {ep_path}; rerun with --resume",
               file=sys.stderr)

@@ -194,7 +194,11 @@ class _Pool:
         offset = os.path.getsize(path) if os.path.exists(path) else 0
         cmd = [sys.executable, *CHILD_MAIN, "--config", self.child_cfg, "--tasks", task,
                "--worker-part", str(part), "--no-progress"]
-        proc = subprocess.Popen(cmd, env=self.env, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL)
+        # Own session: a terminal's Ctrl-C (or a signal to the parent's process group) reaches only
+        # the parent, which forwards SIGTERM; the child then stops at its next chunk boundary instead
+        # of having its XLA compiler subprocesses (ptxas) killed under it.
+        proc = subprocess.Popen(cmd, env=self.env, stdout=f, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                start_new_session=True)
         self.running.append(_Worker(task, part, proc, log, f, time.time(), offset))
 
     def _collect(self, w: _Worker) -> None:

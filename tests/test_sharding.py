@@ -177,8 +177,12 @@ def test_merge_gathers_overlapping_parts_without_duplicates_or_losses(tmp_path):
     assert [h["host_index"] for h in res["metadata"]["hosts"]] == [0, 1]
     before = open(os.path.join(out, "episodes.jsonl")).read()
     with pytest.warns(UserWarning):
-        DI.merge(out)
+        again = DI.merge(out, metadata={"wall_s": 12.5, "config": {"planner": "ledger"}})
     assert open(os.path.join(out, "episodes.jsonl")).read() == before
+    # a merging run's own metadata (a single-process --resume of a multi-part directory) heads the
+    # results; the parts' metadata stay under "hosts"
+    assert again["metadata"]["wall_s"] == 12.5 and "host_index" not in again["metadata"]
+    assert [h["host_index"] for h in again["metadata"]["hosts"]] == [0, 1]
 
 
 def test_concurrent_physics_calls_do_not_share_state():

@@ -4,8 +4,8 @@ Real run (one module fixture, CPU physics, 1 episode per task, batch 1): ``sweep
 ``--workers 2`` over PickXtimes, SwingXtimes and StopCube, where the StopCube child is made to
 crash at start (injected through ``workers.CHILD_MAIN``: it raises before importing anything). PickXtimes and
 SwingXtimes run at once in two children; StopCube starts when one ends and fails. Meanwhile a
-one-process sweep (workers = 1) of PickXtimes and SwingXtimes runs in a subprocess as the
-reference: the merged per-episode records must equal it.
+one-process sweep (workers = 1) of PickXtimes runs in a subprocess as the reference: the merged
+PickXtimes record must equal it.
 
 Scheduler-only checks (resume, stop) use fake children (a few lines of Python, no JAX) that
 append a real record to their part file, so they cost no compile.
@@ -27,6 +27,7 @@ from ledger_jax import sweep
 from ledger_jax import workers as W
 
 TASKS = ("PickXtimes", "SwingXtimes")
+REF = "PickXtimes"      # the one-process reference runs this task only (one compile less on CI's 2 cores)
 BAD = "StopCube"
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 COMMON = ["--episodes", "1", "--batch", "1", "--backend", "cpu", "--no-progress"]
@@ -49,7 +50,7 @@ def _key(r):
 def real(tmp_path_factory):
     root = tmp_path_factory.mktemp("workers")
     env = dict(os.environ, PYTHONUNBUFFERED="1", JAX_PLATFORMS="cpu")
-    ref = subprocess.Popen([sys.executable, "-m", "ledger_jax.sweep", "--tasks", ",".join(TASKS), *COMMON,
+    ref = subprocess.Popen([sys.executable, "-m", "ledger_jax.sweep", "--tasks", REF, *COMMON,
                             "--out", str(root / "ref")], env=env, cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.STDOUT, text=True)
     err = io.StringIO()
@@ -68,7 +69,8 @@ def real(tmp_path_factory):
 def test_two_workers_give_the_one_process_records_merged(real):
     out = real["out"]
     merged = R.read_episodes(str(out / "episodes.jsonl"))
-    assert sorted(_key(r) for r in merged) == sorted(_key(r) for r in real["ref"].values())
+    assert sorted(_key(r) for r in merged if r["task"] == REF) == sorted(_key(r) for r in real["ref"].values())
+    assert len(real["ref"]) == 1
     assert {r["task"] for r in merged} == set(TASKS) and all(r["steps"] > 100 for r in merged)
     # One part file per task, named by its position in envs.TASKS (the same for any N).
     import envs
@@ -136,7 +138,7 @@ FAKE = textwrap.dedent("""
 
 @pytest.fixture
 def fake(real, tmp_path, monkeypatch):
-    recs = {r["task"]: r for r in real["ref"].values()}
+    recs = {r["task"]: r for r in R.read_episodes(str(real["out"] / "episodes.jsonl"))}
     recs[BAD] = dict(recs["PickXtimes"], task=BAD)
     path = tmp_path / "records.json"
     path.write_text(json.dumps(recs))

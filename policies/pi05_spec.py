@@ -3,8 +3,12 @@
 Forms (options after the first comma, ``key=value``, comma separated):
 
     DIR[,tokenizer=PATH][,asset_id=ID | ,norm_stats=PATH][,config=pi05][,dtype=bfloat16]
-        [,delta_joints=0][,modulator=1][,num_steps=10][,capacity=N]
-    random:CONFIG[,dtype=float32][,tokenizer=PATH][,capacity=N][,num_steps=10]
+        [,delta_joints=0][,modulator=1][,num_steps=10][,capacity=N][,fused=0]
+    random:CONFIG[,dtype=float32][,tokenizer=PATH][,capacity=N][,num_steps=10][,fused=0]
+
+``fused=1``: the fused denoising loop with unrolled expert layers (``model.denoise_fused``; the
+B = 1 latency path, 31.8 ms vs 42.1 ms per chunk on an H100, BENCHMARKS.md); same actions up to
+float rounding.
 
 ``DIR`` is an openpi checkpoint step directory (``DIR/params`` + ``DIR/assets/<id>/norm_stats.json``)
 or the params directory itself (then ``norm_stats=`` is needed unless ``DIR/../assets`` holds
@@ -33,7 +37,7 @@ RANDOM_PREFIX = "random:"
 # Frames an episode's memory must hold: (demo + rollout) / 16 per query; 128 covers every task.
 RANDOM_CAPACITY = 128
 _OPTIONS = {"tokenizer": str, "asset_id": str, "norm_stats": str, "config": str, "dtype": str,
-            "delta_joints": bool, "modulator": bool, "num_steps": int, "capacity": int}
+            "delta_joints": bool, "modulator": bool, "num_steps": int, "capacity": int, "fused": bool}
 
 
 class ByteTokenizer:
@@ -133,7 +137,7 @@ def load(checkpoint: str):
     head, opts = parse(checkpoint)
     if head.startswith(RANDOM_PREFIX):
         name = head[len(RANDOM_PREFIX):]
-        bad = sorted(set(opts) - {"dtype", "tokenizer", "capacity", "num_steps"})
+        bad = sorted(set(opts) - {"dtype", "tokenizer", "capacity", "num_steps", "fused"})
         if bad:
             raise ValueError(f"checkpoint option {bad[0]!r} does not apply to random weights")
         try:
@@ -146,7 +150,9 @@ def load(checkpoint: str):
         tok = None
         if "tokenizer" in opts:
             tok = PromptTokenizer(_tokenizer_path([], opts["tokenizer"]), cfg.max_token_len)
-        pol = Pi05Policy.random(cfg, dtype=dtype, tokenizer=tok, num_steps=opts.get("num_steps", 10))
+        fused = opts.get("fused", False)
+        pol = Pi05Policy.random(cfg, dtype=dtype, tokenizer=tok, num_steps=opts.get("num_steps", 10),
+                                fused_denoise=fused, unroll_expert=fused)
         if pol.tokenizer is None:
             pol.tokenizer = ByteTokenizer(cfg.vocab_size, cfg.max_token_len)
         return pol
@@ -160,6 +166,7 @@ def load(checkpoint: str):
     tok = _tokenizer_path([root, step_dir], opts.get("tokenizer"))
     kw = {k: opts[k] for k in ("delta_joints", "num_steps") if k in opts}
     kw["use_modulator"] = opts.get("modulator", True)
+    kw["fused_denoise"] = kw["unroll_expert"] = opts.get("fused", False)
     dtype = opts.get("dtype", "bfloat16")
     try:  # Pi05Policy.from_checkpoint, with the frame memory's capacity (not a parameter) settable
         cfg = get_config(opts.get("config", "pi05"))

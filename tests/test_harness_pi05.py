@@ -127,6 +127,9 @@ def test_checkpoint_errors(tmp_path):
         make_policy("pi05", checkpoint="random:small,tokenzer=x")
     with pytest.raises(ValueError, match="'capacity'.*expected int"):
         pi05_spec.parse("d,capacity=many")
+    assert pi05_spec.parse("d,fused=1")[1] == {"fused": True}
+    fast = make_policy("pi05", checkpoint="random:small,fused=1").options["model"]
+    assert fast.fused_denoise and fast.unroll_expert and not fast.unroll_steps
     # a corrupt params directory: named, before anything runs
     (tmp_path / "ck" / "params").mkdir(parents=True)
     (tmp_path / "ck" / "params" / "junk").write_text("not orbax")

@@ -31,6 +31,7 @@ def main(argv=None) -> int:
 
     import envs
     from envs.physics import enable_compilation_cache
+    from ledger_jax.harness import _Timing
     from envs.rollout import Runner, run_episodes
     from envs.tasks import base
     enable_compilation_cache()
@@ -42,9 +43,16 @@ def main(argv=None) -> int:
         t0 = time.time()
         runner = Runner(envs.make(n, backend=args.backend), chunk=args.chunk)
         idx = [int(v) for v in args.indices.split(",")] if args.indices else list(range(args.episodes))
-        res = run_episodes(n, idx, split=args.split, seed=args.seed, mode=args.mode, runner=runner)
+        tm = _Timing(len(idx))     # JAX compile seconds seen while the episodes ran (jax.monitoring)
+        try:
+            res = run_episodes(n, idx, split=args.split, seed=args.seed, mode=args.mode, runner=runner)
+        finally:
+            tm.close()
+        steady = tm.wall_s - tm.compile_s      # both over the whole call (episode setup included)
         row = dict(success=res["success_rate"], episodes=len(res["status"]), wall_s=round(res["wall_s"], 2),
-                   episodes_per_s=round(res["episodes_per_s"], 3), backend=runner.env.physics.backend)
+                   episodes_per_s=round(res["episodes_per_s"], 3), backend=runner.env.physics.backend,
+                   compile_s=round(tm.compile_s, 2),
+                   episodes_per_s_steady=round(len(res["status"]) / steady, 3) if steady > 0 else None)
         for d, dn in enumerate(base.DIFFICULTIES):
             sel = res["difficulty"] == d
             row[dn] = float(np.mean(res["status"][sel] == base.SUCCESS)) if sel.any() else None
@@ -59,6 +67,7 @@ def main(argv=None) -> int:
             row["episodes_per_s_compiled"] = round(res2["episodes_per_s"], 3)
         row["total_s"] = round(time.time() - t0, 1)
         rows[n] = row
+        print("[row] " + json.dumps(dict(task=n, **row)), flush=True)   # a run cut short keeps its finished tasks
         print(f"{n:18s} success {row['success']*100:5.1f}%  easy {row['easy']}  medium {row['medium']}  "
               f"hard {row['hard']}  {row['episodes_per_s']:.3f} ep/s  reasons {reasons}", flush=True)
         bad = [int(i) for i, s in zip(res["index"], res["status"]) if s != base.SUCCESS]

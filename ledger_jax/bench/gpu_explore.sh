@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
-# cost): bash ledger_jax/bench/gpu_explore.sh [groups...]   groups: physics render policy
+# cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
+#   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch objmem1-3 (next)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -29,5 +30,44 @@ if want policy; then
   XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
     run policy_b1_graphs_unroll 90 $PB --unroll-expert
 fi
+# ---- next session's open questions (BENCHMARKS.md, run 4)
+if want solver; then   # solver settings: baseline in the same run
+  run phys_i4 90 $P
+  run phys_i2 90 $P --iterations 2 --ls-iterations 4
+  run phys_i3 90 $P --iterations 3 --ls-iterations 4
+  run phys_i2_32k 150 python3 -m ledger_jax.bench physics --backend mjx --worlds 32768 --steps 10 --repeats 1 \
+    --iterations 2 --ls-iterations 4 --json
+fi
+if want render2; then
+  run rend_t8 90 $R --worlds 2048
+  run rend_t16 90 $R --worlds 2048 --tile 16
+  run rend_t32 90 $R --worlds 2048 --tile 32
+  run rend_t16_w8192 200 $R --worlds 8192 --tile 16 --iters 2
+fi
+if want policy2; then  # the fused loop at B = 128 (the throughput target) and B = 1 again
+  run policy_fused_b128 300 python3 -m ledger_jax.bench policy --config pi05 --batch 1,128 \
+    --variants "base;fused+unroll" --json
+fi
+if want loop; then     # closed-loop step latency at 150 slots: XLA command buffers around MJX's loops
+  S="python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 50 --seeds 7,42,0 --batch 150 --backend mjx --no-progress"
+  run loop_base 240 $S --out "$OUT/loop_base"
+  XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
+    run loop_graphs 240 $S --out "$OUT/loop_graphs"
+fi
+if want batch; then    # episodes/hour at large batches (one task, continuous batching)
+  run batch_1024 300 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 1024 --batch 1024 --backend mjx \
+    --no-progress --out "$OUT/batch_1024"
+  run batch_4096 420 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 4096 --batch 4096 --backend mjx \
+    --no-progress --out "$OUT/batch_4096"
+fi
+E="python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json"
+# issue 4's GPU episodes/s (the CPU table's command): ~2-3 min per task with its compile; each task's
+# row is printed as a '[row] {json}' line as soon as it is done
+if want objmem1; then run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; fi
+if want objmem2; then run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; fi
+if want objmem3; then run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; fi
+for d in "$OUT"/loop_* "$OUT"/batch_*; do   # keep results, drop bulky episode logs from the return
+  [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
+done
 finish
 exit 0

@@ -291,3 +291,18 @@ def test_pair_culling_equals_tile_culling(library, library_pairs):
         Renderer(scene, cull="pairs", pair_cap={"boxes": 8})
     with pytest.raises(ValueError, match="cull='pair'"):
         Renderer(scene, cull="pair")
+
+
+def test_pair_capacity_holds_the_busiest_task_scene():
+    """VideoUnmask's hard episodes put 15 containers (95 boxes) on the table: the pair work lists are
+    sized per scene (``PAIRS_PER_GEOM``), so nothing is dropped; the old fixed default dropped
+    ~1,100 items there (whole container walls missing from the picture)."""
+    import envs
+    from envs.render.renderer import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
+    env = envs.make("VideoUnmask", backend="cpu")
+    rend = Renderer(env.scene, 256, 256)
+    nbox = sum(len(g.gids) for g in rend.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box")
+    assert rend.pair_cap["box"] == max(DEFAULT_PAIR_CAP["box"], PAIRS_PER_GEOM * nbox) > DEFAULT_PAIR_CAP["box"]
+    ep = jax.tree.map(lambda x: x[0], env.episodes("test", 0, np.asarray([38], np.int32)))   # hard, 15 containers
+    s = env.reset(ep)
+    assert int(jax.jit(lambda p, q, c: rend.render_debug(p, q, c, "front")[3])(s.phys.xpos, s.phys.xquat, s.rgba)) == 0

@@ -107,7 +107,6 @@ class Renderer:
         if cull not in ("tiles", "pairs"):
             raise ValueError(f"Renderer(cull={cull!r}): valid: tiles, pairs")
         self.cull = cull
-        self.pair_cap = _pair_caps(pair_cap, int(tile))
         self.entity_names = names
         self.nentity = max(len(names), int(geom_entity.max()) + 1)
 
@@ -140,6 +139,8 @@ class Renderer:
                 if sel.any():
                     groups_.append(_Group(t, np.nonzero(sel)[0].astype(np.int32), culled))
         self.groups = tuple(groups_)
+        self.pair_cap = _pair_caps(pair_cap, int(tile),
+                                   {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled})
 
         self.cameras: Dict[str, Camera] = {}
         for c in range(m.ncam):
@@ -555,16 +556,24 @@ def _k_per_type(k_cull) -> Dict[str, int]:
 # headroom over the most measured on the task scenes (primary: boxes 610 in the object-library
 # scene, cylinders 751 in PatternLock's grid; shadow rays: the arm's capsules 775 in RouteStick,
 # cylinders 793 in PatternLock). Shadow work is keyed ``shadow_<type>``.
+# Scenes with many geoms of a type need more: VideoUnmask's hard episodes (15 containers, 95 boxes)
+# need ~2,400 box items at tile 8, 25 per box; every scene gets at least PAIRS_PER_GEOM per geom
+# (tile 8; 32 leaves the object-library scene's 37 boxes at the default).
+PAIRS_PER_GEOM = 32
 DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1024, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
                     "shadow_box": 1536, "shadow_capsule": 1536, "shadow_cylinder": 1536, "shadow_sphere": 384,
                     "shadow_ellipsoid": 128}
 
 
-def _pair_caps(cap, tile: int) -> Dict[str, int]:
+def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[str, int]:
     """Per culled type (and ``shadow_<type>``) the work-item capacity of ``cull="pairs"``: the
-    defaults (scaled to the tile size), one int for all, or a dict overriding some."""
+    defaults, raised to ``PAIRS_PER_GEOM`` items per geom of the type for scenes with many of them
+    (``counts``: culled geoms per type), scaled to the tile size; one int for all, or a dict
+    overriding some."""
     scale = (8.0 / tile) ** 2
-    out = {t: max(16, int(np.ceil(v * scale))) for t, v in DEFAULT_PAIR_CAP.items()}
+    counts = counts or {}
+    out = {t: max(16, int(np.ceil(max(v, PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0)) * scale)))
+           for t, v in DEFAULT_PAIR_CAP.items()}
     if isinstance(cap, (int, np.integer)):
         out = {t: int(cap) for t in out}
     elif cap is not None:

@@ -12,7 +12,8 @@ from ledger_jax.bench.profiling import summarize_trace
 def test_parse_variants_knobs_and_errors():
     v = parse_variants("base; fused+unroll+steps ;unroll+cudnn")
     assert [x["name"] for x in v] == ["base", "fused+unroll+steps", "unroll+cudnn"]
-    assert v[0] == dict(name="base", unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla")
+    assert v[0] == dict(name="base", unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla",
+                        presplit=False, split_attn=False)
     assert v[1]["fused"] and v[1]["unroll_steps"] and v[1]["unroll_expert"] and v[1]["attn_impl"] == "xla"
     assert v[2]["attn_impl"] == "cudnn" and not v[2]["fused"]
     with pytest.raises(ValueError, match="unknown knob 'fuse'"):

@@ -217,8 +217,8 @@ def test_fused_denoise_matches_reference_with_modulator(modulated, inputs):
     modulator on (random, non-zero modulator weights in ``modulated``)."""
     mem = modulated.add_frames(modulated.init_memory(3), inputs["demo"])
     a, _ = _act(modulated, mem, inputs)
-    for unroll_steps in (False, True):
+    for kw in (dict(), dict(unroll_steps=True, presplit=True, split_attn=True)):
         fused = Pi05Policy(modulated.cfg, modulated.params, modulated.norm_stats, dtype="float32",
-                           buckets=BUCKETS, fused_denoise=True, unroll_steps=unroll_steps)
+                           buckets=BUCKETS, fused_denoise=True, **kw)
         b, _ = _act(fused, mem, inputs)
         np.testing.assert_allclose(b, a, rtol=1e-5, atol=1e-5)

@@ -39,7 +39,8 @@ def matmul_peak(jax, jnp, n: int, reps: int = 10) -> float:
 
 
 # step knobs a variant name may join with '+'
-KNOBS = {"unroll": "unroll_expert", "fused": "fused", "steps": "unroll_steps", "cudnn": "attn_impl"}
+KNOBS = {"unroll": "unroll_expert", "fused": "fused", "steps": "unroll_steps", "cudnn": "attn_impl",
+         "split": "presplit", "sattn": "split_attn"}
 
 
 def parse_variants(spec: str) -> list:
@@ -48,13 +49,15 @@ def parse_variants(spec: str) -> list:
     for name in (v.strip() for v in spec.split(";")):
         if not name:
             continue
-        v = dict(name=name, unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla")
+        v = dict(name=name, unroll_expert=False, fused=False, unroll_steps=False, attn_impl="xla",
+                 presplit=False, split_attn=False)
         for knob in ([] if name == "base" else name.split("+")):
             if knob not in KNOBS:
                 raise ValueError(f"--variants: unknown knob {knob!r} in {name!r}; valid: base, {', '.join(KNOBS)}")
             v[KNOBS[knob]] = "cudnn" if knob == "cudnn" else True
-        if v["unroll_steps"] and not v["fused"]:
-            raise ValueError(f"--variants: {name!r}: 'steps' needs 'fused'")
+        for knob in ("steps", "split", "sattn"):
+            if v[KNOBS[knob]] and not v["fused"]:
+                raise ValueError(f"--variants: {name!r}: '{knob}' needs 'fused'")
         out.append(v)
     if not out:
         raise ValueError("--variants: no variant given")
@@ -104,7 +107,9 @@ def breakdown(policy, cfg, dt, variant, call_args, iters) -> dict:
     noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.action_horizon, cfg.action_dim)))(keys)
     if variant["fused"]:
         den = jax.jit(lambda p, kv, pm, n, m: M.denoise_fused(p, kv, pm, n, cfg, dt, policy.num_steps, m, unroll=unroll,
-                                                              unroll_steps=variant["unroll_steps"], attn_impl=attn))
+                                                              unroll_steps=variant["unroll_steps"], attn_impl=attn,
+                                                              presplit=variant["presplit"],
+                                                              split_attn=variant["split_attn"]))
     else:
         den = jax.jit(lambda p, kv, pm, n, m: M.denoise(p, kv, pm, n, cfg, dt, policy.num_steps, m, unroll=unroll))
     parts = {"siglip_2cams": (enc, (params, front, wrist)), "prefix": (pre, (params, img, obs)),
@@ -196,7 +201,8 @@ def main(argv=None) -> int:
     results = []
     for B, variant in ((b, v) for b in batches for v in variants):
         step = _jitted_step(cfg, policy.dtype, policy.num_steps, modulator, variant["unroll_expert"],
-                            variant["fused"], variant["unroll_steps"], variant["attn_impl"])
+                            variant["fused"], variant["unroll_steps"], variant["attn_impl"],
+                            variant["presplit"], variant["split_attn"])
         key = jax.random.key(B, impl="rbg")
         k1, k2, k3 = jax.random.split(key, 3)
         front = jax.random.randint(k1, (B, 256, 256, 3), 0, 256, jnp.int32).astype(jnp.uint8)

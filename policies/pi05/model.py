@@ -400,9 +400,31 @@ def _norm_ada(x, mod):
     return (normed * (1 + scale) + shift).astype(dtype), gate
 
 
+def attention_split(q, kp, vp, ks, vs, mask, dtype):
+    """``attention`` over the keys [cached prefix | suffix] without concatenating them: logits of
+    both parts, one softmax over their concatenation (small: T x (P + T)), two value products."""
+    B, T, N, H = q.shape
+    K = kp.shape[2]
+    q = q.reshape(B, T, K, N // K, H)
+    P = kp.shape[1]
+    lp = jnp.einsum("BTKGH,BSKH->BKGTS", q, kp, preferred_element_type=F32)
+    ls = jnp.einsum("BTKGH,BSKH->BKGTS", q, ks, preferred_element_type=F32)
+    logits = jnp.where(mask[:, None, None, :, :], jnp.concatenate([lp, ls], axis=-1), BIG_NEG)
+    probs = jax.nn.softmax(logits, axis=-1).astype(dtype)
+    enc = (jnp.einsum("BKGTS,BSKH->BTKGH", probs[..., :P], vp)
+           + jnp.einsum("BKGTS,BSKH->BTKGH", probs[..., P:], vs))
+    return enc.reshape(B, T, N, H)
+
+
 def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, num_steps=10, mod=None,
-                  unroll=1, unroll_steps: bool = False, attn_impl: str = "xla"):
-    """``denoise`` with the per-layer work fused as described above; same arguments and result."""
+                  unroll=1, unroll_steps: bool = False, attn_impl: str = "xla", presplit: bool = False,
+                  split_attn: bool = False):
+    """``denoise`` with the per-layer work fused as described above; same arguments and result.
+
+    ``presplit``: slice every layer's weights, KV cache and modulator inputs once per call, before
+    the Euler loop, and run the layers as a Python loop (unrolled) on the slices, so no step
+    re-slices the stacked arrays. ``split_attn``: ``attention_split`` (no per-layer, per-step copy
+    of the prefix KV cache into a concatenation)."""
     p_llm = params["PaliGemma"]["llm"]
     lp_all = p_llm["layers"]
     E = cfg.expert
@@ -443,9 +465,12 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
         v = qkv[..., (N + K) * H:].reshape(B, H_act, K, H)
         q = apply_rope(q, positions) * E.head_dim ** -0.5
         k = apply_rope(k, positions)
-        k = jnp.concatenate([kv[0], k], axis=1)
-        v = jnp.concatenate([kv[1], v], axis=1)
-        enc = attention(q, k, v, full, attn_impl)
+        if split_attn:
+            enc = attention_split(q, kv[0], kv[1], k, v, full, dtype)
+        else:
+            k = jnp.concatenate([kv[0], k], axis=1)
+            v = jnp.concatenate([kv[1], v], axis=1)
+            enc = attention(q, k, v, full, attn_impl)
         x = x + jnp.einsum("BTNH,NHD->BTD", enc, w["wo"]) * g
         y, g = _norm_ada(x, af)
         if m is not None:
@@ -454,9 +479,17 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
         y = jnp.dot(gelu(gu[0]) * gu[1], w["lin"])
         return x + y * g, None
 
+    if presplit:
+        per_layer = [jax.tree.map(lambda a, l=l: a[l], (layers, kv_cache, mod)) for l in range(L)]
+
     def velocity(x_t, s):
         x = linear_f32(x_t, params["action_in_proj"]).astype(dtype)
-        x, _ = jax.lax.scan(layer, x, (layers, kv_cache, mod, ada_attn[s], ada_ffw[s]), unroll=unroll)
+        if presplit:
+            aa, af = ada_attn[s], ada_ffw[s]
+            for l, (w, kv, m) in enumerate(per_layer):
+                x, _ = layer(x, (w, kv, m, aa[l], af[l]))
+        else:
+            x, _ = jax.lax.scan(layer, x, (layers, kv_cache, mod, ada_attn[s], ada_ffw[s]), unroll=unroll)
         x = _norm_ada(x, ada_final[s])[0]
         return linear_f32(x, params["action_out_proj"])
 

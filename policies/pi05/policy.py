@@ -62,6 +62,8 @@ class Pi05Policy:
     fused_denoise: bool = False  # model.denoise_fused: fewer, larger kernels per expert layer (GPU latency knob)
     unroll_steps: bool = False   # unroll the Euler steps (with fused_denoise)
     attn_impl: str = "xla"       # "cudnn": jax.nn.dot_product_attention's fused kernel (GPU)
+    presplit: bool = False       # with fused_denoise: per-layer slices once per call (model.denoise_fused)
+    split_attn: bool = False     # with fused_denoise: attention without the prefix-KV concatenation
 
     def __post_init__(self):
         if self.cfg.action_horizon != CHUNK:
@@ -74,11 +76,12 @@ class Pi05Policy:
         self._act_q99 = jnp.asarray(a["q99"][:ROBOT_DIM], jnp.float32)
         if self.attn_impl not in ("xla", "cudnn"):
             raise ValueError(f"attn_impl: expected 'xla' or 'cudnn', got {self.attn_impl!r}")
-        if self.unroll_steps and not self.fused_denoise:
-            raise ValueError("unroll_steps: needs fused_denoise=True")
+        for knob in ("unroll_steps", "presplit", "split_attn"):
+            if getattr(self, knob) and not self.fused_denoise:
+                raise ValueError(f"{knob}: needs fused_denoise=True")
         self._step = functools.partial(_jitted_step(self.cfg, self.dtype, self.num_steps, self.use_modulator,
                                                     self.unroll_expert, self.fused_denoise, self.unroll_steps,
-                                                    self.attn_impl),
+                                                    self.attn_impl, self.presplit, self.split_attn),
                                        q01=self._act_q01, q99=self._act_q99)
         self._add = _jitted_add(self.cfg, self.dtype)
 
@@ -211,7 +214,7 @@ def _jitted_add(cfg: Pi05Config, dtype: str):
 @functools.lru_cache(maxsize=None)
 def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: bool,
                  unroll_expert: bool = False, fused: bool = False, unroll_steps: bool = False,
-                 attn_impl: str = "xla"):
+                 attn_impl: str = "xla", presplit: bool = False, split_attn: bool = False):
     dt = jnp.dtype(dtype)
     unroll = True if unroll_expert else 1
 
@@ -229,7 +232,8 @@ def _jitted_step(cfg: Pi05Config, dtype: str, num_steps: int, use_modulator: boo
         noise = jax.vmap(lambda k: jax.random.normal(k, (cfg.action_horizon, cfg.action_dim)))(keys)
         if fused:
             x0 = M.denoise_fused(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=unroll,
-                                 unroll_steps=unroll_steps, attn_impl=attn_impl)
+                                 unroll_steps=unroll_steps, attn_impl=attn_impl, presplit=presplit,
+                                 split_attn=split_attn)
         else:
             x0 = M.denoise(params, kv, pm, noise, cfg, dt, num_steps, mod, unroll=unroll)
         a = x0[..., :ROBOT_DIM].astype(jnp.float32)

@@ -47,6 +47,9 @@ fi
 if want policy2; then  # the fused loop at B = 128 (the throughput target) and B = 1 again
   run policy_fused_b128 300 python3 -m ledger_jax.bench policy --config pi05 --batch 1,128 \
     --variants "base;fused+unroll" --json
+  # the memcpys left in the fused loop (run 4 profile): per-step weight slices, prefix-KV concatenation
+  run policy_split_b1 240 python3 -m ledger_jax.bench policy --config pi05 --batch 1 \
+    --variants "fused+unroll;fused+split;fused+split+sattn;fused+unroll+sattn" --profile /tmp/prof_split --json
 fi
 if want loop; then     # closed-loop step latency at 150 slots: XLA command buffers around MJX's loops
   S="python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 50 --seeds 7,42,0 --batch 150 --backend mjx --no-progress"

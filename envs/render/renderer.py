@@ -568,11 +568,14 @@ DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1024, "cylinder": 1536, "sphere": 25
 def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[str, int]:
     """Per culled type (and ``shadow_<type>``) the work-item capacity of ``cull="pairs"``: the
     defaults, raised to ``PAIRS_PER_GEOM`` items per geom of the type for scenes with many of them
-    (``counts``: culled geoms per type), scaled to the tile size; one int for all, or a dict
+    (``counts``: culled geoms per type), both scaled to the tile size; one int for all, or a dict
     overriding some."""
+    # a geom of s pixels overlaps ~(s / tile + 1)^2 tiles: the defaults (sized on large scene totals)
+    # scale with the tile area, the per-geom allowance (small geoms, ~ one tile wide) with its side
     scale = (8.0 / tile) ** 2
     counts = counts or {}
-    out = {t: max(16, int(np.ceil(max(v, PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0)) * scale)))
+    out = {t: max(16, int(np.ceil(v * scale)),
+                  int(np.ceil(PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0) * 8.0 / tile)))
            for t, v in DEFAULT_PAIR_CAP.items()}
     if isinstance(cap, (int, np.integer)):
         out = {t: int(cap) for t in out}

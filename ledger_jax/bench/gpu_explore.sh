@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
-#   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch objmem1-3 (next)
+#   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (next)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -63,13 +63,27 @@ if want batch; then    # episodes/hour at large batches (one task, continuous ba
   run batch_4096 420 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 4096 --batch 4096 --backend mjx \
     --no-progress --out "$OUT/batch_4096"
 fi
+if want mps; then      # workers sharing one GPU: time-sliced (run 4) vs CUDA MPS (kernels of the
+  # processes run concurrently). MPS is a user-space daemon; it is stopped again at the end.
+  W="python3 -m ledger_jax.sweep --tasks PickXtimes,SwingXtimes,PatternLock,RouteStick --episodes 50 --seeds 7,42,0 \
+     --backend mjx --workers 4 --no-progress"
+  run workers_plain 300 $W --out "$OUT/workers_plain"
+  if command -v nvidia-cuda-mps-control >/dev/null; then
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+    mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY && nvidia-cuda-mps-control -d \
+      && run workers_mps 300 $W --out "$OUT/workers_mps"
+    echo quit | nvidia-cuda-mps-control
+  else
+    echo "=== workers_mps: skipped (no nvidia-cuda-mps-control)" | tee -a "$OUT/summary.txt"
+  fi
+fi
 E="python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json"
 # issue 4's GPU episodes/s (the CPU table's command): ~2-3 min per task with its compile; each task's
 # row is printed as a '[row] {json}' line as soon as it is done
 if want objmem1; then run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; fi
 if want objmem2; then run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; fi
 if want objmem3; then run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; fi
-for d in "$OUT"/loop_* "$OUT"/batch_*; do   # keep results, drop bulky episode logs from the return
+for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_*; do   # keep results, drop bulky episode logs from the return
   [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
 done
 finish

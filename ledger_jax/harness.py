@@ -297,7 +297,7 @@ class TaskRunner:
         if not queue:
             return
         self.B = B = SH.round_up(min(self.B, len(queue)), self.n_dev)
-        tm = self.timing = _Timing(B)
+        tm = self.timing = RunTiming(B)
         aplanner = _AsyncPlanner(self.planner)
         self.slots = self._init_slots(B, queue[0], pad=len(queue) < B)
         host: List[Optional[_Episode]] = [None] * B
@@ -688,7 +688,7 @@ class TaskRunner:
         self.slots = self._jit_stop(slots, jnp.asarray(mask))
 
 
-class _Timing:
+class RunTiming:
     """# host: where one ``TaskRunner.run`` spent its wall time (reported per task in results.json).
 
     ``compile_s``: JAX tracing, lowering and XLA compilation (or persistent-cache loads) seen by
@@ -696,22 +696,22 @@ class _Timing:
     chunks launched; ``slot_steps``: control steps of slots that were runnable when their chunk
     started (the rest of the batch was waiting for a plan, finished or empty)."""
     _lock = threading.Lock()
-    _active: List["_Timing"] = []
+    _active: List["RunTiming"] = []
     _registered = False
 
     def __init__(self, batch: int):
         self.batch, self.t0 = batch, time.time()
         self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
-        with _Timing._lock:
-            if not _Timing._registered:
-                jax.monitoring.register_event_duration_secs_listener(_Timing._listen)
-                _Timing._registered = True
-            _Timing._active.append(self)
+        with RunTiming._lock:
+            if not RunTiming._registered:
+                jax.monitoring.register_event_duration_secs_listener(RunTiming._listen)
+                RunTiming._registered = True
+            RunTiming._active.append(self)
 
     @staticmethod
     def _listen(event: str, duration: float, **_kw) -> None:
         if event.startswith("/jax/core/compile/"):
-            for t in list(_Timing._active):
+            for t in list(RunTiming._active):
                 t.compile_s += duration
 
     def chunk(self, runnable: int, K: int) -> None:
@@ -721,9 +721,9 @@ class _Timing:
 
     def close(self) -> None:
         self.wall_s = time.time() - self.t0
-        with _Timing._lock:
-            if self in _Timing._active:
-                _Timing._active.remove(self)
+        with RunTiming._lock:
+            if self in RunTiming._active:
+                RunTiming._active.remove(self)
 
     def as_dict(self) -> Dict[str, Any]:
         steady = max(self.wall_s - self.compile_s, 1e-9)
@@ -796,7 +796,7 @@ def runner_class(policy_name: str):
 
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> Dict[str, Any]:
     """# host: run the (seed, index) episodes of ``queue`` for one task; returns its timing
-    (``_Timing.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
+    (``RunTiming.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
 
     Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
     split and decision loop, so further seeds or a resumed sweep in the same process reuse them."""

@@ -218,7 +218,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         bar.update(rec, rec["task"])
 
     timing: Dict[str, Dict[str, Any]] = {}
-    meta["timing"] = timing   # per task: wall / compile / steady-state seconds, chunks (harness._Timing)
+    meta["timing"] = timing   # per task: wall / compile / steady-state seconds, chunks (harness.RunTiming)
 
     def flush(final: bool = False):
         meta["wall_s"] = time.time() - t0

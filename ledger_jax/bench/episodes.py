@@ -31,7 +31,7 @@ def main(argv=None) -> int:
 
     import envs
     from envs.physics import enable_compilation_cache
-    from ledger_jax.harness import _Timing
+    from ledger_jax.harness import RunTiming
     from envs.rollout import Runner, run_episodes
     from envs.tasks import base
     enable_compilation_cache()
@@ -43,7 +43,7 @@ def main(argv=None) -> int:
         t0 = time.time()
         runner = Runner(envs.make(n, backend=args.backend), chunk=args.chunk)
         idx = [int(v) for v in args.indices.split(",")] if args.indices else list(range(args.episodes))
-        tm = _Timing(len(idx))     # JAX compile seconds seen while the episodes ran (jax.monitoring)
+        tm = RunTiming(len(idx))     # JAX compile seconds seen while the episodes ran (jax.monitoring)
         try:
             res = run_episodes(n, idx, split=args.split, seed=args.seed, mode=args.mode, runner=runner)
         finally:

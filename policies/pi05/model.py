@@ -92,14 +92,20 @@ def siglip(p, image, cfg: Pi05Config, dtype):
 
 def rms_norm(x, p, cond=None):
     """openpi ``gemma.RMSNorm``: plain ``(1 + scale)`` or adaRMS from ``cond`` (returns the gate)."""
-    dtype = x.dtype
+    if cond is None:
+        var = jnp.mean(jnp.square(x.astype(F32)), axis=-1, keepdims=True)
+        normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
+        return (normed * (1 + p["scale"].astype(F32))).astype(x.dtype), None
+    return norm_ada(x, dense(cond, p["Dense_0"], x.dtype)[:, None, :])
+
+
+def norm_ada(x, mod):
+    """adaRMS with its modulation ``mod`` [..., 3W] = (scale, shift, gate) already computed
+    (broadcast against x [B, T, W]); returns (normed x, gate)."""
     var = jnp.mean(jnp.square(x.astype(F32)), axis=-1, keepdims=True)
     normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
-    if cond is None:
-        return (normed * (1 + p["scale"].astype(F32))).astype(dtype), None
-    mod = dense(cond, p["Dense_0"], dtype)
-    scale, shift, gate = jnp.split(mod[:, None, :], 3, axis=-1)
-    return (normed * (1 + scale) + shift).astype(dtype), gate
+    scale, shift, gate = jnp.split(mod, 3, axis=-1)
+    return (normed * (1 + scale) + shift).astype(x.dtype), gate
 
 
 def apply_rope(x, positions, max_wavelength=10_000):
@@ -263,12 +269,17 @@ def embed_prefix(params, obs: Observation, cfg: Pi05Config, dtype, image_tokens=
     return tokens, jnp.concatenate(masks, axis=1), jnp.zeros(tokens.shape[1], bool)
 
 
+def time_cond(params, times, cfg: Pi05Config):
+    """The adaRMS condition of a vector of times [S] -> [S, W] (sincos embedding, time MLP)."""
+    emb = posemb_sincos(times, cfg.expert.width)
+    emb = jax.nn.swish(linear_f32(emb, params["time_mlp_in"]))
+    return jax.nn.swish(linear_f32(emb, params["time_mlp_out"]))
+
+
 def embed_suffix(params, x_t, time, cfg: Pi05Config):
     """pi0.5 suffix: action tokens only; time goes to adaRMS. Returns (tokens, mask, ar, cond)."""
     tokens = linear_f32(x_t, params["action_in_proj"])
-    emb = posemb_sincos(time, cfg.expert.width)
-    emb = jax.nn.swish(linear_f32(emb, params["time_mlp_in"]))
-    cond = jax.nn.swish(linear_f32(emb, params["time_mlp_out"]))
+    cond = time_cond(params, time, cfg)
     H = x_t.shape[1]
     ar = jnp.array([True] + [False] * (H - 1))
     return tokens, jnp.ones(tokens.shape[:2], bool), ar, cond
@@ -375,13 +386,6 @@ def attention(q, k, v, mask, impl: str = "xla"):
     return jnp.einsum("BKGTS,BSKH->BTKGH", probs, v).reshape(B, T, N, H)
 
 
-def _time_cond(params, times, cfg: Pi05Config):
-    """``embed_suffix``'s adaRMS condition for a vector of times [S] -> [S, W] (batch-free)."""
-    emb = posemb_sincos(times, cfg.expert.width)
-    emb = jax.nn.swish(linear_f32(emb, params["time_mlp_in"]))
-    return jax.nn.swish(linear_f32(emb, params["time_mlp_out"]))
-
-
 def _ada(cond, p, dtype):
     """``rms_norm``'s ``dense(cond, Dense_0)`` for all steps [S, W] and stacked layers -> [S, L, 3W]
     (or [S, 3W] for an unstacked norm)."""
@@ -389,15 +393,6 @@ def _ada(cond, p, dtype):
     if k.ndim == 2:
         return jnp.dot(cond.astype(dtype), k) + b
     return jnp.einsum("sw,lwk->slk", cond.astype(dtype), k) + b[None]
-
-
-def _norm_ada(x, mod):
-    """``rms_norm`` with a precomputed ``mod`` [3W] (scale, shift, gate)."""
-    dtype = x.dtype
-    var = jnp.mean(jnp.square(x.astype(F32)), axis=-1, keepdims=True)
-    normed = x * jnp.reciprocal(jnp.sqrt(var + 1e-6))
-    scale, shift, gate = jnp.split(mod[None, None, :], 3, axis=-1)
-    return (normed * (1 + scale) + shift).astype(dtype), gate
 
 
 def attention_split(q, kp, vp, ks, vs, mask, dtype):
@@ -436,7 +431,7 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
         times.append(t)
         t = t + dt
     times = jnp.stack(times)
-    cond = _time_cond(params, times, cfg)                                   # [S, W]
+    cond = time_cond(params, times, cfg)                                   # [S, W]
     ada_attn = _ada(cond, lp_all["pre_attention_norm_1"], dtype)            # [S, L, 3W]
     ada_ffw = _ada(cond, lp_all["pre_ffw_norm_1"], dtype)
     ada_final = _ada(cond, p_llm["final_norm_1"], dtype)                    # [S, 3W]
@@ -458,7 +453,7 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
 
     def layer(x, scanned):
         w, kv, m, aa, af = scanned
-        y, g = _norm_ada(x, aa)
+        y, g = norm_ada(x, aa)
         qkv = jnp.dot(y, w["wqkv"])
         q = qkv[..., :N * H].reshape(B, H_act, N, H)
         k = qkv[..., N * H:(N + K) * H].reshape(B, H_act, K, H)
@@ -472,7 +467,7 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
             v = jnp.concatenate([kv[1], v], axis=1)
             enc = attention(q, k, v, full, attn_impl)
         x = x + jnp.einsum("BTNH,NHD->BTD", enc, w["wo"]) * g
-        y, g = _norm_ada(x, af)
+        y, g = norm_ada(x, af)
         if m is not None:
             y = modulate(y, m, dtype)
         gu = jnp.einsum("btd,kdf->kbtf", y, w["gate"])
@@ -490,7 +485,7 @@ def denoise_fused(params, kv_cache, prefix_mask, noise, cfg: Pi05Config, dtype, 
                 x, _ = layer(x, (w, kv, m, aa[l], af[l]))
         else:
             x, _ = jax.lax.scan(layer, x, (layers, kv_cache, mod, ada_attn[s], ada_ffw[s]), unroll=unroll)
-        x = _norm_ada(x, ada_final[s])[0]
+        x = norm_ada(x, ada_final[s])[0]
         return linear_f32(x, params["action_out_proj"])
 
     if unroll_steps:

@@ -3,7 +3,9 @@
 Why: every task has its own scene and so its own compiled programs, and one task's batch is
 too small to fill a large GPU, so a one-process sweep spends most of its time compiling one
 task after another and stepping latency-bound chunks. N processes on the same device overlap
-their compiles (on the host's cores) and fill each other's gaps on the device.
+their compiles (on the host's cores) with each other's device work. Their kernels share the
+device by time slicing: on an H100 (BENCHMARKS.md, run 4) 8 workers hid the compile time but did
+not add device throughput; CUDA MPS, which runs the processes' kernels concurrently, is untried.
 
 How: the sweep process becomes a scheduler. It resolves the task list and the pending episodes
 as ``sweep.run`` does, then starts one child per task with work left (``python -m

@@ -64,18 +64,14 @@ def parse_variants(spec: str) -> list:
     return out
 
 
-def _time(fn, args, iters):  # host: median wall time of ``iters`` calls (already compiled)
+def _time(call, iters):  # host: wall times of ``iters`` calls of an already compiled ``call()``
+    import jax
     times = []
     for _ in range(iters):
         t = time.perf_counter()
-        jax_block(fn(*args))
+        jax.block_until_ready(call())
         times.append(time.perf_counter() - t)
     return times
-
-
-def jax_block(x):
-    import jax
-    return jax.block_until_ready(x)
 
 
 def breakdown(policy, cfg, dt, variant, call_args, iters) -> dict:
@@ -118,8 +114,8 @@ def breakdown(policy, cfg, dt, variant, call_args, iters) -> dict:
         parts["memory"] = (mem_j, (params, memory, img[0]))
     out = {}
     for name, (fn, a) in parts.items():
-        jax_block(fn(*a))
-        out[name + "_ms"] = round(1e3 * float(np.median(_time(fn, a, iters))), 3)
+        jax.block_until_ready(fn(*a))                      # compile
+        out[name + "_ms"] = round(1e3 * float(np.median(_time(lambda: fn(*a), iters))), 3)
     return out
 
 
@@ -225,11 +221,7 @@ def main(argv=None) -> int:
         jax.block_until_ready(out)
         assert out[0].shape == (B, CHUNK, ROBOT_DIM) and bool(jnp.isfinite(out[0]).all()), "non-finite actions"
         iters = args.iters or (20 if B <= 8 else 8 if B <= 32 else 4)
-        times = []
-        for _ in range(iters):
-            t = time.perf_counter()
-            jax.block_until_ready(compiled(*call_args, q01=q01, q99=q99))
-            times.append(time.perf_counter() - t)
+        times = _time(lambda: compiled(*call_args, q01=q01, q99=q99), iters)
         med = float(np.median(times))
         tflops = B * flops["total"] / med / 1e12
         row = dict(batch=B, variant=variant["name"], compile_s=round(compile_s, 2), latency_ms=round(1e3 * med, 3),

@@ -825,5 +825,4 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     finally:
         timing = runner.timing.as_dict() if runner.timing is not None else {}
         timing["episodes"] = finished[0]
-        runner.last_timing = timing
     return timing

@@ -92,6 +92,20 @@ class Runner:
         return jax.lax.scan(lambda cc, x: self._body(ep, cc, x), c, None, length=self.chunk)
 
     # ---- batch (host loop over compiled chunks)
+    def compile(self, eps, mode: str = "oracle") -> Dict[str, float]:
+        """Compile ``run``'s programs for this batch without running an episode (host). With JAX's
+        persistent cache on, a later ``run`` of the same batch shape (in any process) loads them
+        instead of compiling. Returns the seconds spent initialising and compiling."""
+        if mode not in MODES:
+            raise ValueError(f"mode: unknown mode {mode!r} (valid: {', '.join(MODES)})")
+        t0 = time.time()
+        modes = jnp.full((int(np.shape(eps.index)[0]),), MODES.index(mode), jnp.int32)
+        c = self._init_fn(eps, modes)
+        jax.block_until_ready(c)
+        t1 = time.time()
+        self._chunk_fn.lower(eps, c).compile()
+        return dict(init_s=round(t1 - t0, 2), chunk_compile_s=round(time.time() - t1, 2))
+
     def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False, fixed=None):
         """Run a batch of episodes (``eps`` batched Episode) to the end. Returns a dict of numpy
         arrays: status, reason, steps, stage, demo_len, n_privileged (+ ``trace`` if record)."""

@@ -727,11 +727,27 @@ class RunTiming:
 
     def as_dict(self) -> Dict[str, Any]:
         steady = max(self.wall_s - self.compile_s, 1e-9)
-        return {"batch": self.batch, "wall_s": round(self.wall_s, 3), "compile_s": round(self.compile_s, 3),
-                "steady_s": round(steady, 3), "chunks": self.chunks, "control_steps": self.control_steps,
-                "slot_steps": self.slot_steps,
-                "ms_per_control_step": round(1e3 * steady / max(self.control_steps, 1), 3),
-                "slot_steps_per_s": round(self.slot_steps / steady, 1)}
+        out = {"batch": self.batch, "wall_s": round(self.wall_s, 3), "compile_s": round(self.compile_s, 3),
+               "steady_s": round(steady, 3), "chunks": self.chunks, "control_steps": self.control_steps,
+               "slot_steps": self.slot_steps,
+               "ms_per_control_step": round(1e3 * steady / max(self.control_steps, 1), 3),
+               "slot_steps_per_s": round(self.slot_steps / steady, 1)}
+        peak = device_peak_bytes()
+        if peak is not None:     # accelerators only: how close this batch came to the memory limit
+            out["device_peak_bytes"], out["device_bytes_limit"] = peak
+        return out
+
+
+def device_peak_bytes():
+    """# host: (peak bytes in use, bytes limit) of the first device since the process started, or None
+    where the backend keeps no such statistics (CPU)."""
+    try:
+        st = jax.devices()[0].memory_stats() or {}
+    except Exception:          # backends without memory statistics
+        return None
+    if "peak_bytes_in_use" not in st:
+        return None
+    return int(st["peak_bytes_in_use"]), int(st.get("bytes_limit", 0))
 
 
 def _discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:

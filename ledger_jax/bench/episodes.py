@@ -26,6 +26,9 @@ def main(argv=None) -> int:
     ap.add_argument("--mode", default="oracle", choices=("oracle", "privileged"))
     ap.add_argument("--chunk", type=int, default=100)
     ap.add_argument("--repeat", action="store_true", help="time a second (compiled) pass too")
+    ap.add_argument("--compile-only", action="store_true",
+                    help="compile each task's programs into the persistent cache and exit (no episodes run): "
+                         "run several of these in parallel, then time the tasks one after another")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
@@ -43,6 +46,12 @@ def main(argv=None) -> int:
         t0 = time.time()
         runner = Runner(envs.make(n, backend=args.backend), chunk=args.chunk)
         idx = [int(v) for v in args.indices.split(",")] if args.indices else list(range(args.episodes))
+        if args.compile_only:
+            row = dict(compile_only=True, **runner.compile(runner.env.episodes(args.split, args.seed, np.asarray(idx, np.int32)),
+                                                          mode=args.mode))
+            rows[n] = row
+            print("[row] " + json.dumps(dict(task=n, **row)), flush=True)
+            continue
         tm = RunTiming(len(idx))     # JAX compile seconds seen while the episodes ran (jax.monitoring)
         try:
             res = run_episodes(n, idx, split=args.split, seed=args.seed, mode=args.mode, runner=runner)
@@ -74,6 +83,8 @@ def main(argv=None) -> int:
         if bad:
             print(f"  not successful: {bad} {[res['reasons'][i] for i, s in enumerate(res['status']) if s != base.SUCCESS]}"
                   f" stages {[int(res['stage'][i]) for i, s in enumerate(res['status']) if s != base.SUCCESS]}", flush=True)
+    if args.compile_only:
+        return 0
     mean = float(np.mean([r["success"] for r in rows.values()])) if rows else 0.0
     print(f"mean success {mean*100:.1f}% over {len(rows)} tasks")
     if args.json:

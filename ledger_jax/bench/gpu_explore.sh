@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
-#   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (next)
+#   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
+#   latency mpsphys objwarm objmem (session 4; OBJ_TASKS="A B" narrows objwarm/objmem)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -76,6 +77,48 @@ if want mps; then      # workers sharing one GPU: time-sliced (run 4) vs CUDA MP
   else
     echo "=== workers_mps: skipped (no nvidia-cuda-mps-control)" | tee -a "$OUT/summary.txt"
   fi
+fi
+# ---- session 4: step latency at the closed loop's batch (150 worlds), CUDA MPS, issue 4 clean
+GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
+L="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 200 --repeats 2 --json"
+if want latency; then  # per-substep latency where the closed loop runs (150 slots): baseline first
+  run lat_base 120 $L
+  XLA_FLAGS="$GRAPHS" run lat_graphs 120 $L
+  run lat_i2 120 $L --iterations 2 --ls-iterations 4
+  XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
+fi
+conc() {  # name, n, command...: n copies at once; each prints its own JSON line
+  local name=$1 n=$2; shift 2
+  echo "=== $name: $n x $*" | tee -a "$OUT/summary.txt"
+  local t0=$(date +%s)
+  for i in $(seq 1 "$n"); do timeout 200 "$@" > "$OUT/${name}_$i.log" 2>&1 & done; wait
+  echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
+  for i in $(seq 1 "$n"); do grep '^{' "$OUT/${name}_$i.log" | tail -1 | tee -a "$OUT/summary.txt"; done
+}
+if want mpsphys; then  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggregate steps/s)
+  L4="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 400 --repeats 1 --json"
+  conc conc4_plain 4 $L4
+  if command -v nvidia-cuda-mps-control >/dev/null; then
+    export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+    mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY && nvidia-cuda-mps-control -d && sleep 1
+    conc conc4_mps 4 $L4
+    echo quit | nvidia-cuda-mps-control; sleep 2
+    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
+  else
+    echo "=== conc4_mps: skipped (no nvidia-cuda-mps-control: $(ls /usr/bin | grep -i mps | tr '\n' ' '))" | tee -a "$OUT/summary.txt"
+  fi
+fi
+OBJ=${OBJ_TASKS:-"VideoUnmask ButtonUnmask VideoUnmaskSwap ButtonUnmaskSwap PickHighlight VideoRepick VideoPlaceButton VideoPlaceOrder"}
+if want objwarm; then  # compile the 8 tasks' programs at once (host cores) into the persistent cache
+  echo "=== objwarm: compile-only x $(echo $OBJ | wc -w)" | tee -a "$OUT/summary.txt"
+  t0=$(date +%s)
+  for t in $OBJ; do timeout 300 python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --compile-only \
+      --tasks "$t" > "$OUT/warm_$t.log" 2>&1 & done; wait
+  echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
+  grep -h '^\[row' "$OUT"/warm_*.log | tee -a "$OUT/summary.txt"
+fi
+if want objmem; then   # then one task at a time (clean device): the CPU table's command, per task
+  for t in $OBJ; do run "ep_$t" 200 python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json --tasks "$t"; done
 fi
 E="python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json"
 # issue 4's GPU episodes/s (the CPU table's command): ~2-3 min per task with its compile; each task's

@@ -53,3 +53,26 @@ def test_physics_bench_applies_solver_overrides():
     assert res["cube_drift_mm_max"] < 1.0          # resting cubes stay where they were put
     with pytest.raises(ValueError, match="--solver"):
         run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, solver="pgs")
+
+
+def test_physics_bench_applies_jacobian_override():
+    from ledger_jax.bench.physics import run
+    res = run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="dense", solver="cg")
+    assert (res["jacobian"], res["solver"]) == ("mjJAC_DENSE", "mjSOL_CG")
+    with pytest.raises(ValueError, match="--jacobian"):
+        run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="banded")
+
+
+def test_episodes_bench_compile_only_runs_no_episode(capsys):
+    from ledger_jax.bench.episodes import main
+    assert main(["--tasks", "PickXtimes", "--episodes", "2", "--backend", "cpu", "--compile-only"]) == 0
+    rows = [json.loads(l[len("[row] "):]) for l in capsys.readouterr().out.splitlines() if l.startswith("[row] ")]
+    assert [r["task"] for r in rows] == ["PickXtimes"]
+    assert rows[0]["compile_only"] and rows[0]["chunk_compile_s"] > 0 and "success" not in rows[0]
+
+
+def test_runner_compile_rejects_unknown_mode():
+    from envs.rollout import cached_runner
+    r = cached_runner("PickXtimes", backend="cpu")
+    with pytest.raises(ValueError, match="mode: unknown mode 'greedy'"):
+        r.compile(r.env.episodes("test", 0, [0]), mode="greedy")

@@ -2,7 +2,7 @@
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
-#   latency mpsphys objwarm objmem (session 4; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   latency solver2 mpsphys objwarm objmem (session 4; OBJ_TASKS="A B" narrows objwarm/objmem)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -86,6 +86,13 @@ if want latency; then  # per-substep latency where the closed loop runs (150 slo
   XLA_FLAGS="$GRAPHS" run lat_graphs 120 $L
   run lat_i2 120 $L --iterations 2 --ls-iterations 4
   XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
+fi
+if want solver2; then  # throughput at 8192 worlds: the mass-matrix layout and the CG solver (baseline first)
+  run s2_base 90 $P
+  run s2_dense 90 $P --jacobian dense
+  run s2_cg4 90 $P --solver cg --iterations 4 --ls-iterations 8
+  run s2_cg8 90 $P --solver cg --iterations 8 --ls-iterations 8
+  run s2_dense_i2 90 $P --jacobian dense --iterations 2 --ls-iterations 4
 fi
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2

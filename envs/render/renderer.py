@@ -91,7 +91,8 @@ class Renderer:
                  shadows: bool = True, ambient: float = 0.2, diffuse: float = 0.55, headlight: float = 0.3,
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24,
-                 cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None):
+                 cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None,
+                 batch_frac: Union[float, Dict[str, float], None] = None):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
@@ -141,6 +142,7 @@ class Renderer:
         self.groups = tuple(groups_)
         self.pair_cap = _pair_caps(pair_cap, int(tile),
                                    {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled})
+        self.batch_frac = _batch_fracs(batch_frac)
 
         self.cameras: Dict[str, Camera] = {}
         for c in range(m.ncam):
@@ -463,6 +465,64 @@ class Renderer:
         t = jax.lax.bitcast_convert_type(key & jnp.uint32(~self._gmask & 0xFFFFFFFF), jnp.float32)
         return hit, jnp.where(hit, g, 0), jnp.where(hit, t, jnp.inf)
 
+    def _pixel_dirs(self, f):
+        """Camera-frame primary ray directions ``(x, y, -1)`` [T, P, 3] of the tiled pixels (the same
+        for every world of one camera: ``f`` is static)."""
+        pu, pv = jnp.asarray(self._pix_u), jnp.asarray(self._pix_v)                     # [T, P]
+        return jnp.stack([(pu - (self.width - 1) / 2) / f, -(pv - (self.height - 1) / 2) / f, -jnp.ones_like(pu)], -1)
+
+    def _dense_keys(self, d, c, r, vis):
+        """Packed nearest-hit keys [T, P] of one world over its unculled geoms (planes and large
+        geoms, tested at every pixel)."""
+        size = jnp.asarray(self.g_size)
+        keys = jnp.full(d.shape[:2], 0xFFFFFFFF, jnp.uint32)
+        for grp in self.groups:
+            if grp.culled:
+                continue
+            for g in grp.gids:
+                t = G.intersect(grp.gtype, G.mtv(r[g], -c[g]), G.mtv(r[g], d), size[g])
+                keys = jnp.minimum(keys, self._pack(jnp.where(vis[g], t, jnp.inf), jnp.int32(g)))
+        return keys
+
+    @staticmethod
+    def _item_hits(gtype, rg, cg, sg, dt, valid):
+        """Primary rays of work items: geom (rotation rg [N,3,3], centre cg [N,3], size sg [N,3]) against
+        its tile's camera rays dt [N,P,3] from the origin -> t [N,P] (inf on a miss or an invalid item)."""
+        t = G.intersect(gtype, G.mtv(rg, -cg)[:, None], G.mtv(rg[:, None], dt), sg[:, None])
+        return jnp.where(valid[:, None], t, jnp.inf)
+
+    @staticmethod
+    def _item_blocked(gtype, rg, cg, sg, pt, light, valid):
+        """Shadow rays of work items: from the tile's points pt [N,P,3] towards ``light`` [N,3] against the
+        item's geom -> bool [N,P] (False for an invalid item)."""
+        t = G.intersect(gtype, G.mtv(rg[:, None], pt - cg[:, None]), G.mtv(rg, light)[:, None], sg[:, None])
+        return valid[:, None] & jnp.isfinite(t)
+
+    def _surface(self, keys, d, c, r, crot):
+        """One world's nearest-hit keys [T,P] -> (hit, compact geom, depth t, point p [T,P,3], normal n
+        facing the camera, light direction in the camera frame [3], Lambert factor before shadows)."""
+        size = jnp.asarray(self.g_size)
+        hit, gi, t = self._unpack(keys)                                                  # [T, P]
+        p = jnp.where(hit, t, 0.0)[..., None] * d
+        rg = r[gi]
+        n = G.mv(rg, G.local_normal(jnp.asarray(self.g_type)[gi], G.mtv(rg, p - c[gi]), size[gi]))
+        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+        n = jnp.where(jnp.sum(n * d, -1, keepdims=True) > 0, -n, n)
+        light = crot.T @ jnp.asarray(self.to_light)
+        lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
+        return hit, gi, t, p, n, light, lam
+
+    def _compose(self, hit, gi, t, n, d, lam, geom_rgba):
+        """One world's shaded tiles -> (rgb uint8 [H,W,3], depth f32 [H,W], seg int32 [H,W])."""
+        head = -jnp.sum(n * d, -1) * jax.lax.rsqrt(jnp.sum(d * d, -1))
+        rgba = geom_rgba[self.geom_ids]
+        col = rgba[gi, :3] * (self.ambient + self.diffuse * lam + self.headlight * head)[..., None]
+        col = jnp.where(hit[..., None], col, self.background)
+        rgb = jnp.clip(jnp.round(col * 255), 0, 255).astype(jnp.uint8)
+        depth = jnp.where(hit, t, self.far).astype(jnp.float32)
+        seg = jnp.where(hit, jnp.asarray(self.g_entity)[gi], 0).astype(jnp.int32)
+        return self._untile(rgb), self._untile(depth), self._untile(seg)
+
     def _render_pairs(self, xpos, xquat, geom_rgba, camera):
         """``cull="pairs"``: per world, the (tile, geom) overlaps of each culled geom type are
         compacted into a fixed-capacity work list (``pair_cap``); each item intersects its tile's
@@ -472,44 +532,22 @@ class Renderer:
         Overflowing items are dropped and counted."""
         f, geom_rgba, vis, crot, c, r, overlap, _ = self._frame_setup(xpos, xquat, geom_rgba, camera)
         size = jnp.asarray(self.g_size)
-        pu, pv = jnp.asarray(self._pix_u), jnp.asarray(self._pix_v)                     # [T, P]
-        d = jnp.stack([(pu - (self.width - 1) / 2) / f, -(pv - (self.height - 1) / 2) / f, -jnp.ones_like(pu)], -1)
-        ntiles, npix = pu.shape
-        keys = jnp.full((ntiles, npix), 0xFFFFFFFF, jnp.uint32)
+        d = self._pixel_dirs(f)
+        keys = self._dense_keys(d, c, r, vis)
         dropped = jnp.int32(0)
         for grp in self.groups:
-            gids = jnp.asarray(grp.gids)
-            if not grp.culled:    # planes and large geoms: every pixel
-                for g in grp.gids:
-                    t = G.intersect(grp.gtype, G.mtv(r[g], -c[g]), G.mtv(r[g], d), size[g])
-                    keys = jnp.minimum(keys, self._pack(jnp.where(vis[g], t, jnp.inf), jnp.int32(g)))
+            if not grp.culled:
                 continue
             ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap[G.TYPE_NAMES[grp.gtype]])
             dropped = dropped + drop
-            g = gids[gl]                                                                 # [cap]
-            rg = r[g]
-            t = G.intersect(grp.gtype, G.mtv(rg, -c[g])[:, None], G.mtv(rg[:, None], d[ti]), size[g][:, None])
-            t = jnp.where(valid[:, None], t, jnp.inf)                                    # [cap, P]
+            g = jnp.asarray(grp.gids)[gl]                                                # [cap]
+            t = self._item_hits(grp.gtype, r[g], c[g], size[g], d[ti], valid)            # [cap, P]
             keys = keys.at[ti].min(self._pack(t, g[:, None]))
-        hit, gi, t = self._unpack(keys)                                                  # [T, P]
-        p = jnp.where(hit, t, 0.0)[..., None] * d
-        rg = r[gi]
-        n = G.mv(rg, G.local_normal(jnp.asarray(self.g_type)[gi], G.mtv(rg, p - c[gi]), size[gi]))
-        n = n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-        n = jnp.where(jnp.sum(n * d, -1, keepdims=True) > 0, -n, n)
-        light = crot.T @ jnp.asarray(self.to_light)
-        lam = jnp.maximum(jnp.sum(n * light, -1), 0.0)
+        hit, gi, t, p, n, light, lam = self._surface(keys, d, c, r, crot)
         if self.shadows:
             sh, drop = self._shadowed_pairs(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis)
             lam, dropped = lam * (1.0 - sh), dropped + drop
-        head = -jnp.sum(n * d, -1) * jax.lax.rsqrt(jnp.sum(d * d, -1))
-        rgba = geom_rgba[self.geom_ids]
-        col = rgba[gi, :3] * (self.ambient + self.diffuse * lam + self.headlight * head)[..., None]
-        col = jnp.where(hit[..., None], col, self.background)
-        rgb = jnp.clip(jnp.round(col * 255), 0, 255).astype(jnp.uint8)
-        depth = jnp.where(hit, t, self.far).astype(jnp.float32)
-        seg = jnp.where(hit, jnp.asarray(self.g_entity)[gi], 0).astype(jnp.int32)
-        return self._untile(rgb), self._untile(depth), self._untile(seg), dropped
+        return (*self._compose(hit, gi, t, n, d, lam, geom_rgba), dropped)
 
     def _shadowed_pairs(self, p, active, light, c, r, size, vis):
         """Shadow rays of ``_render_pairs``: (1.0 where p [T,P,3] sees a culled geom towards the
@@ -523,11 +561,145 @@ class Renderer:
             ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
             dropped = dropped + drop
             g = jnp.asarray(grp.gids)[gl]
-            rg = r[g]
-            t = G.intersect(grp.gtype, G.mtv(rg[:, None], p[ti] - c[g][:, None]),
-                            G.mtv(rg, jnp.broadcast_to(light, (g.shape[0], 3)))[:, None], size[g][:, None])
-            shadow = shadow.at[ti].max((valid[:, None] & jnp.isfinite(t)).astype(jnp.int32))
+            blocked = self._item_blocked(grp.gtype, r[g], c[g], size[g], p[ti], jnp.broadcast_to(light, (g.shape[0], 3)),
+                                         valid)
+            shadow = shadow.at[ti].max(blocked.astype(jnp.int32))
         return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped
+
+    # ------------------------------------------------------------------ batch-level pair lists
+    def batch_caps(self, batch: int) -> Dict[str, int]:
+        """Static work-list capacities of ``render_batch`` for ``batch`` worlds (host): per key of
+        ``pair_cap``, ``ceil(batch * batch_frac[key] * pair_cap[key])``, at most ``batch * pair_cap[key]``."""
+        if int(batch) != batch or batch <= 0:
+            raise ValueError(f"batch_caps(batch={batch!r}): must be a positive integer")
+        return {k: int(min(batch * v, max(1, np.ceil(batch * self.batch_frac[k] * v))))
+                for k, v in self.pair_cap.items()}
+
+    def render_batch(self, xpos, xquat, geom_rgba, camera):
+        """``jax.vmap(render)`` over a leading batch axis B, with work lists sized to the batch
+        (``cull="pairs"`` only; see ``render_batch_debug``): ``xpos [B,nbody,3]``, ``xquat [B,nbody,4]``,
+        ``geom_rgba [B,ngeom,4]`` -> rgb uint8 [B,H,W,3], depth f32 [B,H,W], seg int32 [B,H,W].
+        Call it outside ``vmap`` (its fallback is a batch-level ``lax.cond``)."""
+        rgb, depth, seg, _, _ = self.render_batch_debug(xpos, xquat, geom_rgba, camera)
+        return rgb, depth, seg
+
+    def render_batch_debug(self, xpos, xquat, geom_rgba, camera):
+        """As ``render_batch`` plus (dropped int32[B], info).
+
+        Runs on device, in one jitted program. The (world, tile, geom) overlaps of each culled type
+        are compacted over the whole batch into one work list of static capacity
+        ``batch_caps(B)[type]`` (a fraction ``batch_frac`` of B per-world lists); each item gathers
+        its world's geom pose and intersects its tile's pixels (camera-frame directions are shared by
+        all worlds); a scatter-min into keys [B, T, P] keeps the nearest hit. Shadow rays likewise,
+        once the primary hits are known. The batch lists are used only if they hold every item and
+        every world fits its per-world ``pair_cap`` (so the pictures equal ``vmap(render)`` exactly);
+        otherwise a batch-level ``lax.cond`` runs the per-world vmapped path instead (for the primary
+        rays: the whole per-world render; for the shadow rays: the per-world shadow lists), which
+        also reproduces its dropped counts. Nothing is dropped on the batch lists.
+
+        ``dropped``: per world, the work items the per-world lists dropped (0 on the batch lists).
+        ``info``: ``path`` int32 (index into ``BATCH_PATHS``: 0 batch lists throughout, 1 per-world
+        render, 2 batch primary lists with per-world shadow lists) and, per key of ``pair_cap``, the
+        batch's total overlap items int32 (shadow keys -1 on path 1, where they are not counted)."""
+        if self.cull != "pairs":
+            raise ValueError(f"render_batch needs cull='pairs' (this renderer has cull={self.cull!r}); "
+                             f"use jax.vmap(render)")
+        cam = self.camera(camera)
+        xpos, xquat, geom_rgba = (jnp.asarray(a, jnp.float32) for a in (xpos, xquat, geom_rgba))
+        nbody, ngeom = self.mj_model.nbody, self.mj_model.ngeom
+        for field, a, tail in (("xpos", xpos, (nbody, 3)), ("xquat", xquat, (nbody, 4)), ("geom_rgba", geom_rgba, (ngeom, 4))):
+            if a.ndim != 3 or a.shape[1:] != tail:
+                raise ValueError(f"render_batch({field}): expected shape (B, {tail[0]}, {tail[1]}), got {a.shape}")
+        nb = xpos.shape[0]
+        if xquat.shape[0] != nb or geom_rgba.shape[0] != nb:
+            raise ValueError(f"render_batch: batch sizes differ: xpos {nb}, xquat {xquat.shape[0]}, "
+                             f"geom_rgba {geom_rgba.shape[0]}")
+        caps = self.batch_caps(nb)
+        f = self.focal(cam)
+        rgba, vis, crot, c, r, overlap = jax.vmap(lambda p, q, g: self._frame_setup(p, q, g, cam)[1:7])(
+            xpos, xquat, geom_rgba)                                                      # [B, ...]
+        culled = [grp for grp in self.groups if grp.culled]
+        names = [G.TYPE_NAMES[grp.gtype] for grp in culled]
+        per_world = [overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32) for grp in culled]    # [B] each
+        totals = {k: jnp.sum(n) for k, n in zip(names, per_world)}
+        fits = jnp.bool_(True)
+        for k, n in zip(names, per_world):
+            fits = fits & (totals[k] <= caps[k]) & (jnp.max(n) <= self.pair_cap[k])
+        shadow_keys = ["shadow_" + k for k in names]
+
+        def per_world_path(_):
+            rgb, depth, seg, dropped = jax.vmap(lambda p, q, g: self._render_pairs(p, q, g, cam))(
+                xpos, xquat, geom_rgba)
+            return rgb, depth, seg, dropped, jnp.int32(1), {k: jnp.int32(-1) for k in shadow_keys}
+
+        def batch_path(_):
+            return self._render_batch_lists(f, rgba, vis, crot, c, r, overlap, caps)
+
+        rgb, depth, seg, dropped, path, shadow_totals = jax.lax.cond(fits, batch_path, per_world_path, None)
+        return rgb, depth, seg, dropped, {"path": path, **totals, **shadow_totals}
+
+    def _render_batch_lists(self, f, rgba, vis, crot, c, r, overlap, caps):
+        """The batch-list branch of ``render_batch_debug`` (its inputs batched [B, ...], ``caps`` static)."""
+        nb, ntiles = overlap.shape[:2]
+        size = jnp.asarray(self.g_size)
+        d = self._pixel_dirs(f)                                                          # [T, P, 3]
+        keys = jax.vmap(lambda c_, r_, v_: self._dense_keys(d, c_, r_, v_))(c, r, vis)   # [B, T, P]
+        keys = keys.reshape((nb * ntiles,) + keys.shape[2:])
+        for grp in self.groups:
+            if not grp.culled:
+                continue
+            row, gl, valid, _ = self._pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1),
+                                            caps[G.TYPE_NAMES[grp.gtype]])
+            b, ti = row // ntiles, row % ntiles
+            g = jnp.asarray(grp.gids)[gl]
+            t = self._item_hits(grp.gtype, r[b, g], c[b, g], size[g], d[ti], valid)
+            keys = keys.at[row].min(self._pack(t, g[:, None]))
+        keys = keys.reshape((nb, ntiles) + keys.shape[1:])
+        hit, gi, t, p, n, light, lam = jax.vmap(self._surface, in_axes=(0, None, 0, 0, 0))(keys, d, c, r, crot)
+        dropped = jnp.zeros(nb, jnp.int32)
+        path = jnp.int32(0)
+        shadow_totals = {"shadow_" + G.TYPE_NAMES[grp.gtype]: jnp.int32(-1) for grp in self.groups if grp.culled}
+        if self.shadows:
+            sh, dropped, path, shadow_totals = self._shadowed_batch(p + 1e-4 * n, hit & (lam > 0), light, c, r, vis,
+                                                                    caps)
+            lam = lam * (1.0 - sh)
+        rgb, depth, seg = jax.vmap(self._compose, in_axes=(0, 0, 0, 0, None, 0, 0))(hit, gi, t, n, d, lam, rgba)
+        return rgb, depth, seg, dropped, path, shadow_totals
+
+    def _shadowed_batch(self, p, active, light, c, r, vis, caps):
+        """Shadow rays of the batch-list branch: p [B,T,P,3], active [B,T,P], light [B,3] -> (1.0 where
+        shadowed [B,T,P], dropped [B], path int32 (0 batch lists, 2 per-world lists), totals per
+        ``shadow_<type>``). Falls back (``lax.cond``) to the per-world ``_shadowed_pairs`` like the primary rays."""
+        nb, ntiles, npix = active.shape
+        size = jnp.asarray(self.g_size)
+        overlap = jax.vmap(self._light_overlap)(p, active, light, c, vis)                  # [B, T, G]
+        culled = [grp for grp in self.groups if grp.culled]
+        names = ["shadow_" + G.TYPE_NAMES[grp.gtype] for grp in culled]
+        per_world = [overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32) for grp in culled]
+        totals = {k: jnp.sum(n) for k, n in zip(names, per_world)}
+        fits = jnp.bool_(True)
+        for k, n in zip(names, per_world):
+            fits = fits & (totals[k] <= caps[k]) & (jnp.max(n) <= self.pair_cap[k])
+
+        def batch_lists(_):
+            shadow = jnp.zeros((nb * ntiles, npix), jnp.int32)
+            pf = p.reshape(nb * ntiles, npix, 3)
+            for grp, k in zip(culled, names):
+                row, gl, valid, _ = self._pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1), caps[k])
+                b = row // ntiles
+                g = jnp.asarray(grp.gids)[gl]
+                blocked = self._item_blocked(grp.gtype, r[b, g], c[b, g], size[g], pf[row], light[b], valid)
+                shadow = shadow.at[row].max(blocked.astype(jnp.int32))
+            shadow = shadow.reshape(nb, ntiles, npix)
+            return jnp.where(active, shadow > 0, False).astype(jnp.float32), jnp.zeros(nb, jnp.int32), jnp.int32(0)
+
+        def per_world_lists(_):
+            sh, dropped = jax.vmap(lambda p_, a_, l_, c_, r_, v_: self._shadowed_pairs(p_, a_, l_, c_, r_, size, v_))(
+                p, active, light, c, r, vis)
+            return sh, dropped, jnp.int32(2)
+
+        sh, dropped, path = jax.lax.cond(fits, batch_lists, per_world_lists, None)
+        return sh, dropped, path, totals
 
     def _untile(self, a):
         tile = self.tile
@@ -588,6 +760,30 @@ def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[
     for t, v in out.items():
         if v <= 0:
             raise ValueError(f"pair_cap[{t!r}]={v}: must be a positive integer")
+    return out
+
+
+# Fraction of the per-world capacity that ``render_batch`` reserves per world in its batch work lists
+# (``Renderer.batch_caps``); a batch that needs more falls back to the per-world lists.
+DEFAULT_BATCH_FRAC = {k: 0.5 for k in DEFAULT_PAIR_CAP}
+BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's info["path"]
+
+
+def _batch_fracs(frac) -> Dict[str, float]:
+    """Per key of ``pair_cap`` the ``render_batch`` fraction: None (defaults), one float for all or a
+    dict overriding some."""
+    out = dict(DEFAULT_BATCH_FRAC)
+    if isinstance(frac, (int, float, np.integer, np.floating)):
+        out = {k: float(frac) for k in out}
+    elif frac is not None:
+        bad = [k for k in frac if k not in DEFAULT_BATCH_FRAC]
+        if bad:
+            close = difflib.get_close_matches(bad[0], list(DEFAULT_BATCH_FRAC), n=len(DEFAULT_BATCH_FRAC), cutoff=0.0)
+            raise ValueError(f"batch_frac: unknown key {bad[0]!r} (valid: {', '.join(close)})")
+        out.update({k: float(v) for k, v in frac.items()})
+    for k, v in out.items():
+        if not v > 0:
+            raise ValueError(f"batch_frac[{k!r}]={v}: must be a positive fraction of pair_cap (at most 1 is useful)")
     return out
 
 

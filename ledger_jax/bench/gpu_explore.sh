@@ -85,7 +85,7 @@ if want latency; then  # per-substep latency where the closed loop runs (150 slo
   run lat_base 120 $L
   XLA_FLAGS="$GRAPHS" run lat_graphs 120 $L
   run lat_i2 120 $L --iterations 2 --ls-iterations 4
-  XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
+  [ -n "${LAT_ALL:-}" ] && XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
 fi
 if want solver2; then  # throughput at 8192 worlds: the mass-matrix layout and the CG solver (baseline first)
   run s2_base 90 $P

@@ -80,11 +80,12 @@ if want mps; then      # workers sharing one GPU: time-sliced (run 4) vs CUDA MP
 fi
 # ---- session 4: step latency at the closed loop's batch (150 worlds), CUDA MPS, issue 4 clean
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
-L="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 200 --repeats 2 --json"
+L="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 100 --repeats 2 --json"
 if want latency; then  # per-substep latency where the closed loop runs (150 slots): baseline first
   run lat_base 120 $L
   XLA_FLAGS="$GRAPHS" run lat_graphs 120 $L
   run lat_i2 120 $L --iterations 2 --ls-iterations 4
+  run lat_dense 120 $L --jacobian dense
   [ -n "${LAT_ALL:-}" ] && XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
 fi
 if want solver2; then  # throughput at 8192 worlds: the mass-matrix layout and the CG solver (baseline first)
@@ -103,7 +104,7 @@ conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   for i in $(seq 1 "$n"); do grep '^{' "$OUT/${name}_$i.log" | tail -1 | tee -a "$OUT/summary.txt"; done
 }
 if want mpsphys; then  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggregate steps/s)
-  L4="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 400 --repeats 1 --json"
+  L4="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 150 --repeats 1 --json"
   conc conc4_plain 4 $L4
   if command -v nvidia-cuda-mps-control >/dev/null; then
     export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log

@@ -57,8 +57,10 @@ def test_physics_bench_applies_solver_overrides():
 
 def test_physics_bench_applies_jacobian_override():
     from ledger_jax.bench.physics import run
-    res = run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="dense", solver="cg")
-    assert (res["jacobian"], res["solver"]) == ("mjJAC_DENSE", "mjSOL_CG")
+    res = run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="dense", solver="cg", cone="elliptic")
+    assert (res["jacobian"], res["solver"], res["cone"]) == ("mjJAC_DENSE", "mjSOL_CG", "mjCONE_ELLIPTIC")
+    with pytest.raises(ValueError, match="--cone"):
+        run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, cone="square")
     with pytest.raises(ValueError, match="--jacobian"):
         run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="banded")
 

@@ -94,6 +94,7 @@ if want solver2; then  # throughput at 8192 worlds: the mass-matrix layout and t
   run s2_cg4 90 $P --solver cg --iterations 4 --ls-iterations 8
   run s2_cg8 90 $P --solver cg --iterations 8 --ls-iterations 8
   run s2_dense_i2 90 $P --jacobian dense --iterations 2 --ls-iterations 4
+  run s2_elliptic 90 $P --cone elliptic
 fi
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2

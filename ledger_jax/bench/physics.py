@@ -83,11 +83,12 @@ def _mjx_contacts(scene) -> int:
 
 
 SOLVERS = {"newton": "mjSOL_NEWTON", "cg": "mjSOL_CG"}
+CONES = {"pyramidal": "mjCONE_PYRAMIDAL", "elliptic": "mjCONE_ELLIPTIC"}
 JACOBIANS = {"dense": "mjJAC_DENSE", "sparse": "mjJAC_SPARSE", "auto": "mjJAC_AUTO"}  # MJX: auto = sparse at nv >= 60
 
 
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
-        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None):
+        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None, cone=None):
     import jax
     import jax.numpy as jnp
 
@@ -104,6 +105,10 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         if solver.lower() not in SOLVERS:
             raise ValueError(f"--solver: expected one of {sorted(SOLVERS)}, got {solver!r}")
         opt.solver = getattr(mujoco.mjtSolver, SOLVERS[solver.lower()])
+    if cone is not None:
+        if cone.lower() not in CONES:
+            raise ValueError(f"--cone: expected one of {sorted(CONES)}, got {cone!r}")
+        opt.cone = getattr(mujoco.mjtCone, CONES[cone.lower()])
     if jacobian is not None:
         if jacobian.lower() not in JACOBIANS:
             raise ValueError(f"--jacobian: expected one of {sorted(JACOBIANS)}, got {jacobian!r}")
@@ -161,6 +166,7 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         "ls_iterations": int(scene.mj_model.opt.ls_iterations),
         "solver": mujoco.mjtSolver(scene.mj_model.opt.solver).name,
         "jacobian": mujoco.mjtJacobian(scene.mj_model.opt.jacobian).name, "nv": int(scene.mj_model.nv),
+        "cone": mujoco.mjtCone(scene.mj_model.opt.cone).name,
         "steps_per_s": phys, "control_steps_per_s": worlds * steps / best,
         "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
         "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
@@ -185,6 +191,7 @@ def main(argv=None) -> int:
     p.add_argument("--max-geom-pairs", type=int, default=None,
                    help="MJX narrow-phase pairs per collision group (-1 = every pair; default: the scene's)")
     p.add_argument("--solver", default=None, help="override the scene's constraint solver: newton or cg")
+    p.add_argument("--cone", default=None, help="override the friction cone: pyramidal or elliptic")
     p.add_argument("--jacobian", default=None, help="override the Jacobian/mass-matrix layout: dense, sparse or auto")
     p.add_argument("--iterations", type=int, default=None, help="override the solver's iterations")
     p.add_argument("--ls-iterations", type=int, default=None, help="override the line-search iterations")
@@ -196,7 +203,7 @@ def main(argv=None) -> int:
         p.error("--worlds and --steps must be >= 1")
     try:
         res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs,
-                  a.solver, a.iterations, a.ls_iterations, a.profile, a.jacobian)
+                  a.solver, a.iterations, a.ls_iterations, a.profile, a.jacobian, a.cone)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -306,3 +306,86 @@ def test_pair_capacity_holds_the_busiest_task_scene():
     ep = jax.tree.map(lambda x: x[0], env.episodes("test", 0, np.asarray([38], np.int32)))   # hard, 15 containers
     s = env.reset(ep)
     assert int(jax.jit(lambda p, q, c: rend.render_debug(p, q, c, "front")[3])(s.phys.xpos, s.phys.xquat, s.rgba)) == 0
+
+
+def _batch_vs_vmap(rend, xpos, xquat, rgba, cam="front", ref=None):
+    """render_batch_debug against jax.vmap(render_debug) (``ref``: its output, if already computed):
+    same pictures and dropped counts -> (path name, info, dropped, ref)."""
+    from envs.render.renderer import BATCH_PATHS
+    if ref is None:
+        ref = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: rend.render_debug(p, q, c, cam)))(xpos, xquat, rgba))
+    r0, d0, s0, o0 = ref
+    r1, d1, s1, o1, info = jax.device_get(jax.jit(lambda p, q, c: rend.render_batch_debug(p, q, c, cam))(
+        xpos, xquat, rgba))
+    assert r1.shape == r0.shape and r1.dtype == np.uint8 and s1.dtype == np.int32 and d1.dtype == np.float32
+    np.testing.assert_array_equal(r1, r0)
+    np.testing.assert_array_equal(s1, s0)
+    np.testing.assert_allclose(d1, d0, rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(o1, o0)
+    return BATCH_PATHS[int(info["path"])], {k: int(v) for k, v in info.items()}, o1, ref
+
+
+def _task_worlds(name, indices):
+    """(scene, xpos [B,nbody,3], xquat [B,nbody,4], rgba [B,ngeom,4]) at the reset of test episodes."""
+    import envs
+    env = envs.make(name, backend="cpu")
+    eps = env.episodes("test", 0, np.asarray(indices, np.int32))
+    states = [env.reset(jax.tree.map(lambda x, i=i: x[i], eps)) for i in range(len(indices))]
+    return env.scene, *(np.stack([np.asarray(a) for a in arrs]) for arrs in
+                        zip(*[(s.phys.xpos, s.phys.xquat, s.rgba) for s in states]))
+
+
+def test_render_batch_equals_vmap_render_library(library):
+    """Batch-sized work lists draw exactly what vmap(render) draws, on the batch lists, on the per-world
+    fallback (tiny batch_frac), with only the shadow rays falling back, and when a world overflows its
+    per-world pair_cap (the fallback reproduces the dropped counts)."""
+    from ledger_jax.bench.render import forward, library_states
+    scene = library[0]
+    ds = [forward(scene, *st) for st in library_states(scene, 3, seed=2)]
+    xpos, xquat = (np.stack([getattr(d, k) for d in ds]).astype(np.float32) for k in ("xpos", "xquat"))
+    rgba = np.stack([scene.geom_rgba] * 3).astype(np.float32)
+    rgba[1, scene.geom_entity == int(scene.obj_entity[0]), 3] = 0.0       # per-world colours are honoured
+    fast = Renderer(scene, 64, 64)
+    path, info, _, ref = _batch_vs_vmap(fast, xpos, xquat, rgba)
+    assert path == "batch" and info["box"] > 0 and info["shadow_box"] > 0
+    assert all(0 <= info[k] <= fast.batch_caps(3)[k] for k in info if k != "path")
+    path, info, _, _ = _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=1e-3), xpos, xquat, rgba, ref=ref)
+    assert path == "per_world" and info["shadow_box"] == -1
+    shadow_only = {k: 1e-3 for k in fast.pair_cap if k.startswith("shadow_")}
+    path, *_ = _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=shadow_only), xpos, xquat, rgba, ref=ref)
+    assert path == "batch_primary"
+    # world 0 overflows its per-world box list by one item while the batch list (3 x that) would hold
+    # the batch: the per-world path runs anyway, so world 0 drops exactly what vmap(render) drops
+    rgba[1:, np.isin(scene.geom_entity, scene.obj_entity), 3] = 0.0
+    overlap = jax.jit(jax.vmap(lambda p, q, c: fast._frame_setup(p, q, c, "front")[6]))(xpos, xquat, rgba)
+    boxes = np.concatenate([g.gids for g in fast.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box"])
+    nbox = np.asarray(overlap)[:, :, boxes].sum((1, 2))
+    assert 3 * (nbox[0] - 1) >= nbox.sum() and nbox.max() == nbox[0], nbox
+    small = Renderer(scene, 64, 64, pair_cap={"box": int(nbox[0]) - 1}, batch_frac=1.0)
+    path, _, dropped, _ = _batch_vs_vmap(small, xpos, xquat, rgba)
+    assert path == "per_world" and dropped.shape == (3,) and dropped[0] >= 1
+
+
+@pytest.mark.parametrize("task,indices", [("VideoUnmask", [38, 1]), ("PatternLock", [0, 1, 2])])
+def test_render_batch_equals_vmap_render_task_scenes(task, indices):
+    """Scenes with many geoms (VideoUnmask's hard episode 38: 15 containers; PatternLock's grid of
+    cylinders): the batch lists (default batch_frac) and the forced fallback both equal vmap(render)."""
+    scene, xpos, xquat, rgba = _task_worlds(task, indices)
+    path, info, _, ref = _batch_vs_vmap(Renderer(scene, 64, 64), xpos, xquat, rgba)
+    assert path == "batch" and max(v for k, v in info.items() if k != "path") > 0
+    assert _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=1e-3), xpos, xquat, rgba, ref=ref)[0] == "per_world"
+
+
+def test_render_batch_bad_inputs(library):
+    scene, xpos, xquat, _, _, _ = library
+    rend = Renderer(scene, 32, 32)
+    with pytest.raises(ValueError, match=r"render_batch\(xpos\): expected shape \(B, "):
+        rend.render_batch(xpos, xquat[None], scene.geom_rgba[None], "front")
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        rend.render_batch(xpos[None], np.stack([xquat, xquat]), scene.geom_rgba[None], "front")
+    with pytest.raises(ValueError, match="render_batch needs cull='pairs'"):
+        Renderer(scene, 32, 32, cull="tiles").render_batch(xpos[None], xquat[None], scene.geom_rgba[None], "front")
+    with pytest.raises(ValueError, match="batch_frac: unknown key 'boxes'"):
+        Renderer(scene, batch_frac={"boxes": 0.5})
+    with pytest.raises(ValueError, match=r"batch_frac\['box'\]=0.0"):
+        Renderer(scene, batch_frac={"box": 0.0})

@@ -9,7 +9,10 @@ Design (why it is fast and memory-bounded):
   along the optical axis.
 - Culling (``cull="pairs"``, the default; see ``_render_pairs``): per world the (tile, geom)
   overlaps are compacted into fixed-capacity work lists, so the work follows what each tile
-  really overlaps. The older scheme (``cull="tiles"``) is described next.
+  really overlaps. ``render_batch`` (see ``render_batch_debug``) compacts the (world, tile, geom)
+  overlaps of a whole batch into lists sized to the batch (``batch_frac`` of the per-world
+  capacities per world), with a batch-level fallback to the per-world lists; same pictures.
+  The older scheme (``cull="tiles"``) is described next.
 - Tile culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
   screen-space bounding rectangle (its local bounding box clipped to the near plane, projected)
   is tested against every tile; each tile keeps its ``k_cull[type]`` nearest overlapping geoms of
@@ -75,7 +78,8 @@ def _source_tables(source):
 
 
 class Renderer:
-    """Ray-cast renderer for one world; batch worlds with ``jax.vmap`` at the call site.
+    """Ray-cast renderer for one world; batch worlds with ``jax.vmap`` at the call site, or, outside
+    any vmap, with ``render_batch`` (``cull="pairs"``: work lists sized to the batch, same pictures).
 
     ``render(xpos[nbody,3], xquat[nbody,4], geom_rgba[ngeom,4], camera)`` returns
     ``rgb uint8[H,W,3]`` (Lambert: ambient + the model's first light with a shadow ray + a
@@ -531,6 +535,10 @@ class Renderer:
         scenes) instead of to a per-tile worst case. Shadow rays use the same scheme in light space.
         Overflowing items are dropped and counted."""
         f, geom_rgba, vis, crot, c, r, overlap, _ = self._frame_setup(xpos, xquat, geom_rgba, camera)
+        return self._render_pairs_from(f, geom_rgba, vis, crot, c, r, overlap)
+
+    def _render_pairs_from(self, f, geom_rgba, vis, crot, c, r, overlap):
+        """``_render_pairs`` after ``_frame_setup`` (one world)."""
         size = jnp.asarray(self.g_size)
         d = self._pixel_dirs(f)
         keys = self._dense_keys(d, c, r, vis)
@@ -549,10 +557,11 @@ class Renderer:
             lam, dropped = lam * (1.0 - sh), dropped + drop
         return (*self._compose(hit, gi, t, n, d, lam, geom_rgba), dropped)
 
-    def _shadowed_pairs(self, p, active, light, c, r, size, vis):
+    def _shadowed_pairs(self, p, active, light, c, r, size, vis, overlap=None):
         """Shadow rays of ``_render_pairs``: (1.0 where p [T,P,3] sees a culled geom towards the
-        light, dropped work items)."""
-        overlap = self._light_overlap(p, active, light, c, vis)                         # [T, G]
+        light, dropped work items). ``overlap``: ``_light_overlap``'s [T, G], if already computed."""
+        if overlap is None:
+            overlap = self._light_overlap(p, active, light, c, vis)                     # [T, G]
         shadow = jnp.zeros(p.shape[:2], jnp.int32)
         dropped = jnp.int32(0)
         for grp in self.groups:
@@ -561,12 +570,26 @@ class Renderer:
             ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
             dropped = dropped + drop
             g = jnp.asarray(grp.gids)[gl]
-            blocked = self._item_blocked(grp.gtype, r[g], c[g], size[g], p[ti], jnp.broadcast_to(light, (g.shape[0], 3)),
-                                         valid)
+            blocked = self._item_blocked(grp.gtype, r[g], c[g], size[g], p[ti],
+                                         jnp.broadcast_to(light, (g.shape[0], 3)), valid)
             shadow = shadow.at[ti].max(blocked.astype(jnp.int32))
         return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped
 
     # ------------------------------------------------------------------ batch-level pair lists
+    @staticmethod
+    def _batch_pairs(overlap, cap):
+        """Compact the True entries of ``overlap`` [R, Gg] (rows: world-major (world, tile)) into
+        exactly ``cap`` work items: (row [cap], local geom [cap], valid [cap]). As ``_pairs``, but
+        entries past ``cap`` (never reached: the caller checked the count) and False entries are
+        scattered out of bounds and skipped (``mode="drop"``), not all onto one spare slot."""
+        ng = overlap.shape[1]
+        flat = overlap.reshape(-1)
+        pos = jnp.cumsum(flat, dtype=jnp.int32) - 1
+        slot = jnp.where(flat, pos, cap)
+        item = jnp.zeros(cap, jnp.int32).at[slot].set(jnp.arange(flat.shape[0], dtype=jnp.int32), mode="drop")
+        valid = jnp.arange(cap) <= pos[-1]
+        return item // ng, item % ng, valid
+
     def batch_caps(self, batch: int) -> Dict[str, int]:
         """Static work-list capacities of ``render_batch`` for ``batch`` worlds (host): per key of
         ``pair_cap``, ``ceil(batch * batch_frac[key] * pair_cap[key])``, at most ``batch * pair_cap[key]``."""
@@ -607,7 +630,8 @@ class Renderer:
         cam = self.camera(camera)
         xpos, xquat, geom_rgba = (jnp.asarray(a, jnp.float32) for a in (xpos, xquat, geom_rgba))
         nbody, ngeom = self.mj_model.nbody, self.mj_model.ngeom
-        for field, a, tail in (("xpos", xpos, (nbody, 3)), ("xquat", xquat, (nbody, 4)), ("geom_rgba", geom_rgba, (ngeom, 4))):
+        for field, a, tail in (("xpos", xpos, (nbody, 3)), ("xquat", xquat, (nbody, 4)),
+                               ("geom_rgba", geom_rgba, (ngeom, 4))):
             if a.ndim != 3 or a.shape[1:] != tail:
                 raise ValueError(f"render_batch({field}): expected shape (B, {tail[0]}, {tail[1]}), got {a.shape}")
         nb = xpos.shape[0]
@@ -615,6 +639,10 @@ class Renderer:
             raise ValueError(f"render_batch: batch sizes differ: xpos {nb}, xquat {xquat.shape[0]}, "
                              f"geom_rgba {geom_rgba.shape[0]}")
         caps = self.batch_caps(nb)
+        nitems = nb * len(self._tile_rect) * max([len(g.gids) for g in self.groups if g.culled], default=0)
+        if nitems >= 2 ** 31:
+            raise ValueError(f"render_batch: batch of {nb} worlds x {len(self._tile_rect)} tiles x geoms of one type "
+                             f"= {nitems} overlap entries overflows int32 indices; split the batch")
         f = self.focal(cam)
         rgba, vis, crot, c, r, overlap = jax.vmap(lambda p, q, g: self._frame_setup(p, q, g, cam)[1:7])(
             xpos, xquat, geom_rgba)                                                      # [B, ...]
@@ -628,8 +656,8 @@ class Renderer:
         shadow_keys = ["shadow_" + k for k in names]
 
         def per_world_path(_):
-            rgb, depth, seg, dropped = jax.vmap(lambda p, q, g: self._render_pairs(p, q, g, cam))(
-                xpos, xquat, geom_rgba)
+            rgb, depth, seg, dropped = jax.vmap(lambda *a: self._render_pairs_from(f, *a))(
+                rgba, vis, crot, c, r, overlap)
             return rgb, depth, seg, dropped, jnp.int32(1), {k: jnp.int32(-1) for k in shadow_keys}
 
         def batch_path(_):
@@ -648,8 +676,8 @@ class Renderer:
         for grp in self.groups:
             if not grp.culled:
                 continue
-            row, gl, valid, _ = self._pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1),
-                                            caps[G.TYPE_NAMES[grp.gtype]])
+            row, gl, valid = self._batch_pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1),
+                                               caps[G.TYPE_NAMES[grp.gtype]])
             b, ti = row // ntiles, row % ntiles
             g = jnp.asarray(grp.gids)[gl]
             t = self._item_hits(grp.gtype, r[b, g], c[b, g], size[g], d[ti], valid)
@@ -685,7 +713,7 @@ class Renderer:
             shadow = jnp.zeros((nb * ntiles, npix), jnp.int32)
             pf = p.reshape(nb * ntiles, npix, 3)
             for grp, k in zip(culled, names):
-                row, gl, valid, _ = self._pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1), caps[k])
+                row, gl, valid = self._batch_pairs(overlap[:, :, grp.gids].reshape(nb * ntiles, -1), caps[k])
                 b = row // ntiles
                 g = jnp.asarray(grp.gids)[gl]
                 blocked = self._item_blocked(grp.gtype, r[b, g], c[b, g], size[g], pf[row], light[b], valid)
@@ -694,8 +722,8 @@ class Renderer:
             return jnp.where(active, shadow > 0, False).astype(jnp.float32), jnp.zeros(nb, jnp.int32), jnp.int32(0)
 
         def per_world_lists(_):
-            sh, dropped = jax.vmap(lambda p_, a_, l_, c_, r_, v_: self._shadowed_pairs(p_, a_, l_, c_, r_, size, v_))(
-                p, active, light, c, r, vis)
+            sh, dropped = jax.vmap(lambda p_, a_, l_, c_, r_, v_, o_: self._shadowed_pairs(
+                p_, a_, l_, c_, r_, size, v_, o_))(p, active, light, c, r, vis, overlap)
             return sh, dropped, jnp.int32(2)
 
         sh, dropped, path = jax.lax.cond(fits, batch_lists, per_world_lists, None)
@@ -764,8 +792,15 @@ def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[
 
 
 # Fraction of the per-world capacity that ``render_batch`` reserves per world in its batch work lists
-# (``Renderer.batch_caps``); a batch that needs more falls back to the per-world lists.
-DEFAULT_BATCH_FRAC = {k: 0.5 for k in DEFAULT_PAIR_CAP}
+# (``Renderer.batch_caps``); a batch that needs more falls back to the per-world lists. Sized on the
+# most any task scene (and the bench's object library) uses on average per world, front camera, tile 8
+# and 16, arm at home or reaching 0.12-0.4 m over the table, with ~20% headroom: boxes 0.44 (library),
+# capsules 0.49 (arm reaching; 0.02 at home), cylinders 0.18 (PatternLock), shadow boxes 0.62, shadow
+# capsules 0.65 (tile 16: 0.96, which falls back), shadow cylinders 0.32. No scene has culled spheres
+# or ellipsoids.
+DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.6, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
+                      "shadow_box": 0.75, "shadow_capsule": 0.8, "shadow_cylinder": 0.4, "shadow_sphere": 0.5,
+                      "shadow_ellipsoid": 0.5}
 BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's info["path"]
 
 

@@ -1,11 +1,14 @@
 """Renderer throughput: ``python -m ledger_jax.bench render --backend {cpu,mjx} --worlds N --res 256 [--json]``.
 
-Times one jitted ``vmap`` over N worlds of ``Renderer.render`` producing RGB + segmentation
-(depth is dropped, so XLA prunes its output) on task-like scenes: every object slot of the scene
-placed on the table in a jittered grid, a different layout per world, the arm at home. Poses come
-from C MuJoCo forward kinematics on the host; only the render is timed.
+Times one jitted render of N worlds producing RGB + segmentation (depth is dropped, so XLA prunes
+its output) on task-like scenes: every object slot of the scene placed on the table in a jittered
+grid, a different layout per world, the arm at home. Poses come from C MuJoCo forward kinematics on
+the host; only the render is timed. Two paths (``--path``, both by default with ``--cull pairs``, in
+the same process): ``batch`` is ``Renderer.render_batch`` (work lists sized to the batch,
+``--batch-frac``), ``per-world`` a ``jax.vmap`` of ``Renderer.render`` (the only one for ``--cull tiles``).
 ``--backend cpu`` runs JAX on the CPU; ``mjx`` on the accelerator (errors if there is none).
-Prints a human summary, and with ``--json`` one JSON object as the last line.
+Prints a human summary per path, and with ``--json`` one JSON object as the last line: the first
+path's timing at top level (``path`` names it), the per-world one under ``per_world`` when both ran.
 """
 from __future__ import annotations
 
@@ -75,6 +78,16 @@ def world_poses(scene, worlds: int, seed: int = 0):  # host
     return (np.stack([d.xpos for d in ds]).astype(np.float32), np.stack([d.xquat for d in ds]).astype(np.float32))
 
 
+def _batch_frac(text: str):  # host: argparse type of --batch-frac
+    """``F`` -> float, ``KEY=F,KEY=F`` -> dict (keys checked by the Renderer)."""
+    try:
+        if "=" not in text:
+            return float(text)
+        return {k.strip(): float(v) for k, v in (item.split("=", 1) for item in text.split(","))}
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a fraction F or KEY=F,KEY=F") from None
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ledger_jax.bench render", description=__doc__.split("\n")[0])
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
@@ -91,14 +104,28 @@ def main(argv=None) -> int:
     ap.add_argument("--no-shadows", action="store_true")
     ap.add_argument("--cull", choices=("tiles", "pairs"), default="pairs",
                     help="tiles: fixed candidates per tile; pairs: compacted (tile, geom) work lists")
+    ap.add_argument("--path", choices=("both", "batch", "per-world"), default=None,
+                    help="batch: Renderer.render_batch; per-world: jax.vmap(Renderer.render); both (the default "
+                    "with --cull pairs; --cull tiles has only per-world)")
+    ap.add_argument("--batch-frac", type=_batch_frac, default=None, metavar="F|KEY=F,...",
+                    help="render_batch's work lists: this fraction of the per-world pair capacities per world, "
+                    "for every type (F) or for some (e.g. capsule=0.1,shadow_capsule=0.6; keys as pair_cap); "
+                    "default: the renderer's DEFAULT_BATCH_FRAC")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="trace 3 calls with jax.profiler into DIR and summarise the device kernels")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
 
+    if args.path is None:
+        args.path = "both" if args.cull == "pairs" else "per-world"
+    if args.cull != "pairs" and args.path != "per-world":
+        raise SystemExit(f"error: --path {args.path} needs --cull pairs (render_batch); "
+                         "--cull tiles has only per-world")
+
     import jax
     from envs.physics import enable_compilation_cache
     from envs.render import Renderer
+    from envs.render.renderer import BATCH_PATHS
 
     enable_compilation_cache()
 
@@ -111,29 +138,64 @@ def main(argv=None) -> int:
                              f"{[str(dev) for dev in jax.devices()]}")
         device = accel[0]
     scene = _scene(args.scene)
-    rend = Renderer(scene, args.res, args.res, tile=args.tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
-                    tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                    cull=args.cull)
-    rend.camera(args.camera)  # validates the name
+    try:
+        rend = Renderer(scene, args.res, args.res, tile=args.tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
+                        tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
+                        cull=args.cull, batch_frac=args.batch_frac)
+        rend.camera(args.camera)  # validates the name
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
     xpos, xquat = world_poses(scene, args.worlds)
     rgba = np.broadcast_to(np.asarray(scene.geom_rgba, np.float32), (args.worlds,) + scene.geom_rgba.shape)
     xpos, xquat, rgba = (jax.device_put(np.ascontiguousarray(a), device) for a in (xpos, xquat, rgba))
 
-    def one(p, q, c):
-        rgb, _, seg, overflow = rend.render_debug(p, q, c, args.camera)
-        return rgb, seg, overflow
+    def per_world(p, q, c):
+        def one(p, q, c):
+            rgb, _, seg, overflow = rend.render_debug(p, q, c, args.camera)
+            return rgb, seg, overflow
+        rgb, seg, overflow = jax.vmap(one)(p, q, c)
+        return rgb, seg, overflow, {}
 
-    fn = jax.jit(jax.vmap(one))   # runs where its inputs live (device_put above)
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(xpos, xquat, rgba))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(args.iters):
+    def batch(p, q, c):
+        rgb, _, seg, dropped, info = rend.render_batch_debug(p, q, c, args.camera)
+        return rgb, seg, dropped, info
+
+    def timed(name, fn):  # host: compile, then args.iters timed calls (inputs live on `device`)
+        fn = jax.jit(fn)
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(xpos, xquat, rgba))
-        times.append(time.perf_counter() - t0)
-    best = min(times)
-    fps = args.worlds / best
+        compile_s = time.perf_counter() - t0
+        times = []
+        for _ in range(args.iters):
+            t0 = time.perf_counter()
+            out = jax.block_until_ready(fn(xpos, xquat, rgba))
+            times.append(time.perf_counter() - t0)
+        best = min(times)
+        fps = args.worlds / best
+        res = {"path": name, "first_call_s": round(compile_s, 3), "step_s_best": round(best, 6),
+               "step_s_median": round(float(np.median(times)), 6), "frames_per_s": round(fps, 1),
+               "pixels_per_s": round(fps * args.res * args.res, 1),
+               "overflow_tiles_max": int(np.max(np.asarray(out[2])))}
+        info = jax.device_get(out[3])
+        if name == "batch":
+            culled = [k for k in info if k != "path"]   # the scene's culled types and their shadow_ keys
+            caps = rend.batch_caps(args.worlds)
+            res.update(batch_path_taken=BATCH_PATHS[int(info["path"])],
+                       batch_frac={k: rend.batch_frac[k] for k in culled},
+                       batch_cap={k: caps[k] for k in culled},
+                       batch_items={k: int(info[k]) for k in culled})   # -1: not counted (per-world path)
+        print(f"render[{args.backend}:{getattr(device, 'device_kind', device.platform)}] {name} {args.scene}/"
+              f"{args.camera} {args.worlds} worlds {args.res}x{args.res}: {fps:,.0f} frames/s, "
+              f"{fps * args.res ** 2 / 1e9:.3f} Gpx/s (first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)"
+              + (f", lists: {res['batch_path_taken']}" if name == "batch" else ""))
+        return fn, res
+
+    runs = []
+    if args.path in ("both", "batch"):
+        runs.append(timed("batch", batch))
+    if args.path in ("both", "per-world"):
+        runs.append(timed("per_world", per_world))
+    fn, first = runs[0]
     profile = None
     if args.profile:
         from ledger_jax.bench.profiling import profile_calls
@@ -143,16 +205,14 @@ def main(argv=None) -> int:
         "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": args.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
-        "tile_chunk": args.tile_chunk, "cull": args.cull, "first_call_s": round(compile_s, 3),
-        "step_s_best": round(best, 6), "step_s_median": round(float(np.median(times)), 6),
-        "frames_per_s": round(fps, 1), "pixels_per_s": round(fps * args.res * args.res, 1),
-        "overflow_tiles_max": int(np.max(np.asarray(out[2]))),
+        "tile_chunk": args.tile_chunk, "cull": args.cull, **first,
     }
+    if len(runs) == 2:
+        other = runs[1][1]
+        result["per_world"] = {k: v for k, v in other.items() if k != "path"}
+        result["batch_vs_per_world"] = round(first["frames_per_s"] / other["frames_per_s"], 3)
     if profile is not None:
         result["profile"] = profile
-    print(f"render[{args.backend}:{result['device_kind']}] {args.scene}/{args.camera} {args.worlds} worlds "
-          f"{args.res}x{args.res}: {fps:,.0f} frames/s, {fps * args.res ** 2 / 1e9:.3f} Gpx/s "
-          f"(first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)")
     if args.json:
         print(json.dumps(result))
     return 0

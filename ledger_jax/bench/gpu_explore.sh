@@ -2,27 +2,32 @@
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
-#   latency solver2 mpsphys objwarm objmem (session 4; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
-g=("$@"); want() { [ ${#g[@]} -eq 0 ] && return 0; for n in "${g[@]}"; do [ "$n" = "$1" ] && return 0; done; return 1; }
+g=("$@")   # groups to run, in this order (none: every group)
+pack_dirs() {  # sweep output folders -> one .tgz each (the device tool returns at most 8 files); after each run
+  for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_*; do
+    [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
+  done
+}
 P="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 2 --json"
-if want physics; then
+grp_physics() {
   run phys_k-1 150 $P --max-geom-pairs -1
   run phys_k16 120 $P --max-geom-pairs 16
   run phys_binfill_k16 120 $P --scene binfill
-fi
+}
 R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json"
-if want render; then
+grp_render() {
   run rend_base 90 $R --worlds 2048
   run rend_pairs 90 $R --worlds 2048 --cull pairs
   run rend_pairs_w8192 120 $R --worlds 8192 --cull pairs
   run rend_pairs_t16 90 $R --worlds 2048 --cull pairs --tile 16
   run rend_pairs_noshadow 90 $R --worlds 2048 --cull pairs --no-shadows
-fi
-if want policy; then
+}
+grp_policy() {
   PB="python3 -m ledger_jax.bench policy --config pi05 --batch 1 --json"
   run policy_b1_unroll 90 $PB --unroll-expert
   # CUDA graphs around loops too (kernel-launch overhead of the 10 denoising steps at B=1)
@@ -30,41 +35,41 @@ if want policy; then
     run policy_b1_graphs 90 $PB
   XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL --xla_gpu_graph_min_graph_size=1" \
     run policy_b1_graphs_unroll 90 $PB --unroll-expert
-fi
+}
 # ---- next session's open questions (BENCHMARKS.md, run 4)
-if want solver; then   # solver settings: baseline in the same run
+grp_solver() {   # solver settings: baseline in the same run
   run phys_i4 90 $P
   run phys_i2 90 $P --iterations 2 --ls-iterations 4
   run phys_i3 90 $P --iterations 3 --ls-iterations 4
   run phys_i2_32k 150 python3 -m ledger_jax.bench physics --backend mjx --worlds 32768 --steps 10 --repeats 1 \
     --iterations 2 --ls-iterations 4 --json
-fi
-if want render2; then
+}
+grp_render2() {
   run rend_t8 90 $R --worlds 2048
   run rend_t16 90 $R --worlds 2048 --tile 16
   run rend_t32 90 $R --worlds 2048 --tile 32
   run rend_t16_w8192 200 $R --worlds 8192 --tile 16 --iters 2
-fi
-if want policy2; then  # the fused loop at B = 128 (the throughput target) and B = 1 again
+}
+grp_policy2() {  # the fused loop at B = 128 (the throughput target) and B = 1 again
   run policy_fused_b128 300 python3 -m ledger_jax.bench policy --config pi05 --batch 1,128 \
     --variants "base;fused+unroll" --json
   # the memcpys left in the fused loop (run 4 profile): per-step weight slices, prefix-KV concatenation
   run policy_split_b1 240 python3 -m ledger_jax.bench policy --config pi05 --batch 1 \
     --variants "fused+unroll;fused+split;fused+split+sattn;fused+unroll+sattn" --profile /tmp/prof_split --json
-fi
-if want loop; then     # closed-loop step latency at 150 slots: XLA command buffers around MJX's loops
+}
+grp_loop() {     # closed-loop step latency at 150 slots: XLA command buffers around MJX's loops
   S="python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 50 --seeds 7,42,0 --batch 150 --backend mjx --no-progress"
   run loop_base 240 $S --out "$OUT/loop_base"
   XLA_FLAGS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL" \
     run loop_graphs 240 $S --out "$OUT/loop_graphs"
-fi
-if want batch; then    # episodes/hour at large batches (one task, continuous batching)
+}
+grp_batch() {    # episodes/hour at large batches (one task, continuous batching)
   run batch_1024 300 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 1024 --batch 1024 --backend mjx \
     --no-progress --out "$OUT/batch_1024"
   run batch_4096 420 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 4096 --batch 4096 --backend mjx \
     --no-progress --out "$OUT/batch_4096"
-fi
-if want mps; then      # workers sharing one GPU: time-sliced (run 4) vs CUDA MPS (kernels of the
+}
+grp_mps() {      # workers sharing one GPU: time-sliced (run 4) vs CUDA MPS (kernels of the
   # processes run concurrently). MPS is a user-space daemon; it is stopped again at the end.
   W="python3 -m ledger_jax.sweep --tasks PickXtimes,SwingXtimes,PatternLock,RouteStick --episodes 50 --seeds 7,42,0 \
      --backend mjx --workers 4 --no-progress"
@@ -77,34 +82,37 @@ if want mps; then      # workers sharing one GPU: time-sliced (run 4) vs CUDA MP
   else
     echo "=== workers_mps: skipped (no nvidia-cuda-mps-control)" | tee -a "$OUT/summary.txt"
   fi
-fi
+}
 # ---- session 4: step latency at the closed loop's batch (150 worlds), CUDA MPS, issue 4 clean
 GRAPHS="--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUSTOM_CALL,CUDNN,WHILE,CONDITIONAL"
 L="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 100 --repeats 2 --json"
-if want latency; then  # per-substep latency where the closed loop runs (150 slots): baseline first
+grp_latency() {  # per-substep latency where the closed loop runs (150 slots): baseline first
   run lat_base 120 $L
   XLA_FLAGS="$GRAPHS" run lat_graphs 120 $L
   run lat_i2 120 $L --iterations 2 --ls-iterations 4
   run lat_dense 120 $L --jacobian dense
   [ -n "${LAT_ALL:-}" ] && XLA_FLAGS="$GRAPHS" run lat_graphs_i2 120 $L --iterations 2 --ls-iterations 4
-fi
-if want solver2; then  # throughput at 8192 worlds: the mass-matrix layout and the CG solver (baseline first)
+}
+grp_solver2() {  # throughput at 8192 worlds: the mass-matrix layout and the CG solver (baseline first)
   run s2_base 90 $P
   run s2_dense 90 $P --jacobian dense
   run s2_cg4 90 $P --solver cg --iterations 4 --ls-iterations 8
   run s2_cg8 90 $P --solver cg --iterations 8 --ls-iterations 8
   run s2_dense_i2 90 $P --jacobian dense --iterations 2 --ls-iterations 4
   run s2_elliptic 90 $P --cone elliptic
-fi
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
+  local left=$(( DEADLINE - SECONDS )) lim=200
+  if [ "$left" -lt 60 ]; then echo "=== $name: skipped (deadline)" | tee -a "$OUT/summary.txt"; return; fi
+  [ "$lim" -gt "$left" ] && lim=$left
   echo "=== $name: $n x $*" | tee -a "$OUT/summary.txt"
   local t0=$(date +%s)
-  for i in $(seq 1 "$n"); do timeout 200 "$@" > "$OUT/${name}_$i.log" 2>&1 & done; wait
+  for i in $(seq 1 "$n"); do timeout "$lim" "$@" > "$OUT/${name}_$i.log" 2>&1 & done; wait
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
   for i in $(seq 1 "$n"); do grep '^{' "$OUT/${name}_$i.log" | tail -1 | tee -a "$OUT/summary.txt"; done
 }
-if want mpsphys; then  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggregate steps/s)
+grp_mpsphys() {  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggregate steps/s)
   L4="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 150 --repeats 1 --json"
   conc conc4_plain 4 $L4
   if command -v nvidia-cuda-mps-control >/dev/null; then
@@ -116,27 +124,35 @@ if want mpsphys; then  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS
   else
     echo "=== conc4_mps: skipped (no nvidia-cuda-mps-control: $(ls /usr/bin | grep -i mps | tr '\n' ' '))" | tee -a "$OUT/summary.txt"
   fi
-fi
+}
 OBJ=${OBJ_TASKS:-"VideoUnmask ButtonUnmask VideoUnmaskSwap ButtonUnmaskSwap PickHighlight VideoRepick VideoPlaceButton VideoPlaceOrder"}
-if want objwarm; then  # compile the 8 tasks' programs at once (host cores) into the persistent cache
+grp_objwarm() {  # compile the 8 tasks' programs at once (host cores) into the persistent cache
   echo "=== objwarm: compile-only x $(echo $OBJ | wc -w)" | tee -a "$OUT/summary.txt"
   t0=$(date +%s)
   for t in $OBJ; do timeout 300 python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --compile-only \
       --tasks "$t" > "$OUT/warm_$t.log" 2>&1 & done; wait
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
   grep -h '^\[row' "$OUT"/warm_*.log | tee -a "$OUT/summary.txt"
-fi
-if want objmem; then   # then one task at a time (clean device): the CPU table's command, per task
+}
+grp_objmem() {   # then one task at a time (clean device): the CPU table's command, per task
   for t in $OBJ; do run "ep_$t" 200 python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json --tasks "$t"; done
-fi
+}
 E="python3 -m ledger_jax.bench episodes --backend mjx --episodes 50 --json"
 # issue 4's GPU episodes/s (the CPU table's command): ~2-3 min per task with its compile; each task's
 # row is printed as a '[row] {json}' line as soon as it is done
-if want objmem1; then run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; fi
-if want objmem2; then run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; fi
-if want objmem3; then run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; fi
-for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_*; do   # keep results, drop bulky episode logs from the return
-  [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
+grp_render3() {  # render_batch vs vmap(render) in the same process (bench default --path both), + profile
+  run rend3_t8 150 $R --worlds 2048 --iters 3
+  run rend3_t16 150 $R --worlds 2048 --iters 3 --tile 16 --profile /tmp/prof_rend16
+  run rend3_t16_8k 240 $R --worlds 8192 --iters 2 --tile 16 --path batch
+}
+grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
+grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
+grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
+ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3"
+[ ${#g[@]} -eq 0 ] && g=($ALL)
+for n in "${g[@]}"; do   # in the order named on the command line
+  if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi
 done
+pack_dirs
 finish
 exit 0

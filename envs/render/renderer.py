@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Dict, Optional, Sequence, Union
+from typing import Any, Dict, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
@@ -777,18 +777,25 @@ def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[
     out = {t: max(16, int(np.ceil(v * scale)),
                   int(np.ceil(PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0) * 8.0 / tile)))
            for t, v in DEFAULT_PAIR_CAP.items()}
-    if isinstance(cap, (int, np.integer)):
-        out = {t: int(cap) for t in out}
-    elif cap is not None:
-        bad = [t for t in cap if t not in DEFAULT_PAIR_CAP]
-        if bad:
-            close = difflib.get_close_matches(bad[0], list(DEFAULT_PAIR_CAP), n=len(DEFAULT_PAIR_CAP), cutoff=0.0)
-            raise ValueError(f"pair_cap: unknown key {bad[0]!r} (valid: {', '.join(close)})")
-        out.update({t: int(v) for t, v in cap.items()})
+    out = _override(out, cap, "pair_cap", int)
     for t, v in out.items():
         if v <= 0:
             raise ValueError(f"pair_cap[{t!r}]={v}: must be a positive integer")
     return out
+
+
+def _override(base: Dict[str, Any], value, field: str, cast) -> Dict[str, Any]:
+    """``base`` with ``value`` applied: None keeps it, a number replaces every entry, a dict some
+    (its keys checked against ``base``'s; ``field`` names the argument in the error)."""
+    if isinstance(value, (int, float, np.integer, np.floating)):
+        return {k: cast(value) for k in base}
+    if value is None:
+        return dict(base)
+    bad = [k for k in value if k not in base]
+    if bad:
+        close = difflib.get_close_matches(bad[0], list(base), n=len(base), cutoff=0.0)
+        raise ValueError(f"{field}: unknown key {bad[0]!r} (valid: {', '.join(close)})")
+    return {**base, **{k: cast(v) for k, v in value.items()}}
 
 
 # Fraction of the per-world capacity that ``render_batch`` reserves per world in its batch work lists
@@ -807,15 +814,7 @@ BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's i
 def _batch_fracs(frac) -> Dict[str, float]:
     """Per key of ``pair_cap`` the ``render_batch`` fraction: None (defaults), one float for all or a
     dict overriding some."""
-    out = dict(DEFAULT_BATCH_FRAC)
-    if isinstance(frac, (int, float, np.integer, np.floating)):
-        out = {k: float(frac) for k in out}
-    elif frac is not None:
-        bad = [k for k in frac if k not in DEFAULT_BATCH_FRAC]
-        if bad:
-            close = difflib.get_close_matches(bad[0], list(DEFAULT_BATCH_FRAC), n=len(DEFAULT_BATCH_FRAC), cutoff=0.0)
-            raise ValueError(f"batch_frac: unknown key {bad[0]!r} (valid: {', '.join(close)})")
-        out.update({k: float(v) for k, v in frac.items()})
+    out = _override(DEFAULT_BATCH_FRAC, frac, "batch_frac", float)
     for k, v in out.items():
         if not v > 0:
             raise ValueError(f"batch_frac[{k!r}]={v}: must be a positive fraction of pair_cap (at most 1 is useful)")

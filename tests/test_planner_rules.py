@@ -294,6 +294,31 @@ def test_repick_trusts_the_rests_over_a_wrong_transcript():
     assert decide("tracker-only", REPICK_MEM, REPICK_INSTR)[0][1] == "A"
 
 
+def test_repick_with_moving_events_ignores_an_arm_occlusion_gap():
+    """The failure of seed 7 episode 9 (CPU and MJX): the arm reaching for C hides B for 40 ticks
+    from t=28, before C is lifted at 56 and put down in place; B's rest gap came first. With the
+    tracker's "moving" events only C was seen moving in its gap, so C is the demonstrated pick."""
+    m = mem(cube("A", "purple", (103, 66), [((1, 250), (103, 66))]),
+            cube("B", "purple", (126, 84), [((1, 28), (126, 84)), ((71, 250), (126, 84))]),
+            cube("C", "purple", (130, 104), [((1, 56), (129, 104)), ((97, 250), (130, 104))],
+                 events=[((57, 76), "moving"), ((79, 97), "moving")]),
+            obj("D", BUTTON, (205, 85)),
+            demo="The robot arm picks up the purple cube (C) and drops it.")
+    instr = REPICK_INSTR.replace("three", "two")
+    assert decide("ledger", m, instr)[0] == S("pick", "C", "pick up the correct cube at <> for the first time")
+    # the pick hidden from the camera (C's gap, no motion seen), a later swap moves A elsewhere: the
+    # transcript chooses C's unexplained gap over A's later move (seed 7 episodes 12 and 20)
+    hidden = mem(*[dict(o, events=[]) if o["id"] == "C" else o for o in m["objects"][:3]],
+                 cube("A2", "purple", (60, 66), [((1, 146), (60, 66)), ((170, 250), (100, 66))],
+                      events=[((147, 168), "moving")]), obj("D", BUTTON, (205, 85)), demo=m["demonstration"])
+    assert decide("ledger", hidden, instr)[0][1] == "C"
+    no_transcript = dict(hidden, demonstration=None)
+    assert decide("ledger", no_transcript, instr)[0][1] == "A2"
+    # a memory without motion records keeps the old reading (the gap counts) and trusts the rests
+    old = mem(*[{k: v for k, v in o.items() if k != "events"} for o in m["objects"]], demo=m["demonstration"])
+    assert decide("ledger", old, instr)[0][1] == "B"
+
+
 PB_T = {"B": (80, 100), "C": (130, 100), "D": (180, 100)}
 # A is placed on C (t=60-100), the button E is pressed at t=120, A is placed on B (t=160-200).
 # The transcript says D both times (wrong); its press paragraph gives the tick.

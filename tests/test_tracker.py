@@ -234,3 +234,31 @@ def test_appearance_flags_from_colours():
     f = np.asarray(appearance_flags(scene, xy, now, ref, np.array([[51.0, 49.0]]), np.array([True])))
     np.testing.assert_array_equal(f, [[True, False], [True, False], [False, True]])
     np.testing.assert_array_equal(np.asarray(appearance_flags(scene, xy, ref, ref)), np.zeros((3, 2), bool))
+
+
+def test_moving_events_tell_a_pick_from_an_occlusion():
+    """Cube 0 is hidden by the arm at 10-30 and comes back where it was: its rest breaks but it is
+    never seen moving. Cube 2 is lifted and carried in view at 40-55 (2 px per step) and set down
+    where it was: a "moving" event over the carry. Cube 1 follows a cover through a swap (not
+    seen itself): no "moving" event either."""
+    obs = scenario()
+    obs.frac[10:15, 0] = 1.0                      # the scenario's blip replaced by a longer one
+    obs.frac[10:31, 0], obs.occluder[10:31, 0] = 0.05, ARM[0]
+    obs.appear[:] = False
+    up = np.concatenate([np.linspace(0.0, 14.0, 8), np.linspace(14.0, 0.0, 8)])[:, None] * np.array([[0.0, -1.0]])
+    obs.xy[40:56, 2] = obs.xy[40:56, 2] + up
+    tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
+    final, _ = run(tr, obs, np.array([0, 1, 2, -1]))
+    mem = tr.memory(final, ["a", "b", "c"])
+    a, b, c = mem["objects"][:3]
+    assert [r["t"] for r in a["rests"]] == [[1, 10], [32, 90]] and "events" not in a
+    assert "events" not in b
+    moving = [e["t"] for e in c["events"] if e["kind"] == "moving"]
+    assert moving and moving[0][0] == 42 and moving[-1][1] <= 57     # steps 41..55, 1-based ticks
+    # the planner's reading: only cube C (seen moving) was handled in the gap
+    from ledger_jax.planner import evidence as ev
+    objs = [ev.parse_object(o) for o in mem["objects"][:3]]
+    assert ev.records_motion(objs)
+    assert ev.first_move(objs[0], 12.0, motion_known=True) is None
+    assert ev.first_move(objs[0], 12.0, motion_known=False) == 10            # the old reading: a move
+    assert ev.first_move(objs[2], 12.0, motion_known=True) is not None

@@ -108,14 +108,41 @@ def placements(cube: Obj, targets: Sequence[Obj], near_px: float, before: Option
     return out
 
 
-def first_move(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8) -> Optional[int]:
+def first_move(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8, motion_known: bool = False) -> Optional[int]:
     """Tick at which the object was first handled: the end of the first rest after which it rests
-    elsewhere, or is away for at least ``min_gap`` ticks (a short occlusion blip by the passing arm,
-    back at the same place, is not a move). None when it never moved."""
+    elsewhere, or is away for at least ``min_gap`` ticks and back at the same place (picked up and
+    put down where it was; a short occlusion blip by the passing arm is not a move). With
+    ``motion_known`` (the memory records "moving" events, see :func:`records_motion`) such a gap
+    counts only if the object was seen moving in it: a rest broken because the passing arm hid the
+    object for a while, with the object back exactly where it was, is not a pick. None when it
+    never moved."""
     for a, b in zip(o.rests, o.rests[1:]):
-        if not colocated(a.pos, b.pos, near_px) or b.start - a.end >= min_gap:
+        if not colocated(a.pos, b.pos, near_px):
+            return a.end
+        if b.start - a.end >= min_gap and (not motion_known or seen_moving(o, a.end, b.start)):
             return a.end
     return None
+
+
+def first_gap(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8) -> Optional[int]:
+    """End of the first rest followed by a gap of at least ``min_gap`` ticks with the object back at
+    the same place, whether or not it was seen moving (a pick hidden from the camera, or the arm
+    hiding it): None when there is none."""
+    for a, b in zip(o.rests, o.rests[1:]):
+        if colocated(a.pos, b.pos, near_px) and b.start - a.end >= min_gap:
+            return a.end
+    return None
+
+
+def seen_moving(o: Obj, start: int, end: int) -> bool:
+    """``o`` has a "moving" event overlapping the ticks [start, end]."""
+    return any(k == "moving" and s <= end and e >= start for s, e, k in o.events)
+
+
+def records_motion(objs: Sequence[Obj]) -> bool:
+    """The memory's tracker records "moving" events (some object has one): gaps in the rests can
+    then be told apart from occlusions."""
+    return any(k == "moving" for o in objs for _, _, k in o.events)
 
 
 def now_tick(objs: Sequence[Obj]) -> Optional[int]:

@@ -291,10 +291,20 @@ def plan_pick_highlight(sc: Scene, instr: str) -> List[Step]:
 
 def _demo_pick(sc: Scene, cands: Sequence[ev.Obj]) -> Optional[ev.Obj]:
     """The cube picked in the demonstration: the first candidate to leave its rest; the transcript
-    (first pick naming a candidate) is used only when the rests are silent."""
-    movers = [(ev.first_move(o, sc.near_px), o.id, o) for o in cands if ev.first_move(o, sc.near_px) is not None]
+    (first pick naming a candidate) is used only when the rests are silent, or, where the tracker
+    records motion, to choose a candidate whose rests show an earlier gap that nobody saw (a pick
+    hidden from the camera, or the arm hiding it) over the first one seen moving."""
+    known = ev.records_motion(sc.objs)
+    firsts = [(ev.first_move(o, sc.near_px, motion_known=known), o.id, o) for o in cands]
+    movers = [m for m in firsts if m[0] is not None]
     said = next((l for e in sc.transcript.events if e.kind == "pick" for l in e.letters
                  if l in {o.id for o in cands}), None)
+    if sc.history and movers and known and said and said != min(movers)[1]:
+        t_gap = ev.first_gap(sc.by_id(said), sc.near_px)
+        if t_gap is not None and t_gap < min(movers)[0]:
+            sc.note(f"{said} was out of sight from t={t_gap}, before {min(movers)[1]} was seen moving "
+                    f"(t={min(movers)[0]}); the transcript says {said}: the block picked before")
+            return sc.by_id(said)
     if sc.history and movers:
         obj = min(movers)[2]
         sc.note(f"{obj.id} left its rest first (t={min(movers)[0]}): the block picked before"

@@ -41,7 +41,7 @@ APPEARANCE_KINDS = ("highlighted", "recoloured")
 # Event intervals recorded per track: the appearance flags, then "moving" (the object itself, not a
 # cover its track follows, was seen on two consecutive frames and moved more than ``still_px``: as
 # opposed to a rest broken because the object was hidden, e.g. by the passing arm).
-EVENT_KINDS = APPEARANCE_KINDS + ("moving",)
+TRACK_EVENT_KINDS = APPEARANCE_KINDS + ("moving",)
 LETTERS = string.ascii_uppercase
 
 
@@ -196,7 +196,7 @@ def tracker_init(cfg: TrackerConfig, track_obj, key) -> TrackState:
     """Initial state; ``track_obj`` int32[N] object slot per track (-1 unused)."""
     track_obj = jnp.asarray(track_obj, jnp.int32)
     N = track_obj.shape[0]
-    K = len(EVENT_KINDS)
+    K = len(TRACK_EVENT_KINDS)
     rests = jax.vmap(lambda _: I.rest_init(cfg.max_rests))(jnp.arange(N))
     events = jax.vmap(lambda _: jax.vmap(lambda _: I.rest_init(cfg.max_events))(jnp.arange(K)))(jnp.arange(N))
     return TrackState(t=jnp.zeros((), jnp.int32), key=key, obj=track_obj, follow=jnp.full(N, -1, jnp.int32),
@@ -281,7 +281,7 @@ def tracker_step(cfg: TrackerConfig, state: TrackState, obs: TrackObs, entity_ob
     appear = obs.appear[o] & valid[:, None]
     # seen moving: the object itself (not a cover it follows) on both frames, displaced > still_px
     moving = seen & was_seen & (jnp.sum(jnp.square(position - state.position), -1) > cfg.still_px ** 2)
-    flags = jnp.concatenate([appear, moving[:, None]], axis=1)                  # [N, len(EVENT_KINDS)]
+    flags = jnp.concatenate([appear, moving[:, None]], axis=1)                  # [N, len(TRACK_EVENT_KINDS)]
     events = jax.vmap(jax.vmap(lambda s, v: I.rest_update(s, jnp.zeros(2), v, still_px=1.0, min_len=1)))(
         state.events, flags)
     return TrackState(t=state.t + 1, key=key, obj=obj, follow=follow, position=position, visible=valid, lost=lost,
@@ -405,7 +405,7 @@ class SimTracker:
         ev = []
         for i in range(n):
             lst = []
-            for k, kind in enumerate(EVENT_KINDS):
+            for k, kind in enumerate(TRACK_EVENT_KINDS):
                 for s, e in zip(events.start[i, k], events.end[i, k]):
                     if s >= 0:
                         lst.append({"t": [int(s), int(e)], "kind": kind})

@@ -160,7 +160,10 @@ with its id letter. You output the remaining steps for the low-level policy.
 
 Memory: positions are image [x, y] pixels; "rests" are the stationary intervals of an object (ticks, mean \
 position); two positions are the same place when closer than near_px. A covered object's position is \
-where its cover is now. "demonstration" is a transcript of the demonstration video: trust it for the order \
+where its cover is now. "events" are intervals of an object's appearance changes ("highlighted", \
+"recoloured") and of its being seen moving ("moving"): a gap between two rests at the same place with no \
+"moving" event in it was not seen as a move (the arm may only have hidden the object). "demonstration" is \
+a transcript of the demonstration video: trust it for the order \
 of events and repetition counts, but resolve every place and target by co-location of rests.
 
 Every subgoal must be one of these sentences, with <> where the executor fills the object's live \

@@ -299,15 +299,16 @@ def _demo_pick(sc: Scene, cands: Sequence[ev.Obj]) -> Optional[ev.Obj]:
     movers = [m for m in firsts if m[0] is not None]
     said = next((l for e in sc.transcript.events if e.kind == "pick" for l in e.letters
                  if l in {o.id for o in cands}), None)
-    if sc.history and movers and known and said and said != min(movers)[1]:
+    first = min(movers) if movers else None
+    if sc.history and first and known and said and said != first[1]:
         t_gap = ev.first_gap(sc.by_id(said), sc.near_px)
-        if t_gap is not None and t_gap < min(movers)[0]:
-            sc.note(f"{said} was out of sight from t={t_gap}, before {min(movers)[1]} was seen moving "
-                    f"(t={min(movers)[0]}); the transcript says {said}: the block picked before")
+        if t_gap is not None and t_gap < first[0]:
+            sc.note(f"{said} was out of sight from t={t_gap}, before {first[1]} was seen moving "
+                    f"(t={first[0]}); the transcript says {said}: the block picked before")
             return sc.by_id(said)
-    if sc.history and movers:
-        obj = min(movers)[2]
-        sc.note(f"{obj.id} left its rest first (t={min(movers)[0]}): the block picked before"
+    if sc.history and first:
+        obj = first[2]
+        sc.note(f"{obj.id} left its rest first (t={first[0]}): the block picked before"
                 + (f"; the transcript says {said}, the rests contradict it" if said and said != obj.id else ""))
         return obj
     if said:

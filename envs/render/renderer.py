@@ -646,14 +646,8 @@ class Renderer:
         f = self.focal(cam)
         rgba, vis, crot, c, r, overlap = jax.vmap(lambda p, q, g: self._frame_setup(p, q, g, cam)[1:7])(
             xpos, xquat, geom_rgba)                                                      # [B, ...]
-        culled = [grp for grp in self.groups if grp.culled]
-        names = [G.TYPE_NAMES[grp.gtype] for grp in culled]
-        per_world = [overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32) for grp in culled]    # [B] each
-        totals = {k: jnp.sum(n) for k, n in zip(names, per_world)}
-        fits = jnp.bool_(True)
-        for k, n in zip(names, per_world):
-            fits = fits & (totals[k] <= caps[k]) & (jnp.max(n) <= self.pair_cap[k])
-        shadow_keys = ["shadow_" + k for k in names]
+        totals, fits = self._batch_fit(overlap, caps, "")
+        shadow_keys = ["shadow_" + k for k in totals]
 
         def per_world_path(_):
             rgb, depth, seg, dropped = jax.vmap(lambda *a: self._render_pairs_from(f, *a))(
@@ -665,6 +659,19 @@ class Renderer:
 
         rgb, depth, seg, dropped, path, shadow_totals = jax.lax.cond(fits, batch_path, per_world_path, None)
         return rgb, depth, seg, dropped, {"path": path, **totals, **shadow_totals}
+
+    def _batch_fit(self, overlap, caps, prefix: str):
+        """Batch overlap [B, T, G] -> (items per culled type keyed ``prefix + type``, whether the batch
+        lists hold them all and every world fits its own ``pair_cap``)."""
+        totals, fits = {}, jnp.bool_(True)
+        for grp in self.groups:
+            if not grp.culled:
+                continue
+            k = prefix + G.TYPE_NAMES[grp.gtype]
+            per_world = overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32)              # [B]
+            totals[k] = jnp.sum(per_world)
+            fits = fits & (totals[k] <= caps[k]) & (jnp.max(per_world) <= self.pair_cap[k])
+        return totals, fits
 
     def _render_batch_lists(self, f, rgba, vis, crot, c, r, overlap, caps):
         """The batch-list branch of ``render_batch_debug`` (its inputs batched [B, ...], ``caps`` static)."""
@@ -701,13 +708,9 @@ class Renderer:
         nb, ntiles, npix = active.shape
         size = jnp.asarray(self.g_size)
         overlap = jax.vmap(self._light_overlap)(p, active, light, c, vis)                  # [B, T, G]
+        totals, fits = self._batch_fit(overlap, caps, "shadow_")
         culled = [grp for grp in self.groups if grp.culled]
-        names = ["shadow_" + G.TYPE_NAMES[grp.gtype] for grp in culled]
-        per_world = [overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32) for grp in culled]
-        totals = {k: jnp.sum(n) for k, n in zip(names, per_world)}
-        fits = jnp.bool_(True)
-        for k, n in zip(names, per_world):
-            fits = fits & (totals[k] <= caps[k]) & (jnp.max(n) <= self.pair_cap[k])
+        names = list(totals)
 
         def batch_lists(_):
             shadow = jnp.zeros((nb * ntiles, npix), jnp.int32)

@@ -101,18 +101,12 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         spec["max_geom_pairs"] = max_geom_pairs
     scene = build_scene(SceneSpec(**spec))
     opt = scene.mj_model.opt   # solver overrides apply to both the baseline and the backend
-    if solver is not None:
-        if solver.lower() not in SOLVERS:
-            raise ValueError(f"--solver: expected one of {sorted(SOLVERS)}, got {solver!r}")
-        opt.solver = getattr(mujoco.mjtSolver, SOLVERS[solver.lower()])
-    if cone is not None:
-        if cone.lower() not in CONES:
-            raise ValueError(f"--cone: expected one of {sorted(CONES)}, got {cone!r}")
-        opt.cone = getattr(mujoco.mjtCone, CONES[cone.lower()])
-    if jacobian is not None:
-        if jacobian.lower() not in JACOBIANS:
-            raise ValueError(f"--jacobian: expected one of {sorted(JACOBIANS)}, got {jacobian!r}")
-        opt.jacobian = getattr(mujoco.mjtJacobian, JACOBIANS[jacobian.lower()])
+    for field, v, table, enum in (("solver", solver, SOLVERS, mujoco.mjtSolver), ("cone", cone, CONES, mujoco.mjtCone),
+                                  ("jacobian", jacobian, JACOBIANS, mujoco.mjtJacobian)):
+        if v is not None:
+            if v.lower() not in table:
+                raise ValueError(f"--{field}: expected one of {sorted(table)}, got {v!r}")
+            setattr(opt, field, getattr(enum, table[v.lower()]))
     for name, v in (("iterations", iterations), ("ls_iterations", ls_iterations)):
         if v is not None:
             if v < 1:

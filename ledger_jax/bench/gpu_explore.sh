@@ -3,13 +3,14 @@
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
 #   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
 g=("$@")   # groups to run, in this order (none: every group)
 pack_dirs() {  # sweep output folders -> one .tgz each (the device tool returns at most 8 files); after each run
-  for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_*; do
+  for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_* "$OUT"/paper_run; do
     [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
   done
 }
@@ -112,18 +113,26 @@ conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
   for i in $(seq 1 "$n"); do grep '^{' "$OUT/${name}_$i.log" | tail -1 | tee -a "$OUT/summary.txt"; done
 }
+mps_on() {   # CUDA MPS (kernels of several processes run at once); 1 if the daemon is not available
+  command -v nvidia-cuda-mps-control >/dev/null || {
+    echo "=== MPS: not available (no nvidia-cuda-mps-control: $(ls /usr/bin | grep -i mps | tr '\n' ' '))" | tee -a "$OUT/summary.txt"; return 1; }
+  export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
+  mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY && nvidia-cuda-mps-control -d && sleep 1
+}
+mps_off() { echo quit | nvidia-cuda-mps-control; sleep 2; unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY; }
 grp_mpsphys() {  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggregate steps/s)
   L4="python3 -m ledger_jax.bench physics --backend mjx --worlds 150 --steps 150 --repeats 1 --json"
   conc conc4_plain 4 $L4
-  if command -v nvidia-cuda-mps-control >/dev/null; then
-    export CUDA_MPS_PIPE_DIRECTORY=/tmp/mps_pipe CUDA_MPS_LOG_DIRECTORY=/tmp/mps_log
-    mkdir -p $CUDA_MPS_PIPE_DIRECTORY $CUDA_MPS_LOG_DIRECTORY && nvidia-cuda-mps-control -d && sleep 1
-    conc conc4_mps 4 $L4
-    echo quit | nvidia-cuda-mps-control; sleep 2
-    unset CUDA_MPS_PIPE_DIRECTORY CUDA_MPS_LOG_DIRECTORY
-  else
-    echo "=== conc4_mps: skipped (no nvidia-cuda-mps-control: $(ls /usr/bin | grep -i mps | tr '\n' ' '))" | tee -a "$OUT/summary.txt"
-  fi
+  if mps_on; then conc conc4_mps 4 $L4; mps_off; fi
+}
+grp_paper() {  # the paper protocol (2400 episodes), workers sharing the card until the deadline;
+  # PAPER_WORKERS (default 8), PAPER_MPS=1: under CUDA MPS, PAPER_XLA: XLA_FLAGS for the workers
+  local on=0
+  [ -n "${PAPER_MPS:-}" ] && mps_on && on=1
+  XLA_FLAGS="${PAPER_XLA:-}" run paper_run 600 python3 -m ledger_jax.sweep --config paper --backend mjx \
+    --workers "${PAPER_WORKERS:-8}" --no-progress --out "$OUT/paper_run"
+  [ $on = 1 ] && mps_off
+  grep -h "episodes in\|this run" "$OUT/paper_run.log" | tail -3 | tee -a "$OUT/summary.txt"
 }
 OBJ=${OBJ_TASKS:-"VideoUnmask ButtonUnmask VideoUnmaskSwap ButtonUnmaskSwap PickHighlight VideoRepick VideoPlaceButton VideoPlaceOrder"}
 grp_objwarm() {  # compile the 8 tasks' programs at once (host cores) into the persistent cache
@@ -148,7 +157,7 @@ grp_render3() {  # render_batch vs vmap(render) in the same process (bench defau
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3"
+ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

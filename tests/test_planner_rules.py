@@ -319,6 +319,27 @@ def test_repick_with_moving_events_ignores_an_arm_occlusion_gap():
     assert decide("ledger", old, instr)[0][1] == "B"
 
 
+def test_repick_ignores_a_track_that_jumps_to_another_cube_unseen():
+    """The failure of seed 0 episode 4 (CPU): three identical blue cubes; the arm reaching for B
+    (lifted at 56, dropped in place at 97) hides C, whose track is re-acquired on B's cube at 97
+    (never seen on the way) and back on its own at 130; after the demonstration the cubes are
+    swapped (all seen moving). C's rest 'elsewhere' at t=24 is a track jump, not a pick: B is."""
+    m = mem(cube("A", "blue", (125, 66), [((1, 21), (153, 66)), ((26, 69), (153, 66)), ((85, 197), (153, 66)),
+                                            ((242, 250), (125, 66))],
+                 events=[((198, 205), "moving"), ((211, 228), "moving"), ((235, 242), "moving")]),
+            cube("B", "blue", (153, 66), [((1, 56), (129, 105)), ((97, 147), (127, 105)), ((243, 250), (153, 66))],
+                 events=[((57, 76), "moving"), ((79, 97), "moving"), ((148, 155), "moving"), ((161, 170), "moving")]),
+            cube("C", "blue", (129, 105), [((1, 24), (125, 66)), ((97, 129), (127, 105)), ((130, 146), (125, 66)),
+                                            ((192, 250), (129, 105))],
+                 events=[((147, 156), "moving"), ((158, 180), "moving"), ((185, 192), "moving")]),
+            obj("D", BUTTON, (49, 83)),
+            demo="The robot arm picks up the blue cube (B) and drops it.")
+    assert decide("ledger", m, REPICK_INSTR)[0] == S("pick", "B", "pick up the correct cube at <> for the first time")
+    # the same rests without motion records: the old reading (C left its rest first) stands
+    old = mem(*[{k: v for k, v in o.items() if k != "events"} for o in m["objects"]], demo=None)
+    assert decide("ledger", old, REPICK_INSTR)[0][1] == "C"
+
+
 PB_T = {"B": (80, 100), "C": (130, 100), "D": (180, 100)}
 # A is placed on C (t=60-100), the button E is pressed at t=120, A is placed on B (t=160-200).
 # The transcript says D both times (wrong); its press paragraph gives the tick.

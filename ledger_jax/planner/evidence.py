@@ -112,26 +112,25 @@ def first_move(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8, motio
     """Tick at which the object was first handled: the end of the first rest after which it rests
     elsewhere, or is away for at least ``min_gap`` ticks and back at the same place (picked up and
     put down where it was; a short occlusion blip by the passing arm is not a move). With
-    ``motion_known`` (the memory records "moving" events, see :func:`records_motion`) such a gap
+    ``motion_known`` (the memory records "moving" events, see :func:`records_motion`) either change
     counts only if the object was seen moving in it: a rest broken because the passing arm hid the
-    object for a while, with the object back exactly where it was, is not a pick. None when it
-    never moved."""
+    object for a while, with the object back exactly where it was, is not a pick, and neither is a
+    track that jumps to another identical object's place without being seen on the way (a lost
+    track re-acquired on the wrong cube). None when it never moved."""
     for a, b in zip(o.rests, o.rests[1:]):
-        if not colocated(a.pos, b.pos, near_px):
-            return a.end
-        if b.start - a.end >= min_gap and (not motion_known or seen_moving(o, a.end, b.start)):
+        if colocated(a.pos, b.pos, near_px) and b.start - a.end < min_gap:
+            continue
+        if not motion_known or seen_moving(o, a.end, b.start):
             return a.end
     return None
 
 
 def first_gap(o: Obj, near_px: float = DEFAULT_NEAR_PX, min_gap: int = 8) -> Optional[int]:
-    """End of the first rest followed by a gap of at least ``min_gap`` ticks with the object back at
-    the same place, whether or not it was seen moving (a pick hidden from the camera, or the arm
-    hiding it): None when there is none."""
-    for a, b in zip(o.rests, o.rests[1:]):
-        if colocated(a.pos, b.pos, near_px) and b.start - a.end >= min_gap:
-            return a.end
-    return None
+    """End of the first rest the object could have been handled after, whether or not it was seen
+    moving: it rests elsewhere next, or is away for at least ``min_gap`` ticks and back at the same
+    place (a pick hidden from the camera, the arm hiding it, or a track re-acquired elsewhere).
+    None when there is none: :func:`first_move` without motion records."""
+    return first_move(o, near_px, min_gap, motion_known=False)
 
 
 def seen_moving(o: Obj, start: int, end: int) -> bool:

@@ -23,6 +23,7 @@ SUITES = ("Counting", "Permanence", "Reference", "Imitation")
 SPLITS = ("train", "val", "test")
 BACKENDS = ("auto", "cpu", "mjx")
 DECISION_LOOPS = ("once", "redecide", "carry")
+MPS_MODES = ("auto", "on", "off")
 POLICIES = ("scripted", "pi05")
 
 
@@ -50,6 +51,7 @@ class SweepConfig:
     batch: int = 16
     devices: Union[int, str] = 1     # local devices the batch is sharded over; 'all' = every one
     workers: int = 1                 # worker processes on this machine, one task each (ledger_jax.workers)
+    mps: str = "auto"                # CUDA MPS for the workers on one GPU: auto | on | off (ledger_jax.mps)
     decision_loop: str = "carry"
     out: str = "runs/smoke"
     resume: bool = False
@@ -172,6 +174,7 @@ def validate(cfg: SweepConfig) -> None:
     choice("split", cfg.split, SPLITS)
     choice("backend", cfg.backend, BACKENDS)
     choice("decision_loop", cfg.decision_loop, DECISION_LOOPS)
+    choice("mps", cfg.mps, MPS_MODES)
     for field in ("episodes", "batch", "chunk"):
         if getattr(cfg, field) < 1:
             raise ConfigError(f"field {field!r}: must be >= 1, got {getattr(cfg, field)}")

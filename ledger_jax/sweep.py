@@ -57,6 +57,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int, help="worker processes on this machine, one task each, at most N at "
                                                "once on the same device (ledger_jax.workers); 1 = one process")
+    p.add_argument("--mps", help="CUDA MPS for --workers on one GPU: auto (default: when workers > 1, a GPU "
+                                 "backend and nvidia-cuda-mps-control) | on | off (time slicing); ledger_jax.mps")
     p.add_argument("--worker-part", dest="worker_part", type=int, help=argparse.SUPPRESS)  # a --workers child
     g = p.add_argument_group("multi-host (one process per host; see docs/MULTIHOST.md)")
     g.add_argument("--coordinator", help="HOST:PORT of process 0's coordination service "

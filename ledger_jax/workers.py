@@ -4,14 +4,16 @@ Why: every task has its own scene and so its own compiled programs, and one task
 too small to fill a large GPU, so a one-process sweep spends most of its time compiling one
 task after another and stepping latency-bound chunks. N processes on the same device overlap
 their compiles (on the host's cores) with each other's device work. Their kernels share the
-device by time slicing: on an H100 (BENCHMARKS.md, run 4) 8 workers hid the compile time but did
-not add device throughput; CUDA MPS, which runs the processes' kernels concurrently, is untried.
+device by time slicing unless CUDA MPS runs their kernels at once (``field 'mps'``, default
+``auto``: ``ledger_jax.mps``). On an H100 (BENCHMARKS.md): time-sliced, 8 workers hid the compile
+time but did not add device throughput (run 4); under MPS, 4 processes of the 150-world physics
+step ran 2.3x the steps/s of time slicing (run 6).
 
 How: the sweep process becomes a scheduler. It resolves the task list and the pending episodes
 as ``sweep.run`` does, then starts one child per task with work left (``python -m
 ledger_jax.sweep`` with the same config, that task only and the hidden ``--worker-part I``),
-at most N at a time, the most expensive first (``task_cost``), and the next one when a child
-ends. A child is a ``WorkerPart``: it runs all of its task's pending episodes and appends them to
+at most N at a time, the most expensive first (``task_cost``: measured seconds per episode where
+known, ``MEASURED_S_PER_EPISODE``), and the next one when a child ends. A child is a ``WorkerPart``: it runs all of its task's pending episodes and appends them to
 ``episodes.part-{I}.jsonl`` (and its metadata to ``meta.part-{I}.json``), with I the task's
 position in ``envs.TASKS``, so a part file always belongs to the same task and ``--resume`` works
 with any N (resume and merge read every part file: ``distributed.read_all``). When all children
@@ -42,14 +44,30 @@ from typing import Any, Dict, IO, List, Mapping, Optional, Sequence
 
 from ledger_jax import config as C
 from ledger_jax import distributed as DI
+from ledger_jax import mps as M
 from ledger_jax import results as R
 
 # How a child is started after ``sys.executable`` (tests put a prelude in front of sweep.main).
 CHILD_MAIN: List[str] = ["-m", "ledger_jax.sweep"]
 POLL_S = 0.5
-# Cost model for the start order: control steps per episode = its demonstration + a typical
-# rollout (closed-loop oracle runs on CPU: 75 to 410 steps after the demo, mean about 240).
+# Cost model for the start order. Measured: wall seconds per episode of each task's worker in
+# the paper protocol on one H100 (docs/bench/h100-run6/paper_warm_results.json, 2026-12-13: 8
+# workers under CUDA MPS, warm compile cache, 150 episodes per task, start to end of the child;
+# ButtonUnmaskSwap's is a lower bound, 149 of 150 done when stopped). A task's child lasts about
+# as long as its longest episodes (all its slots start at once), which the static estimate below
+# cannot see: in that run it started the Button* tasks (no demonstration) late, and
+# ButtonUnmaskSwap, the slowest, finished 170 s after every other task.
+MEASURED_S_PER_EPISODE: Dict[str, float] = {
+    "BinFill": 1.613, "PickXtimes": 0.871, "SwingXtimes": 0.584, "StopCube": 0.888,
+    "VideoUnmask": 0.865, "ButtonUnmask": 1.222, "VideoUnmaskSwap": 0.721, "ButtonUnmaskSwap": 2.106,
+    "PickHighlight": 0.871, "VideoRepick": 1.405, "VideoPlaceButton": 0.624, "VideoPlaceOrder": 0.881,
+    "MoveCube": 0.734, "InsertPeg": 1.552, "PatternLock": 0.344, "RouteStick": 0.427,
+}
+# Static fallback for a task not measured (a new task): control steps per episode = its
+# demonstration + a typical rollout (closed-loop oracle runs on CPU: 75 to 410 steps after the
+# demo, mean about 240), converted to seconds at S_PER_STATIC_STEP.
 ROLLOUT_STEPS = 300
+S_PER_STATIC_STEP = 0.0021   # the measured tasks' median s/episode over their static steps
 STOP_CODES = (130, -signal.SIGTERM, -signal.SIGINT, -signal.SIGKILL)
 
 
@@ -94,18 +112,21 @@ def part_index(task: str, registry: Mapping[str, Any]) -> int:
     return list(registry).index(task)
 
 
-def task_cost(spec: Any, pending: int) -> int:
-    """Static estimate of a task's work in control steps: pending episodes x (demonstration steps
-    + ``ROLLOUT_STEPS``). Demonstration tasks come first; compile time (similar for every task)
-    is left out."""
-    return pending * (int(getattr(spec, "demo_steps", 0)) + ROLLOUT_STEPS)
+def task_cost(spec: Any, pending: int, task: Optional[str] = None) -> float:
+    """Estimated seconds of a task's child: pending episodes x its measured seconds per episode
+    (``MEASURED_S_PER_EPISODE``), or for a task not measured x (demonstration steps +
+    ``ROLLOUT_STEPS``) x ``S_PER_STATIC_STEP``. Only the order matters (longest first)."""
+    name = task if task is not None else getattr(spec, "name", None)
+    if name in MEASURED_S_PER_EPISODE:
+        return pending * MEASURED_S_PER_EPISODE[name]
+    return pending * (int(getattr(spec, "demo_steps", 0)) + ROLLOUT_STEPS) * S_PER_STATIC_STEP
 
 
 def schedule(pending: Mapping[str, Sequence], registry: Mapping[str, Any]) -> List[str]:
     """Tasks with pending episodes, most expensive first (ties: registry order)."""
     order = list(registry)
     todo = [t for t, eps in pending.items() if eps]
-    return sorted(todo, key=lambda t: (-task_cost(registry[t], len(pending[t])), order.index(t)))
+    return sorted(todo, key=lambda t: (-task_cost(registry[t], len(pending[t]), t), order.index(t)))
 
 
 @dataclasses.dataclass
@@ -269,6 +290,12 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
 
     bar = S._Progress(len(wanted), len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
     pool = _Pool(cfg, {t: len(v) for t, v in pending.items()}, wanted, bar, envs.TASKS)
+    mps = M.Mps(cfg.mps, min(cfg.workers, len(queue)), cfg.backend)
+    try:
+        pool.env.update(mps.start())         # before any child; mps = 'on' that cannot start fails here
+    except BaseException:
+        bar.close()
+        raise
     started, t0 = time.strftime("%Y-%m-%dT%H:%M:%S%z"), time.time()
     stop, signals = threading.Event(), [0]
 
@@ -292,13 +319,15 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
             pool.poll(stop.is_set())
     finally:
         pool.kill_all()
+        mps.stop()
         for s, h in prev.items():
             signal.signal(s, h)
         bar.close()
 
     runs = [_run_entry(cfg.out, w, stop.is_set(), t0) for w in pool.ended]
     records = DI.read_all(cfg.out)
-    res = merge(cfg, records, suites, runs, started, time.time() - t0, len(records) - n_before) if records else None
+    res = (merge(cfg, records, suites, runs, started, time.time() - t0, len(records) - n_before, mps.state)
+           if records else None)
     if stop.is_set():
         print(f"\ninterrupted: {len(records)} finished episodes kept in {cfg.out}; rerun with --resume",
               file=sys.stderr)
@@ -330,7 +359,8 @@ def _run_entry(out: str, w: _Worker, stopping: bool, t0: float) -> Dict[str, Any
 
 
 def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str, str],
-          runs: List[Dict[str, Any]], started: str, wall_s: float, n_new: int) -> Dict[str, Any]:
+          runs: List[Dict[str, Any]], started: str, wall_s: float, n_new: int,
+          mps: str = "off") -> Dict[str, Any]:
     """Merged ``episodes.jsonl`` and derived files, with the parent's metadata: the config (with
     ``workers``), the run's wall time and episodes/hour, ``timing`` per task as a one-process
     sweep writes it, and ``worker_runs`` (each child: status, log, timing, throughput). The
@@ -344,7 +374,7 @@ def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str
     tp["workers"] = cfg.workers
     tp["compile_s"] = round(sum((r.get("timing") or {}).get("compile_s", 0.0) for r in runs), 3)
     meta = {"config": cfg.to_dict(), "versions": first.get("versions") or S._versions(),
-            "device": first.get("device"), "devices": 1, "workers": cfg.workers, "started": started,
+            "device": first.get("device"), "devices": 1, "workers": cfg.workers, "mps": mps, "started": started,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
             "wall_s": round(wall_s, 3), "throughput": tp,
             "timing": {r["task"]: r["timing"] for r in runs if r.get("timing")},

@@ -2,8 +2,9 @@
 
 Real run (one module fixture, CPU physics, 1 episode per task, batch 1): ``sweep.main`` with
 ``--workers 2`` over PickXtimes, SwingXtimes and StopCube, where the StopCube child is made to
-crash at start (injected through ``workers.CHILD_MAIN``: it raises before importing anything). PickXtimes and
-SwingXtimes run at once in two children; StopCube starts when one ends and fails. Meanwhile a
+crash at start (injected through ``workers.CHILD_MAIN``: it raises before importing anything). StopCube
+and PickXtimes start first (the most expensive by measured seconds per episode); StopCube fails at
+once, SwingXtimes takes its worker and runs beside PickXtimes. Meanwhile a
 one-process sweep (workers = 1) of PickXtimes runs in a subprocess as the reference: the merged
 PickXtimes record must equal it.
 
@@ -11,6 +12,7 @@ Scheduler-only checks (resume, stop) use fake children (a few lines of Python, n
 append a real record to their part file, so they cost no compile.
 """
 import contextlib
+import dataclasses
 import io
 import json
 import os
@@ -94,10 +96,16 @@ def test_two_workers_give_the_one_process_records_merged(real):
         assert m["timing"][t]["episodes"] == 1 and m["timing"][t]["chunks"] > 0
     runs = {r["task"]: r for r in m["worker_runs"]}
     assert [runs[t]["status"] for t in TASKS] == ["ok", "ok"] and all(runs[t]["episodes"] == 1 for t in TASKS)
-    # The two ran at once; the third waited for a free worker.
-    a, b, c = runs["PickXtimes"], runs["SwingXtimes"], runs[BAD]
+    # Longest first by measured seconds per episode: StopCube and PickXtimes start at once, SwingXtimes
+    # waits for a free worker (StopCube's crash); PickXtimes and SwingXtimes then run at once.
+    import envs
+    order = W.schedule({t: [(7, 0)] for t in TASKS + (BAD,)}, envs.TASKS)
+    assert order == [BAD, "PickXtimes", "SwingXtimes"]
+    first, second, third = (runs[t] for t in order)
+    assert second["start_s"] < first["end_s"] and first["start_s"] < second["end_s"]
+    assert third["start_s"] >= min(first["end_s"], second["end_s"])
+    a, b = runs["PickXtimes"], runs["SwingXtimes"]
     assert b["start_s"] < a["end_s"] and a["start_s"] < b["end_s"]
-    assert c["start_s"] >= min(a["end_s"], b["end_s"])
 
 
 def test_a_failed_worker_is_reported_and_the_others_merged(real):
@@ -119,12 +127,13 @@ FAKE = textwrap.dedent("""
     out = json.load(open(argv[argv.index("--config") + 1]))["out"]
     stopped = []
     signal.signal(signal.SIGTERM, lambda s, f: stopped.append(s))
+    print("MPS_PIPE=" + os.environ.get("CUDA_MPS_PIPE_DIRECTORY", ""))
     rec = json.load(open(os.environ["FAKE_RECORDS"]))[task]
     with open(os.path.join(out, f"episodes.part-{part}.jsonl"), "a") as f:
         f.write(json.dumps(rec) + "\\n")
     if os.environ.get("FAKE_MODE") == "stop":
-        if task == "SwingXtimes":    # the stop comes once the other child is ready (its record is written)
-            other = os.path.join(out, "episodes.part-1.jsonl")
+        if task == os.environ["FAKE_STOPPER"]:   # the stop comes once the other child is ready (its record is written)
+            other = os.path.join(out, "episodes.part-" + os.environ["FAKE_OTHER_PART"] + ".jsonl")
             while not (os.path.exists(other) and os.path.getsize(other)):
                 time.sleep(0.02)
             os.kill(os.getppid(), signal.SIGTERM)
@@ -172,17 +181,57 @@ def test_resume_starts_only_the_tasks_left(real, fake, tmp_path):
 def test_stop_forwards_sigterm_waits_and_merges(fake, tmp_path, monkeypatch):
     """SIGTERM to the scheduler (sent by one of its children): the running children get SIGTERM,
     the queued task never starts, what they finished is merged, then KeyboardInterrupt."""
+    import envs
+    first, second, queued = W.schedule({t: [(7, 0)] for t in TASKS + (BAD,)}, envs.TASKS)
     monkeypatch.setenv("FAKE_MODE", "stop")
+    monkeypatch.setenv("FAKE_STOPPER", second)
+    monkeypatch.setenv("FAKE_OTHER_PART", str(W.part_index(first, envs.TASKS)))
     out = tmp_path / "stop"
     with pytest.raises(KeyboardInterrupt):
         W.run(_cfg(out, workers=2), progress=False)
-    for t in TASKS:
+    for t in (first, second):
         assert "fake worker got SIGTERM" in open(out / "logs" / f"{t}.log").read()
-    assert not (out / "logs" / f"{BAD}.log").exists()
+    assert not (out / "logs" / f"{queued}.log").exists()
     res = json.load(open(out / "results.json"))
-    assert set(res["tasks"]) == set(TASKS)
-    assert [(r["task"], r["status"]) for r in res["metadata"]["worker_runs"]] in (
-        [(t, "stopped") for t in TASKS], [(t, "stopped") for t in reversed(TASKS)])
+    assert set(res["tasks"]) == {first, second}
+    assert sorted((r["task"], r["status"]) for r in res["metadata"]["worker_runs"]) == sorted(
+        (t, "stopped") for t in (first, second))
+
+
+FAKE_MPS = textwrap.dedent("""\
+    #!{python}
+    import json, os, sys
+    with open(os.environ["FAKE_MPS_LOG"], "a") as f:
+        f.write(json.dumps({{"argv": sys.argv[1:], "stdin": "" if "-d" in sys.argv else sys.stdin.read(),
+                            "pipe": os.environ.get("CUDA_MPS_PIPE_DIRECTORY")}}) + "\\n")
+""")
+
+
+def test_workers_on_a_gpu_backend_run_under_a_private_mps_daemon(fake, tmp_path, monkeypatch):
+    """mps = 'auto' with a GPU backend and nvidia-cuda-mps-control on PATH (a fake one that logs
+    its calls): one daemon is started before the children, every child gets its pipe directory,
+    and it is told to quit at the end; metadata.mps says so. On the cpu backend nothing starts."""
+    bin_dir, log = tmp_path / "bin", tmp_path / "mps.jsonl"
+    bin_dir.mkdir()
+    exe = bin_dir / "nvidia-cuda-mps-control"
+    exe.write_text(FAKE_MPS.format(python=sys.executable))
+    exe.chmod(0o755)
+    monkeypatch.setenv("PATH", f"{bin_dir}{os.pathsep}{os.environ['PATH']}")
+    monkeypatch.setenv("FAKE_MPS_LOG", str(log))
+    monkeypatch.delenv("CUDA_MPS_PIPE_DIRECTORY", raising=False)
+    out = tmp_path / "mps"
+    res = W.run(dataclasses.replace(_cfg(out, workers=2), backend="mjx"), progress=False)
+    calls = [json.loads(line) for line in log.read_text().splitlines()]
+    assert [c["argv"] for c in calls] == [["-d"], []] and calls[1]["stdin"].strip() == "quit"
+    pipe = calls[0]["pipe"]
+    assert pipe and calls[1]["pipe"] == pipe and not os.path.exists(pipe)      # removed after quit
+    for t in TASKS + (BAD,):
+        assert f"MPS_PIPE={pipe}" in open(out / "logs" / f"{t}.log").read()
+    assert res["metadata"]["mps"] == "on (private daemon)"
+    log.unlink()
+    res = W.run(_cfg(tmp_path / "cpu", workers=2), progress=False)             # backend cpu
+    assert not log.exists() and res["metadata"]["mps"] == "off (backend cpu)"
+    assert "MPS_PIPE=\n" in open(tmp_path / "cpu" / "logs" / "PickXtimes.log").read()
 
 
 # ----------------------------------------------------------------------------- config (no processes)
@@ -206,7 +255,20 @@ def test_most_expensive_tasks_start_first():
     import envs
     pending = {t: [(7, 0)] for t in ("PickXtimes", "InsertPeg", "VideoUnmask", "SwingXtimes")}
     pending["BinFill"] = []
-    assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "VideoUnmask", "PickXtimes", "SwingXtimes"]
-    pending["SwingXtimes"] = [(7, i) for i in range(10)]          # ten rollouts outweigh one demo
+    # measured seconds per episode (run 6): InsertPeg 1.55, PickXtimes 0.87, VideoUnmask 0.865, SwingXtimes 0.58
+    assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "PickXtimes", "VideoUnmask", "SwingXtimes"]
+    pending["SwingXtimes"] = [(7, i) for i in range(10)]          # ten episodes outweigh one
     assert W.schedule(pending, envs.TASKS)[0] == "SwingXtimes"
+    # the slowest measured task has no demonstration: the static estimate alone put it last
+    full = {t: [(7, i) for i in range(50)] for t in envs.TASKS}
+    assert W.schedule(full, envs.TASKS)[0] == "ButtonUnmaskSwap"
+    assert sorted(W.MEASURED_S_PER_EPISODE) == sorted(envs.TASKS)
+    # a task with no measurement falls back to (demo + ROLLOUT_STEPS) x S_PER_STATIC_STEP
+    import types
+    reg = dict(envs.TASKS)
+    reg["NewTask"] = types.SimpleNamespace(demo_steps=700)
+    cost = W.task_cost(reg["NewTask"], 3, "NewTask")
+    assert cost == pytest.approx(3 * (700 + W.ROLLOUT_STEPS) * W.S_PER_STATIC_STEP)
+    order = W.schedule({"NewTask": [(7, 0)], "InsertPeg": [(7, 0)], "PatternLock": [(7, 0)]}, reg)
+    assert order == ["NewTask", "InsertPeg", "PatternLock"]          # 2.1 s > 1.55 s > 0.34 s
     assert W.part_index("PickXtimes", envs.TASKS) == 1

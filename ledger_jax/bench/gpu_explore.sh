@@ -126,11 +126,13 @@ grp_mpsphys() {  # 4 processes at 150 worlds each: time-sliced vs CUDA MPS (aggr
   if mps_on; then conc conc4_mps 4 $L4; mps_off; fi
 }
 grp_paper() {  # the paper protocol (2400 episodes), workers sharing the card until the deadline;
-  # PAPER_WORKERS (default 8), PAPER_MPS=1: under CUDA MPS, PAPER_XLA: XLA_FLAGS for the workers
+  # PAPER_WORKERS (default 8), PAPER_XLA: XLA_FLAGS for the workers, PAPER_ARGS: more sweep flags
+  # (e.g. --mps off). Since session 6 the sweep starts CUDA MPS itself (--mps auto); PAPER_MPS=1
+  # starts the script's own daemon instead (the sweep then records mps "external").
   local on=0
   [ -n "${PAPER_MPS:-}" ] && mps_on && on=1
   XLA_FLAGS="${PAPER_XLA:-}" run paper_run 600 python3 -m ledger_jax.sweep --config paper --backend mjx \
-    --workers "${PAPER_WORKERS:-8}" --no-progress --out "$OUT/paper_run"
+    --workers "${PAPER_WORKERS:-8}" --no-progress --out "$OUT/paper_run" ${PAPER_ARGS:-}
   [ $on = 1 ] && mps_off
   grep -h "episodes in\|this run" "$OUT/paper_run.log" | tail -3 | tee -a "$OUT/summary.txt"
 }

@@ -3,14 +3,15 @@
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
 #   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
-#   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA)
+#   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA, PAPER_ARGS)
+#   repro (session 6: the same episodes twice, plain and with deterministic XLA ops; REPRO_TASKS)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
 g=("$@")   # groups to run, in this order (none: every group)
 pack_dirs() {  # sweep output folders -> one .tgz each (the device tool returns at most 8 files); after each run
-  for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_* "$OUT"/paper_run; do
+  for d in "$OUT"/loop_* "$OUT"/batch_* "$OUT"/workers_* "$OUT"/paper_run "$OUT"/repro_[pd]*_[ab]; do
     [ -d "$d" ] && (cd "$OUT" && tar czf "$(basename "$d").tgz" "$(basename "$d")" && rm -rf "$d")
   done
 }
@@ -136,6 +137,23 @@ grp_paper() {  # the paper protocol (2400 episodes), workers sharing the card un
   [ $on = 1 ] && mps_off
   grep -h "episodes in\|this run" "$OUT/paper_run.log" | tail -3 | tee -a "$OUT/summary.txt"
 }
+grp_repro() {   # GPU reproducibility: the same episodes twice, plain and with deterministic XLA ops,
+  # 4 sweeps at once under MPS; then per-episode differences (bench compare). REPRO_TASKS narrows.
+  local T=${REPRO_TASKS:-InsertPeg,ButtonUnmaskSwap} on=0 t0
+  mps_on && on=1
+  RS="python3 -m ledger_jax.sweep --tasks $T --episodes 50 --seeds 7,42,0 --backend mjx --mps off --no-progress"
+  echo "=== repro: 4 x $RS (2 plain, 2 with --xla_gpu_deterministic_ops=true)" | tee -a "$OUT/summary.txt"
+  t0=$(date +%s)
+  for v in plain_a plain_b; do timeout $(( DEADLINE - SECONDS - 20 )) $RS --out "$OUT/repro_$v" > "$OUT/repro_$v.log" 2>&1 & done
+  for v in det_a det_b; do XLA_FLAGS="--xla_gpu_deterministic_ops=true" timeout $(( DEADLINE - SECONDS - 20 )) \
+    $RS --out "$OUT/repro_$v" > "$OUT/repro_$v.log" 2>&1 & done; wait
+  echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
+  [ $on = 1 ] && mps_off
+  for v in plain_a plain_b det_a det_b; do grep -h "episodes in" "$OUT/repro_$v.log" | tail -1 | sed "s/^/$v: /" | tee -a "$OUT/summary.txt"; done
+  for p in plain det; do python3 -m ledger_jax.bench compare "$OUT/repro_${p}_a" "$OUT/repro_${p}_b" --json \
+    > "$OUT/repro_cmp_$p.log" 2>&1; sed "s/^/$p: /" "$OUT/repro_cmp_$p.log" | tee -a "$OUT/summary.txt"; done
+  for v in plain_a plain_b det_a det_b; do rm -rf "$OUT/repro_$v"/episodes.part-* ; done
+}
 OBJ=${OBJ_TASKS:-"VideoUnmask ButtonUnmask VideoUnmaskSwap ButtonUnmaskSwap PickHighlight VideoRepick VideoPlaceButton VideoPlaceOrder"}
 grp_objwarm() {  # compile the 8 tasks' programs at once (host cores) into the persistent cache
   echo "=== objwarm: compile-only x $(echo $OBJ | wc -w)" | tee -a "$OUT/summary.txt"
@@ -159,7 +177,7 @@ grp_render3() {  # render_batch vs vmap(render) in the same process (bench defau
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper"
+ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

@@ -139,7 +139,7 @@ grp_paper() {  # the paper protocol (2400 episodes), workers sharing the card un
 }
 grp_repro() {   # GPU reproducibility: the same episodes twice, plain and with deterministic XLA ops,
   # 4 sweeps at once under MPS; then per-episode differences (bench compare). REPRO_TASKS narrows.
-  local T=${REPRO_TASKS:-InsertPeg,ButtonUnmaskSwap} on=0 t0
+  local T=${REPRO_TASKS:-InsertPeg} on=0 t0
   mps_on && on=1
   RS="python3 -m ledger_jax.sweep --tasks $T --episodes 50 --seeds 7,42,0 --backend mjx --mps off --no-progress"
   echo "=== repro: 4 x $RS (2 plain, 2 with --xla_gpu_deterministic_ops=true)" | tee -a "$OUT/summary.txt"

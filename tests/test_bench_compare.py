@@ -33,6 +33,10 @@ def test_counts_differences_status_changes_and_rates(tmp_path, capsys):
                                           "success_rate_a": 1.0, "success_rate_b": round(2 / 3, 4)}
     assert res["tasks"]["StopCube"]["differ"] == 1 and res["tasks"]["StopCube"]["status_changed"] == 0
     assert CMP.compare(CMP.load(str(a)), CMP.load(str(a)))["identical"] is True
+    import gzip
+    with gzip.open(tmp_path / "b.jsonl.gz", "wt") as f:
+        f.write((b / "episodes.jsonl").read_text())
+    assert CMP.compare(CMP.load(str(a)), CMP.load(str(tmp_path / "b.jsonl.gz")))["differ"] == 3
     assert CMP.main([str(a), str(b), "--json"]) == 0
     out = capsys.readouterr().out.strip().splitlines()
     assert out[0].startswith("4 episodes in both (1 only in A, 1 only in B): 3 differ, 1 changed status")

@@ -1,7 +1,7 @@
 """``python -m ledger_jax.bench compare A B [--json]``: are two sweeps' per-episode results the same?
 
 A and B are sweep output directories (their ``episodes.jsonl`` and any part files) or episode
-files. Over the episodes both hold (same task, split, seed, index), per task: how many differ in
+files (``.jsonl``, or ``.jsonl.gz`` as kept in docs/bench). Over the episodes both hold (same task, split, seed, index), per task: how many differ in
 anything the closed loop decided (status, reason, steps, the subgoals given, the completed
 steps), how many changed status, and each side's success rate on those common episodes.
 
@@ -15,6 +15,7 @@ The last line with ``--json`` is one JSON object (host code only; no JAX).
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import sys
@@ -28,6 +29,9 @@ def load(path: str) -> Dict[Tuple, Dict[str, Any]]:
     """Episode records by key from a sweep directory (merged file and part files) or a .jsonl file."""
     if os.path.isdir(path):
         recs = DI.read_all(path)
+    elif path.endswith(".gz") and os.path.exists(path):
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            recs = [json.loads(line) for line in f if line.strip()]
     elif os.path.exists(path):
         recs = R.read_episodes(path)
     else:

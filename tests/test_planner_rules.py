@@ -206,6 +206,45 @@ def test_button_unmask_swap_presses_both_buttons():
     assert decide("ledger", m, instr, comp, steps(*full[1:]), None) == full[1:]
 
 
+def test_button_unmask_swap_waits_for_the_reveal_before_the_second_press():
+    """The first press starts the reveal: the containers rise off the cubes for about 48 ticks, so
+    just after it the cubes are in view with no container over them. Pressing the second button
+    then sends the arm across the table through the raised containers (it knocked them off their
+    cubes: container_before_press, wrong_container, timeouts) and a raised container can stand in
+    front of that button in the camera (the press grounded on the container). The planner waits
+    (bounded) until the containers are down; the waits before the second press do not use up the
+    budget for the live swaps after it."""
+    instr = ("first press both buttons on the table, then pick up the container hiding the blue cube, finally pick up "
+             "another container hiding the green cube")
+    buttons = [obj("D", BUTTON, (197, 84), [((1, 63), (197, 84))]),
+               obj("E", "button (blue button)", (55, 86), [((1, 63), (55, 86))])]
+    comp = [done("press", "D", "press the first button at <>", 63)]
+    carried = steps(("press", "E", "press the second button at <>"),
+                    ("pick", "C", "pick up the container at <> that hides the blue cube"))
+    revealed = mem(*buttons, cube("A", "red", (90, 120), [((55, 63), (90, 120))]),
+                   cube("B", "green", (128, 118), [((55, 63), (128, 118))]),
+                   cube("C", "blue", (166, 116), [((55, 63), (166, 116))]))
+    assert decide("ledger", revealed, instr, comp, carried, None) == [S("remain", None, "remain static")]
+    # the containers came down over the cubes: press the second button
+    covered = mem(*buttons, *[dict(o, covered_since=92) for o in revealed["objects"][2:]])
+    waited = comp + [done("remain", None, "remain static", 93)]
+    after = [S("press", "E", "press the second button at <>"),
+             S("pick", "C", "pick up the container at <> that hides the blue cube"),
+             S("put down", "C", "put down the container"),
+             S("pick", "B", "pick up the container at <> that hides the green cube")]
+    assert decide("ledger", covered, instr, waited, [], None) == after
+    # bounded: after 4 waits the press goes ahead even with a cube in view
+    waits = comp + [done("remain", None, "remain static", 93 + 30 * k) for k in range(4)]
+    assert decide("ledger", revealed, instr, waits, [], None) == after
+    # the swaps after the second press have their own budget of 10 waits
+    both = comp + [done("remain", None, "remain static", 93), done("remain", None, "remain static", 123),
+                   done("press", "E", "press the second button at <>", 185)]
+    swapping = mem(*buttons, cube("A", "red", (90, 120), [((55, 90), (90, 120))], covered=92),
+                   cube("C", "blue", (150, 118), [((55, 190), (166, 116))], covered=92))
+    nine = both + [done("remain", None, "remain static", 215 + 30 * k) for k in range(9)]
+    assert decide("ledger", swapping, instr, nine, [], None) == [S("remain", None, "remain static")]
+
+
 def test_button_unmask_waits_while_the_named_cube_is_in_view():
     """Just after the press the reveal has the containers up: the named cube is in view (no cover),
     so there is no container over it to grasp yet. The planner waits (bounded) until one covers it."""

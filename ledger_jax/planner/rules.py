@@ -113,6 +113,13 @@ MAX_REVEAL_WAITS = 4
 MAX_MOTION_WAITS = 10   # remain steps (about 30 ticks each) while covers move: 3 swaps of 50 ticks fit
 
 
+def _waits_since_last_press(sc: Scene) -> int:
+    """Remain steps confirmed after the last confirmed press (all of them when nothing was pressed):
+    each phase of an episode (before the next press, after the last one) has its own wait budget."""
+    t_press = max((c.t for c in sc.done_of("press")), default=None)
+    return len([c for c in sc.done_of("remain") if t_press is None or c.t > t_press])
+
+
 def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     colors = re.findall(r"container hiding the (\w+) cube", instr)
     n_press = 2 if re.search(r"both buttons|two buttons", instr) else (1 if re.search(r"press the button", instr) else 0)
@@ -131,10 +138,22 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     if n_done < n_press:
         sc.note(f"the instruction needs {n_press} button press(es) but only {len(buttons)} button(s) are tracked")
         return []
+    waited = _waits_since_last_press(sc)
+    if steps and pressed and sc.history and waited < MAX_REVEAL_WAITS:
+        # A press is done and another is due, but cubes are in view with no container over them: the
+        # press's reveal has the containers up. The arm's way to the next button crosses the table
+        # through them (it knocked them off their cubes), and from the camera a raised container can
+        # stand in front of the button, so the press is grounded on the container. Wait until they
+        # are down again (bounded), as for a pick.
+        open_cubes = [o for o in sc.of_kind("cube") if o.covered_since is None and o.id != held]
+        if open_cubes:
+            sc.note(", ".join(f"{o.id} ({o.color} cube)" for o in open_cubes) + " in view with no container over "
+                    f"it: the containers are up after the press; waiting before the next press "
+                    f"({waited + 1} of {MAX_REVEAL_WAITS})")
+            return [_step("remain static", None)]
     if not steps and colors:
         now = ev.now_tick(sc.objs)
         moving = [o for o in sc.of_kind("cube") if o.id != held and ev.in_motion(o, now)]
-        waited = len(sc.done_of("remain"))
         if moving and waited < MAX_MOTION_WAITS:
             # Covers are still moving (a swap in progress): their cubes' positions are not final,
             # and a container grasped mid-swap is the wrong one or a collision. Wait and re-decide.
@@ -145,7 +164,6 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
     for c in colors:
         cubes = sc.of_kind("cube", c)
         if not cubes:
-            waited = len(sc.done_of("remain"))
             if not steps and n_press and waited < MAX_REVEAL_WAITS:
                 # Pressed, and the reveal has not shown the cube yet: wait and re-decide (bounded).
                 sc.note(f"the {c} cube is not tracked yet; waiting for the reveal ({waited + 1} of {MAX_REVEAL_WAITS})")
@@ -155,7 +173,6 @@ def plan_unmask(sc: Scene, instr: str) -> List[Step]:
         cube = cubes[0]
         if sc.done_of("pick", cube.id):
             continue
-        waited = len(sc.done_of("remain"))
         if sc.history and not steps and cube.covered_since is None and cube.id != held and waited < MAX_MOTION_WAITS:
             # The cube is in view: no container hides it now (a reveal still has the containers
             # up). Grasping then reaches into the moving covers; wait until one comes down over it.

@@ -1,4 +1,5 @@
 """Ray caster vs MuJoCo's own renderer and ray caster (mujoco.Renderer via EGL, mujoco.mj_ray)."""
+import functools
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -17,8 +18,9 @@ CAMERAS = ("front", "wrist")
 
 
 def _frames(rend, xpos, xquat, rgba, cams):
-    return {cam: tuple(np.asarray(a) for a in jax.jit(lambda p, q, c, cam=cam: rend.render_debug(p, q, c, cam))(
-        xpos, xquat, rgba)) for cam in cams}
+    """Per camera ``render_debug``'s (rgb, depth, seg, dropped) as numpy."""
+    return {cam: jax.device_get(jax.jit(lambda p, q, c, cam=cam: rend.render_debug(p, q, c, cam))(
+        xpos, xquat, rgba))[:4] for cam in cams}
 
 
 @pytest.fixture(scope="module")
@@ -285,60 +287,154 @@ def test_pair_culling_equals_tile_culling(library, library_pairs):
         np.testing.assert_allclose(d1[same], d0[same], rtol=2e-4, atol=1e-6)
         assert (np.abs(r0.astype(int) - r1).max(-1)[same] > 2).mean() < 1e-3, cam
     small = Renderer(scene, 256, 256, cull="pairs", pair_cap={"box": 8})
-    *_, overflow = _frames(small, xpos, xquat, scene.geom_rgba, ("front",))["front"]
-    assert int(overflow) > 0
+    *_, dropped, info = jax.device_get(jax.jit(lambda p, q, c: small.render_debug(p, q, c, "front"))(
+        xpos, xquat, scene.geom_rgba))
+    assert int(dropped) == int(info["box"]) - 8 > 0 and bool(info["overflow"])     # counted and flagged
     with pytest.raises(ValueError, match="pair_cap: unknown key 'boxes'"):
         Renderer(scene, cull="pairs", pair_cap={"boxes": 8})
     with pytest.raises(ValueError, match="cull='pair'"):
         Renderer(scene, cull="pair")
 
 
+def _episode_states(name, indices):
+    """(scene, [(qpos, mocap_pos, mocap_quat, rgba)]): test episodes of task ``name`` at reset, placed
+    as ``env.reset`` places them (no physics backend: one jitted episode function, no eager reset)."""
+    import envs
+    from envs.scene.layout import default_state, place_objects
+    task = envs.TASKS[name]
+    eps = jax.device_get(jax.jit(jax.vmap(lambda i: task.episode("test", 0, i)))(np.asarray(indices, np.int32)))
+    home = default_state(task.scene)
+    states = []
+    for i in range(len(indices)):
+        ep = jax.tree.map(lambda x, i=i: x[i], eps)
+        q, mp, mq = map(np.asarray, place_objects(task.scene, *home, ep.obj_pos, ep.obj_quat, ep.obj_active))
+        states.append((q.astype(np.float64), mp, mq, np.asarray(ep.geom_rgba, np.float32)))
+    return task.scene, states
+
+
+def _poses(scene, states):
+    """xpos [B,nbody,3], xquat [B,nbody,4], rgba [B,ngeom,4] of ``_episode_states``-like states
+    (C MuJoCo forward kinematics)."""
+    from ledger_jax.bench.render import forward
+    ds = [forward(scene, q, mp, mq) for q, mp, mq, _ in states]
+    return (np.stack([d.xpos for d in ds]).astype(np.float32), np.stack([d.xquat for d in ds]).astype(np.float32),
+            np.stack([st[3] for st in states]))
+
+
+def _task_worlds(name, indices):
+    """(scene, xpos [B,nbody,3], xquat [B,nbody,4], rgba [B,ngeom,4]) at the reset of test episodes."""
+    scene, states = _episode_states(name, indices)
+    return (scene, *_poses(scene, states))
+
+
 def test_pair_capacity_holds_the_busiest_task_scene():
     """VideoUnmask's hard episodes put 15 containers (95 boxes) on the table: the pair work lists are
     sized per scene (``PAIRS_PER_GEOM``), so nothing is dropped; the old fixed default dropped
     ~1,100 items there (whole container walls missing from the picture)."""
-    import envs
     from envs.render.renderer import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
-    env = envs.make("VideoUnmask", backend="cpu")
-    rend = Renderer(env.scene, 256, 256)
+    scene, xpos, xquat, rgba = _task_worlds("VideoUnmask", [38])   # hard, 15 containers
+    rend = Renderer(scene, 256, 256)
     nbox = sum(len(g.gids) for g in rend.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box")
-    assert rend.pair_cap["box"] == max(DEFAULT_PAIR_CAP["box"], PAIRS_PER_GEOM * nbox) > DEFAULT_PAIR_CAP["box"]
-    ep = jax.tree.map(lambda x: x[0], env.episodes("test", 0, np.asarray([38], np.int32)))   # hard, 15 containers
-    s = env.reset(ep)
-    assert int(jax.jit(lambda p, q, c: rend.render_debug(p, q, c, "front")[3])(s.phys.xpos, s.phys.xquat, s.rgba)) == 0
+    caps = rend.pair_caps("front")
+    assert caps["box"] == max(DEFAULT_PAIR_CAP["box"], PAIRS_PER_GEOM * nbox) > DEFAULT_PAIR_CAP["box"]
+    assert int(jax.jit(lambda p, q, c: rend.render_debug(p, q, c, "front")[3])(xpos[0], xquat[0], rgba[0])) == 0
+
+
+def _reach(scene, state, targets):
+    """``state`` (qpos, mocap_pos, mocap_quat, rgba) with the arm moved by the controller's IK so the
+    TCP is at each of ``targets`` [B,3] (gripper pointing down, fingers along world x) -> B states."""
+    import jax.numpy as jnp
+    from envs import controller
+    down = controller.quat_from_rpy(jnp.array([np.pi, 0.0, np.pi / 2]))
+    q7 = np.asarray(jax.jit(jax.vmap(lambda t: controller.ik(scene, scene.home_q, t, down, iters=60)))(targets))
+    tcp = np.asarray(jax.vmap(lambda q: controller.arm_fk(scene, q)[0])(q7))
+    assert np.abs(tcp - targets).max() < 0.005, tcp - targets
+    states = []
+    for q in q7:
+        qpos = state[0].copy()
+        qpos[scene.arm_qpos_adr] = q
+        states.append((qpos, *state[1:]))
+    return states
+
+
+def test_wrist_and_front_lists_hold_the_arm_reaching():
+    """ButtonUnmaskSwap's hard episode 38 with the hand at a cube between the containers (open
+    gripper around it) and reaching towards the front camera. With one capacity for every camera
+    and bounding-sphere shadow culling, the lists dropped items silently there: the wrist camera's
+    3,738 at tile 8 (896 pixels of the containers' walls beside the cube missing, the arm's shadow
+    on 22,257), the front camera's 280 at tile 8 and 88 at tile 16 (2,462 pixels of the arm
+    missing). Now no list overflows (front camera at tile 8 and 16, wrist camera at tile 8; the
+    measured items scale alike to tile 16) and the pictures equal those of lists that hold every
+    item."""
+    from envs.render.renderer import DEFAULT_PAIR_CAP
+    scene, (state,) = _episode_states("ButtonUnmaskSwap", [38])
+    xpos = _poses(scene, [state])[0][0]
+    cube = next(i for i in range(scene.nobj) if scene.obj_kind[i] == "cube"
+                and np.abs(xpos[scene.obj_body[i], :2]).max() < 0.5)                     # on the table
+    targets = np.array([xpos[scene.obj_body[cube]], [0.165, 0.0, 0.12]], np.float32)
+    xpos, xquat, rgba = _poses(scene, _reach(scene, state, targets))
+    ref = Renderer(scene, 256, 256, pair_cap=16384)                                        # holds every item
+    for cam, tiles in (("front", (8, 16)), ("wrist", (8,))):
+        r0, d0, s0, o0, _ = jax.device_get(_jitted(ref, cam)[0](xpos, xquat, rgba))
+        assert not o0.any()
+        for tile in tiles:
+            rend = Renderer(scene, 256, 256, tile=tile)
+            assert rend.camera_moves(cam) == (cam == "wrist")
+            rgb, depth, seg, dropped, info = jax.device_get(_jitted(rend, cam)[0](xpos, xquat, rgba))
+            caps = rend.pair_caps(cam)
+            assert not dropped.any() and not info.pop("overflow").any(), (cam, tile, dropped)
+            assert all((v <= caps[k]).all() for k, v in info.items()), (cam, tile, info, caps)
+            np.testing.assert_array_equal(seg, s0)
+            np.testing.assert_array_equal(rgb, r0)
+            np.testing.assert_array_equal(depth, d0)
+            if tile == 8 and cam == "wrist":      # at the cube: more boxes than the front camera's list holds
+                assert info["box"][0] > rend.pair_caps("front")["box"] == DEFAULT_PAIR_CAP["box"]
+            if tile == 8 and cam == "front":      # reaching towards it: more capsules than the old 1,024
+                assert info["capsule"][1] > 1024
+
+
+@functools.lru_cache(maxsize=None)
+def _jitted(rend, cam):
+    """(jit(vmap(render_debug)), jit(render_batch_debug)) of ``rend`` for ``cam``, compiled once per
+    renderer, camera and batch shape however often a test calls them."""
+    return (jax.jit(jax.vmap(lambda p, q, c: rend.render_debug(p, q, c, cam))),
+            jax.jit(lambda p, q, c: rend.render_batch_debug(p, q, c, cam)))
 
 
 def _batch_vs_vmap(rend, xpos, xquat, rgba, cam="front", ref=None):
     """render_batch_debug against jax.vmap(render_debug) (``ref``: its output, if already computed):
     same pictures and dropped counts -> (path name, info, dropped, ref)."""
     from envs.render.renderer import BATCH_PATHS
+    per_world, batch = _jitted(rend, cam)
     if ref is None:
-        ref = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: rend.render_debug(p, q, c, cam)))(xpos, xquat, rgba))
-    r0, d0, s0, o0 = ref
-    r1, d1, s1, o1, info = jax.device_get(jax.jit(lambda p, q, c: rend.render_batch_debug(p, q, c, cam))(
-        xpos, xquat, rgba))
+        ref = jax.device_get(per_world(xpos, xquat, rgba))
+    r0, d0, s0, o0, _ = ref
+    r1, d1, s1, o1, info = jax.device_get(batch(xpos, xquat, rgba))
     assert r1.shape == r0.shape and r1.dtype == np.uint8 and s1.dtype == np.int32 and d1.dtype == np.float32
     np.testing.assert_array_equal(r1, r0)
     np.testing.assert_array_equal(s1, s0)
     np.testing.assert_allclose(d1, d0, rtol=0, atol=1e-6)
     np.testing.assert_array_equal(o1, o0)
+    assert bool(info.pop("overflow")) == bool((o1 > 0).any())
     return BATCH_PATHS[int(info["path"])], {k: int(v) for k, v in info.items()}, o1, ref
 
 
-def _task_worlds(name, indices):
-    """(scene, xpos [B,nbody,3], xquat [B,nbody,4], rgba [B,ngeom,4]) at the reset of test episodes."""
-    import envs
-    env = envs.make(name, backend="cpu")
-    eps = env.episodes("test", 0, np.asarray(indices, np.int32))
-    states = [env.reset(jax.tree.map(lambda x, i=i: x[i], eps)) for i in range(len(indices))]
-    return env.scene, *(np.stack([np.asarray(a) for a in arrs]) for arrs in
-                        zip(*[(s.phys.xpos, s.phys.xquat, s.rgba) for s in states]))
+def _crowded(rend, xpos, xquat, cam="front"):
+    """``xpos`` [B,nbody,3] with every body but the world piled on the camera's axis 8 cm in front of
+    it: their geoms fill the view, so each world needs several times its usual work items (the batch
+    lists overflow; PatternLock's cylinders overflow a per-world list)."""
+    out = xpos.copy()
+    for b in range(len(xpos)):
+        pos, rot = map(np.asarray, rend.camera_pose(cam, xpos[b], xquat[b]))
+        out[b, 1:] = pos - 0.08 * rot[:, 2]
+    return out
 
 
 def test_render_batch_equals_vmap_render_library(library):
     """Batch-sized work lists draw exactly what vmap(render) draws, on the batch lists, on the per-world
-    fallback (tiny batch_frac), with only the shadow rays falling back, and when a world overflows its
-    per-world pair_cap (the fallback reproduces the dropped counts)."""
+    fallback (a crowded batch that overflows the batch lists), with only the shadow rays falling back
+    (tiny shadow batch_frac), and when a world overflows its per-world pair_cap (the fallback
+    reproduces the dropped counts). Two renderers, each compiled once for both of its batches."""
     from ledger_jax.bench.render import forward, library_states
     scene = library[0]
     ds = [forward(scene, *st) for st in library_states(scene, 3, seed=2)]
@@ -348,32 +444,39 @@ def test_render_batch_equals_vmap_render_library(library):
     fast = Renderer(scene, 64, 64)
     path, info, _, ref = _batch_vs_vmap(fast, xpos, xquat, rgba)
     assert path == "batch" and info["box"] > 0 and info["shadow_box"] > 0
-    assert all(0 <= info[k] <= fast.batch_caps(3)[k] for k in info if k != "path")
-    path, info, _, _ = _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=1e-3), xpos, xquat, rgba, ref=ref)
+    assert all(0 <= info[k] <= fast.batch_caps(3, "front")[k] for k in info if k != "path")
+    path, info, _, _ = _batch_vs_vmap(fast, _crowded(fast, xpos, xquat), xquat, rgba)
     assert path == "per_world" and info["shadow_box"] == -1
-    shadow_only = {k: 1e-3 for k in fast.pair_cap if k.startswith("shadow_")}
-    path, *_ = _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=shadow_only), xpos, xquat, rgba, ref=ref)
-    assert path == "batch_primary"
     # world 0 overflows its per-world box list by one item while the batch list (3 x that) would hold
     # the batch: the per-world path runs anyway, so world 0 drops exactly what vmap(render) drops
-    rgba[1:, np.isin(scene.geom_entity, scene.obj_entity), 3] = 0.0
-    overlap = jax.jit(jax.vmap(lambda p, q, c: fast._frame_setup(p, q, c, "front")[6]))(xpos, xquat, rgba)
+    hidden = rgba.copy()
+    hidden[1:, np.isin(scene.geom_entity, scene.obj_entity), 3] = 0.0
+    overlap = jax.jit(jax.vmap(lambda p, q, c: fast._frame_setup(p, q, c, "front")[6]))(xpos, xquat, hidden)
     boxes = np.concatenate([g.gids for g in fast.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box"])
     nbox = np.asarray(overlap)[:, :, boxes].sum((1, 2))
     assert 3 * (nbox[0] - 1) >= nbox.sum() and nbox.max() == nbox[0], nbox
-    small = Renderer(scene, 64, 64, pair_cap={"box": int(nbox[0]) - 1}, batch_frac=1.0)
-    path, _, dropped, _ = _batch_vs_vmap(small, xpos, xquat, rgba)
+    shadow_only = {k: 1e-3 for k in fast.pair_caps("front") if k.startswith("shadow_")}
+    small = Renderer(scene, 64, 64, pair_cap={"box": int(nbox[0]) - 1}, batch_frac={**{k: 1.0 for k in fast.pair_caps(
+        "front")}, **shadow_only})
+    path, _, dropped, _ = _batch_vs_vmap(small, xpos, xquat, hidden)
     assert path == "per_world" and dropped.shape == (3,) and dropped[0] >= 1
+    # every object hidden: the primary lists hold the batch, the shadow lists (1e-3 of the per-world
+    # capacity per world) do not, so only the shadow rays take the per-world lists
+    hidden[0] = hidden[1]
+    path, *_ = _batch_vs_vmap(small, xpos, xquat, hidden)
+    assert path == "batch_primary"
 
 
 @pytest.mark.parametrize("task,indices", [("VideoUnmask", [38, 1]), ("PatternLock", [0, 1, 2])])
 def test_render_batch_equals_vmap_render_task_scenes(task, indices):
     """Scenes with many geoms (VideoUnmask's hard episode 38: 15 containers; PatternLock's grid of
-    cylinders): the batch lists (default batch_frac) and the forced fallback both equal vmap(render)."""
+    cylinders): the batch lists (default batch_frac) and the fallback (a crowded batch: the batch
+    lists overflow) both equal vmap(render), one compiled program each."""
     scene, xpos, xquat, rgba = _task_worlds(task, indices)
-    path, info, _, ref = _batch_vs_vmap(Renderer(scene, 64, 64), xpos, xquat, rgba)
+    rend = Renderer(scene, 64, 64)
+    path, info, _, _ = _batch_vs_vmap(rend, xpos, xquat, rgba)
     assert path == "batch" and max(v for k, v in info.items() if k != "path") > 0
-    assert _batch_vs_vmap(Renderer(scene, 64, 64, batch_frac=1e-3), xpos, xquat, rgba, ref=ref)[0] == "per_world"
+    assert _batch_vs_vmap(rend, _crowded(rend, xpos, xquat), xquat, rgba)[0] == "per_world"
 
 
 def test_render_batch_bad_inputs(library):

@@ -183,6 +183,22 @@ def bound_half_extents(gtype: int, size) -> np.ndarray:
     raise ValueError(f"unsupported geom type {TYPE_NAMES.get(gtype, gtype)}")
 
 
+def half_extent_along(gtype: np.ndarray, size, half, a):
+    """Half-extent of each geom along unit axes: ``gtype`` int[G] (static), ``size`` [G,3], ``half``
+    [G,3] (``bound_half_extents``), ``a`` [G,K,3] the K axes' components in each geom's local frame
+    -> [G,K]. Exact for every closed primitive (a box's projected half-width, a capsule's segment
+    plus radius, a cylinder's axis plus its disc, an ellipsoid's support), the local box's for a plane."""
+    gtype = np.asarray(gtype)[:, None]
+    size, half, a = jnp.asarray(size)[:, None], jnp.asarray(half)[:, None], jnp.asarray(a)
+    az = jnp.abs(a[..., 2])
+    box = jnp.sum(jnp.abs(a) * half, -1)
+    ellipsoid = jnp.sqrt(jnp.sum((a * size) ** 2, -1))
+    capsule = az * size[..., 1] + size[..., 0]
+    cylinder = az * size[..., 1] + size[..., 0] * jnp.sqrt(jnp.maximum(1.0 - az * az, 0.0))
+    return jnp.where(gtype == SPHERE, size[..., 0], jnp.where(gtype == ELLIPSOID, ellipsoid, jnp.where(
+        gtype == CAPSULE, capsule, jnp.where(gtype == CYLINDER, cylinder, box))))
+
+
 def mv(rot, v):
     """``rot @ v`` for [..., 3, 3] x [..., 3], written elementwise so XLA fuses it into the
     surrounding per-pixel kernel (a dot_general with batch dims would be materialised)."""

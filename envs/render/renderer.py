@@ -8,10 +8,15 @@ Design (why it is fast and memory-bounded):
   with static directions ``(x, y, -1)``, so the ray parameter ``t`` *is* MuJoCo-style depth
   along the optical axis.
 - Culling (``cull="pairs"``, the default; see ``_render_pairs``): per world the (tile, geom)
-  overlaps are compacted into fixed-capacity work lists, so the work follows what each tile
-  really overlaps. ``render_batch`` (see ``render_batch_debug``) compacts the (world, tile, geom)
-  overlaps of a whole batch into lists sized to the batch (``batch_frac`` of the per-world
-  capacities per world), with a batch-level fallback to the per-world lists; same pictures.
+  overlaps are compacted into fixed-capacity work lists (sized per scene and camera,
+  ``pair_caps``: a camera on the moving hand sees near geoms large), so the work follows what each
+  tile really overlaps. A geom overlaps a tile if both its screen rectangle and the image of a
+  swept sphere containing it reach the tile (``_swept_overlap``); shadow rays test each geom's exact
+  extent across the light (``_light_overlap``). Overflowing items are dropped and counted
+  (``render_debug``, ``render_batch_debug``). ``render_batch`` (see ``render_batch_debug``)
+  compacts the (world, tile, geom) overlaps of a whole batch into lists sized to the batch
+  (``batch_frac`` of the per-world capacities per world), with a batch-level fallback to the
+  per-world lists; same pictures.
   The older scheme (``cull="tiles"``) is described next.
 - Tile culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
   screen-space bounding rectangle (its local bounding box clipped to the near plane, projected)
@@ -135,6 +140,7 @@ class Renderer:
         self.g_half = np.stack([G.bound_half_extents(t, s) for t, s in zip(self.g_type, self.g_size)]
                                ).astype(np.float32).reshape(-1, 3)
         self.g_radius = np.linalg.norm(self.g_half, axis=-1).astype(np.float32)
+        self.g_axis, self.g_seg_half, self.g_seg_radius = _swept_spheres(self.g_type, self.g_size, self.g_half)
 
         groups_ = []
         for t in G.SUPPORTED:
@@ -144,8 +150,10 @@ class Renderer:
                 if sel.any():
                     groups_.append(_Group(t, np.nonzero(sel)[0].astype(np.int32), culled))
         self.groups = tuple(groups_)
-        self.pair_cap = _pair_caps(pair_cap, int(tile),
-                                   {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled})
+        self._culled_counts = {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled}
+        self._pair_cap_arg = pair_cap
+        for base in (DEFAULT_PAIR_CAP, MOVING_PAIR_CAP):   # checks the overrides now, camera or not
+            _pair_caps(pair_cap, self.tile, self._culled_counts, base)
         self.batch_frac = _batch_fracs(batch_frac)
 
         self.cameras: Dict[str, Camera] = {}
@@ -153,6 +161,7 @@ class Renderer:
             name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_CAMERA, c) or f"camera{c}"
             self.cameras[name] = Camera(name, c, int(m.cam_bodyid[c]), m.cam_pos[c].astype(np.float32),
                                         m.cam_quat[c].astype(np.float32), float(m.cam_fovy[c]))
+        self._caps = {name: self._caps_for(cam) for name, cam in self.cameras.items()}
 
         if light_dir is None:
             light_dir = m.light_dir[0] if m.nlight else (0.3, 0.2, -1.0)
@@ -184,6 +193,28 @@ class Renderer:
             close = difflib.get_close_matches(str(camera), valid, n=len(valid), cutoff=0.0)
             raise ValueError(f"unknown camera {camera!r}; valid: {', '.join(close) or '(model has none)'}")
         return self.cameras[camera]
+
+    def camera_moves(self, camera) -> bool:
+        """Whether ``camera`` rides on a moving body (a joint or a mocap body between it and the
+        world), like the wrist camera on the hand: geoms of the robot and the objects it reaches
+        for come arbitrarily near it, so its work lists are sized larger (``MOVING_PAIR_CAP``)."""
+        m, b = self.mj_model, self.camera(camera).body
+        while b > 0:
+            if m.body_jntnum[b] > 0 or m.body_mocapid[b] >= 0:
+                return True
+            b = int(m.body_parentid[b])
+        return False
+
+    def _caps_for(self, cam: Camera) -> Dict[str, int]:
+        base = MOVING_PAIR_CAP if self.camera_moves(cam) else DEFAULT_PAIR_CAP
+        return _pair_caps(self._pair_cap_arg, self.tile, self._culled_counts, base)
+
+    def pair_caps(self, camera) -> Dict[str, int]:
+        """Per-world work-list capacities of ``cull="pairs"`` for ``camera`` (host, static): per
+        culled type and ``shadow_<type>``, from ``DEFAULT_PAIR_CAP`` (cameras fixed in the world)
+        or ``MOVING_PAIR_CAP`` (``camera_moves``), see ``_pair_caps``; ``pair_cap`` overrides both."""
+        cam = self.camera(camera)
+        return dict(self._caps[cam.name] if self.cameras.get(cam.name) is cam else self._caps_for(cam))
 
     def focal(self, camera) -> float:
         return 0.5 * self.height / np.tan(np.deg2rad(self.camera(camera).fovy) / 2)
@@ -316,11 +347,15 @@ class Renderer:
         return gids[loc], vals > -jnp.inf
 
     def render(self, xpos, xquat, geom_rgba, camera):
-        rgb, depth, seg, _ = self._render(xpos, xquat, geom_rgba, camera)
+        rgb, depth, seg, _, _ = self._render(xpos, xquat, geom_rgba, camera)
         return rgb, depth, seg
 
     def render_debug(self, xpos, xquat, geom_rgba, camera):
-        """As ``render`` plus the number of (tile, group) pairs whose candidates overflowed ``k_cull``."""
+        """As ``render`` plus (dropped int32, info). ``dropped``: ``cull="pairs"``, the work items its
+        lists had no room for (those geoms are missing from the picture, or their shadows);
+        ``cull="tiles"``, the (tile, type) pairs whose candidates overflowed ``k_cull``. ``info``:
+        ``overflow`` (bool, dropped > 0) and, for ``cull="pairs"``, per key of ``pair_caps(camera)``
+        the items that list was asked to hold (int32; over the capacity = dropped)."""
         return self._render(xpos, xquat, geom_rgba, camera)
 
     def _frame_setup(self, xpos, xquat, geom_rgba, camera):
@@ -337,8 +372,37 @@ class Renderer:
         rect = jnp.asarray(self._tile_rect)
         overlap = ((bounds[None, :, 1] >= rect[:, None, 0] - 0.5) & (bounds[None, :, 0] <= rect[:, None, 1] + 0.5)
                    & (bounds[None, :, 3] >= rect[:, None, 2] - 0.5) & (bounds[None, :, 2] <= rect[:, None, 3] + 0.5)
-                   & on_screen[None])                                                   # [T, G]
+                   & on_screen[None] & self._swept_overlap(c, r, f))                   # [T, G]
         return f, geom_rgba, vis, crot, c, r, overlap, near_z
+
+    def _swept_overlap(self, c, r, f):
+        """Second screen-space cull, ANDed with the bounding rectangle's: each geom lies within
+        ``g_seg_radius`` of a segment along its local axis ``g_axis`` (half-length ``g_seg_half``), so
+        its image lies within rho of the projected segment, rho = f r sqrt(1 + t^2) / (z_min - r)
+        (t: the segment's largest off-axis slope |xy| / z, z_min its nearest depth). A tile overlaps
+        if its centre is within rho plus its half-diagonal (to its outer pixel centres). Much tighter
+        than the rectangle for long geoms across the view (arm links, walls seen at an angle);
+        geoms reaching within 1 mm of the camera plane pass. -> bool [T, G]."""
+        axis = r[np.arange(len(self.geom_ids)), :, self.g_axis]                        # [G,3] camera frame
+        h, rad = jnp.asarray(self.g_seg_half)[:, None], jnp.asarray(self.g_seg_radius)
+        ends = jnp.stack([c + h * axis, c - h * axis], 1)                               # [G,2,3]
+        z = -ends[..., 2]
+        zmin = jnp.min(z, 1)
+        near = zmin - rad > 1e-3
+        zs = jnp.where(near[:, None], z, 1.0)
+        xy = ends[..., :2] / zs[..., None]                                              # slopes [G,2,2]
+        slope = jnp.sqrt(jnp.max(jnp.sum(xy * xy, -1), 1))
+        rho = f * rad * jnp.sqrt(1.0 + slope * slope) / jnp.where(near, zmin - rad, 1.0)
+        a = jnp.stack([(self.width - 1) / 2 + f * xy[:, 0, 0], (self.height - 1) / 2 - f * xy[:, 0, 1]], -1)
+        b = jnp.stack([(self.width - 1) / 2 + f * xy[:, 1, 0], (self.height - 1) / 2 - f * xy[:, 1, 1]], -1)
+        rect = jnp.asarray(self._tile_rect)
+        q = jnp.stack([(rect[:, 0] + rect[:, 1]) / 2, (rect[:, 2] + rect[:, 3]) / 2], -1)   # tile centres [T,2]
+        ab = b - a
+        s = jnp.clip(jnp.sum((q[:, None] - a[None]) * ab[None], -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-12),
+                     0.0, 1.0)                                                         # [T,G]
+        dist = jnp.linalg.norm(q[:, None] - (a[None] + s[..., None] * ab[None]), axis=-1)
+        reach = rho + np.sqrt(2.0) * (self.tile - 1) / 2 + 0.5
+        return ~near[None] | (dist <= reach[None])
 
     def _render(self, xpos, xquat, geom_rgba, camera):
         if self.cull == "pairs":
@@ -389,7 +453,7 @@ class Renderer:
             xs = jax.tree.map(lambda a: a.reshape((ntiles // chunk, chunk) + a.shape[1:]), xs)
             rgb, depth, seg = jax.tree.map(lambda a: a.reshape((ntiles,) + a.shape[2:]),
                                            jax.lax.map(tiles_fn, xs))
-        return (self._untile(rgb), self._untile(depth), self._untile(seg), overflow)
+        return self._untile(rgb), self._untile(depth), self._untile(seg), overflow, {"overflow": overflow > 0}
 
     def _closest(self, origin, d, c, r, size, cands, primary):
         """Nearest hit over per-tile candidates: d [C,P,3] -> (t [C,P], compact geom id [C,P])."""
@@ -407,10 +471,11 @@ class Renderer:
             best_g = jnp.where(better, jnp.take_along_axis(idx, k, -1), best_g)
         return best_t, best_g
 
-    def _light_overlap(self, p, active, light, c, vis):
+    def _light_overlap(self, p, active, light, c, r, vis):
         """Shadow-ray culling in light space: per tile (row of p [T,P,3]) the bounds of its active
-        hit points across the light, against every geom's bounding sphere -> overlap bool [T, G]
-        (a geom also counts only if it is not wholly below the lowest point, towards the light)."""
+        hit points across the light, against every geom's exact extent across the light (its
+        projected half-widths, ``G.half_extent_along``) -> overlap bool [T, G] (a geom also counts
+        only if it is not wholly below the lowest point, towards the light)."""
         a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
         u = jnp.cross(light, a)
         u = u / jnp.linalg.norm(u)
@@ -421,14 +486,16 @@ class Renderer:
         lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
         gc = c @ basis                                                    # [G,3]
-        rad = jnp.asarray(self.g_radius)
-        return ((gc[None, :, 0] + rad >= lo[:, None, 0]) & (gc[None, :, 0] - rad <= hi[:, None, 0])
-                & (gc[None, :, 1] + rad >= lo[:, None, 1]) & (gc[None, :, 1] - rad <= hi[:, None, 1])
-                & (gc[None, :, 2] + rad >= lo[:, None, 2]) & vis[None])
+        ext = G.half_extent_along(self.g_type, self.g_size, self.g_half,
+                                  jnp.einsum("ik,gij->gkj", basis, r))    # [G,3]: across (u, v), along light
+        top, bot = gc + ext, gc - ext
+        return ((top[None, :, 0] >= lo[:, None, 0]) & (bot[None, :, 0] <= hi[:, None, 0])
+                & (top[None, :, 1] >= lo[:, None, 1]) & (bot[None, :, 1] <= hi[:, None, 1])
+                & (top[None, :, 2] >= lo[:, None, 2]) & vis[None])
 
     def _shadowed(self, p, active, light, c, r, size, vis):
         """1.0 where the ray from p [C,P,3] towards the light hits a culled (small) geom."""
-        overlap = self._light_overlap(p, active, light, c, vis)
+        overlap = self._light_overlap(p, active, light, c, r, vis)
         shadow = jnp.zeros(p.shape[:2], bool)
         for grp in self.groups:
             if not grp.culled:
@@ -446,7 +513,8 @@ class Renderer:
     # ------------------------------------------------------------------ pair-list culling
     def _pairs(self, overlap, cap):
         """Compact the True entries of ``overlap`` [T, Gg] into at most ``cap`` (tile, geom) work
-        items (prefix count + scatter; no sort): (tile [cap], local geom [cap], valid [cap], dropped)."""
+        items (prefix count + scatter; no sort): (tile [cap], local geom [cap], valid [cap], entries n;
+        the ``max(n - cap, 0)`` past the capacity are dropped)."""
         ng = overlap.shape[1]
         flat = overlap.reshape(-1)
         pos = jnp.cumsum(flat) - 1
@@ -454,7 +522,7 @@ class Renderer:
         slot = jnp.where(flat & (pos < cap), pos, cap)
         item = jnp.zeros(cap + 1, jnp.int32).at[slot].set(jnp.arange(flat.shape[0], dtype=jnp.int32))[:cap]
         valid = jnp.arange(cap) < n
-        return item // ng, item % ng, valid, jnp.maximum(n - cap, 0)
+        return item // ng, item % ng, valid, n
 
     def _pack(self, t, g):
         """(t >= 0 float32, compact geom id) -> uint32 key whose min is the nearest hit (t keeps its
@@ -529,51 +597,56 @@ class Renderer:
 
     def _render_pairs(self, xpos, xquat, geom_rgba, camera):
         """``cull="pairs"``: per world, the (tile, geom) overlaps of each culled geom type are
-        compacted into a fixed-capacity work list (``pair_cap``); each item intersects its tile's
-        pixels with its geom and a scatter-min of packed (depth, geom) keys keeps the nearest hit.
-        Work is proportional to what the tiles actually overlap (about one geom per tile on the task
-        scenes) instead of to a per-tile worst case. Shadow rays use the same scheme in light space.
-        Overflowing items are dropped and counted."""
+        compacted into a fixed-capacity work list (``pair_caps(camera)``); each item intersects its
+        tile's pixels with its geom and a scatter-min of packed (depth, geom) keys keeps the nearest
+        hit. Work is proportional to what the tiles actually overlap (about one geom per tile on the
+        task scenes) instead of to a per-tile worst case. Shadow rays use the same scheme in light
+        space. Overflowing items are dropped and counted (``render_debug``)."""
         f, geom_rgba, vis, crot, c, r, overlap, _ = self._frame_setup(xpos, xquat, geom_rgba, camera)
-        return self._render_pairs_from(f, geom_rgba, vis, crot, c, r, overlap)
+        return self._render_pairs_from(f, self.pair_caps(camera), geom_rgba, vis, crot, c, r, overlap)
 
-    def _render_pairs_from(self, f, geom_rgba, vis, crot, c, r, overlap):
-        """``_render_pairs`` after ``_frame_setup`` (one world)."""
+    def _render_pairs_from(self, f, caps, geom_rgba, vis, crot, c, r, overlap):
+        """``_render_pairs`` after ``_frame_setup`` (one world; ``caps``: the camera's ``pair_caps``)
+        -> (rgb, depth, seg, dropped, info as ``render_debug``'s)."""
         size = jnp.asarray(self.g_size)
         d = self._pixel_dirs(f)
         keys = self._dense_keys(d, c, r, vis)
-        dropped = jnp.int32(0)
+        dropped, items = jnp.int32(0), {}
         for grp in self.groups:
             if not grp.culled:
                 continue
-            ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap[G.TYPE_NAMES[grp.gtype]])
-            dropped = dropped + drop
+            k = G.TYPE_NAMES[grp.gtype]
+            ti, gl, valid, items[k] = self._pairs(overlap[:, grp.gids], caps[k])
+            dropped = dropped + jnp.maximum(items[k] - caps[k], 0)
             g = jnp.asarray(grp.gids)[gl]                                                # [cap]
             t = self._item_hits(grp.gtype, r[g], c[g], size[g], d[ti], valid)            # [cap, P]
             keys = keys.at[ti].min(self._pack(t, g[:, None]))
         hit, gi, t, p, n, light, lam = self._surface(keys, d, c, r, crot)
         if self.shadows:
-            sh, drop = self._shadowed_pairs(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis)
+            sh, drop, shadow_items = self._shadowed_pairs(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis, caps)
             lam, dropped = lam * (1.0 - sh), dropped + drop
-        return (*self._compose(hit, gi, t, n, d, lam, geom_rgba), dropped)
+            items.update(shadow_items)
+        return (*self._compose(hit, gi, t, n, d, lam, geom_rgba), dropped, {**items, "overflow": dropped > 0})
 
-    def _shadowed_pairs(self, p, active, light, c, r, size, vis, overlap=None):
+    def _shadowed_pairs(self, p, active, light, c, r, size, vis, caps, overlap=None):
         """Shadow rays of ``_render_pairs``: (1.0 where p [T,P,3] sees a culled geom towards the
-        light, dropped work items). ``overlap``: ``_light_overlap``'s [T, G], if already computed."""
+        light, dropped work items, items per ``shadow_<type>``). ``overlap``: ``_light_overlap``'s
+        [T, G], if already computed."""
         if overlap is None:
-            overlap = self._light_overlap(p, active, light, c, vis)                     # [T, G]
+            overlap = self._light_overlap(p, active, light, c, r, vis)                  # [T, G]
         shadow = jnp.zeros(p.shape[:2], jnp.int32)
-        dropped = jnp.int32(0)
+        dropped, items = jnp.int32(0), {}
         for grp in self.groups:
             if not grp.culled:
                 continue
-            ti, gl, valid, drop = self._pairs(overlap[:, grp.gids], self.pair_cap["shadow_" + G.TYPE_NAMES[grp.gtype]])
-            dropped = dropped + drop
+            k = "shadow_" + G.TYPE_NAMES[grp.gtype]
+            ti, gl, valid, items[k] = self._pairs(overlap[:, grp.gids], caps[k])
+            dropped = dropped + jnp.maximum(items[k] - caps[k], 0)
             g = jnp.asarray(grp.gids)[gl]
             blocked = self._item_blocked(grp.gtype, r[g], c[g], size[g], p[ti],
                                          jnp.broadcast_to(light, (g.shape[0], 3)), valid)
             shadow = shadow.at[ti].max(blocked.astype(jnp.int32))
-        return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped
+        return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped, items
 
     # ------------------------------------------------------------------ batch-level pair lists
     @staticmethod
@@ -590,13 +663,14 @@ class Renderer:
         valid = jnp.arange(cap) <= pos[-1]
         return item // ng, item % ng, valid
 
-    def batch_caps(self, batch: int) -> Dict[str, int]:
-        """Static work-list capacities of ``render_batch`` for ``batch`` worlds (host): per key of
-        ``pair_cap``, ``ceil(batch * batch_frac[key] * pair_cap[key])``, at most ``batch * pair_cap[key]``."""
+    def batch_caps(self, batch: int, camera) -> Dict[str, int]:
+        """Static work-list capacities of ``render_batch`` for ``batch`` worlds seen by ``camera``
+        (host): per key of ``caps = pair_caps(camera)``, ``ceil(batch * batch_frac[key] * caps[key])``,
+        at most ``batch * caps[key]``."""
         if int(batch) != batch or batch <= 0:
             raise ValueError(f"batch_caps(batch={batch!r}): must be a positive integer")
         return {k: int(min(batch * v, max(1, np.ceil(batch * self.batch_frac[k] * v))))
-                for k, v in self.pair_cap.items()}
+                for k, v in self.pair_caps(camera).items()}
 
     def render_batch(self, xpos, xquat, geom_rgba, camera):
         """``jax.vmap(render)`` over a leading batch axis B, with work lists sized to the batch
@@ -615,15 +689,17 @@ class Renderer:
         its world's geom pose and intersects its tile's pixels (camera-frame directions are shared by
         all worlds); a scatter-min into keys [B, T, P] keeps the nearest hit. Shadow rays likewise,
         once the primary hits are known. The batch lists are used only if they hold every item and
-        every world fits its per-world ``pair_cap`` (so the pictures equal ``vmap(render)`` exactly);
+        every world fits its per-world ``pair_caps(camera)`` (so the pictures equal ``vmap(render)``
+        exactly);
         otherwise a batch-level ``lax.cond`` runs the per-world vmapped path instead (for the primary
         rays: the whole per-world render; for the shadow rays: the per-world shadow lists), which
         also reproduces its dropped counts. Nothing is dropped on the batch lists.
 
         ``dropped``: per world, the work items the per-world lists dropped (0 on the batch lists).
         ``info``: ``path`` int32 (index into ``BATCH_PATHS``: 0 batch lists throughout, 1 per-world
-        render, 2 batch primary lists with per-world shadow lists) and, per key of ``pair_cap``, the
-        batch's total overlap items int32 (shadow keys -1 on path 1, where they are not counted)."""
+        render, 2 batch primary lists with per-world shadow lists), ``overflow`` (bool: some world
+        dropped items) and, per key of ``pair_caps(camera)``, the batch's total overlap items int32
+        (shadow keys -1 on path 1, where they are not counted)."""
         if self.cull != "pairs":
             raise ValueError(f"render_batch needs cull='pairs' (this renderer has cull={self.cull!r}); "
                              f"use jax.vmap(render)")
@@ -638,7 +714,7 @@ class Renderer:
         if xquat.shape[0] != nb or geom_rgba.shape[0] != nb:
             raise ValueError(f"render_batch: batch sizes differ: xpos {nb}, xquat {xquat.shape[0]}, "
                              f"geom_rgba {geom_rgba.shape[0]}")
-        caps = self.batch_caps(nb)
+        world_caps, caps = self.pair_caps(cam), self.batch_caps(nb, cam)
         nitems = nb * len(self._tile_rect) * max([len(g.gids) for g in self.groups if g.culled], default=0)
         if nitems >= 2 ** 31:
             raise ValueError(f"render_batch: batch of {nb} worlds x {len(self._tile_rect)} tiles x geoms of one type "
@@ -646,23 +722,23 @@ class Renderer:
         f = self.focal(cam)
         rgba, vis, crot, c, r, overlap = jax.vmap(lambda p, q, g: self._frame_setup(p, q, g, cam)[1:7])(
             xpos, xquat, geom_rgba)                                                      # [B, ...]
-        totals, fits = self._batch_fit(overlap, caps, "")
+        totals, fits = self._batch_fit(overlap, world_caps, caps, "")
         shadow_keys = ["shadow_" + k for k in totals]
 
         def per_world_path(_):
-            rgb, depth, seg, dropped = jax.vmap(lambda *a: self._render_pairs_from(f, *a))(
+            rgb, depth, seg, dropped, _ = jax.vmap(lambda *a: self._render_pairs_from(f, world_caps, *a))(
                 rgba, vis, crot, c, r, overlap)
             return rgb, depth, seg, dropped, jnp.int32(1), {k: jnp.int32(-1) for k in shadow_keys}
 
         def batch_path(_):
-            return self._render_batch_lists(f, rgba, vis, crot, c, r, overlap, caps)
+            return self._render_batch_lists(f, rgba, vis, crot, c, r, overlap, world_caps, caps)
 
         rgb, depth, seg, dropped, path, shadow_totals = jax.lax.cond(fits, batch_path, per_world_path, None)
-        return rgb, depth, seg, dropped, {"path": path, **totals, **shadow_totals}
+        return rgb, depth, seg, dropped, {"path": path, "overflow": jnp.any(dropped > 0), **totals, **shadow_totals}
 
-    def _batch_fit(self, overlap, caps, prefix: str):
+    def _batch_fit(self, overlap, world_caps, caps, prefix: str):
         """Batch overlap [B, T, G] -> (items per culled type keyed ``prefix + type``, whether the batch
-        lists hold them all and every world fits its own ``pair_cap``)."""
+        lists (``caps``) hold them all and every world fits its own lists (``world_caps``))."""
         totals, fits = {}, jnp.bool_(True)
         for grp in self.groups:
             if not grp.culled:
@@ -670,11 +746,12 @@ class Renderer:
             k = prefix + G.TYPE_NAMES[grp.gtype]
             per_world = overlap[:, :, grp.gids].sum((1, 2), dtype=jnp.int32)              # [B]
             totals[k] = jnp.sum(per_world)
-            fits = fits & (totals[k] <= caps[k]) & (jnp.max(per_world) <= self.pair_cap[k])
+            fits = fits & (totals[k] <= caps[k]) & (jnp.max(per_world) <= world_caps[k])
         return totals, fits
 
-    def _render_batch_lists(self, f, rgba, vis, crot, c, r, overlap, caps):
-        """The batch-list branch of ``render_batch_debug`` (its inputs batched [B, ...], ``caps`` static)."""
+    def _render_batch_lists(self, f, rgba, vis, crot, c, r, overlap, world_caps, caps):
+        """The batch-list branch of ``render_batch_debug`` (its inputs batched [B, ...]; ``world_caps``
+        and ``caps``: the per-world and batch capacities, static)."""
         nb, ntiles = overlap.shape[:2]
         size = jnp.asarray(self.g_size)
         d = self._pixel_dirs(f)                                                          # [T, P, 3]
@@ -696,19 +773,19 @@ class Renderer:
         shadow_totals = {"shadow_" + G.TYPE_NAMES[grp.gtype]: jnp.int32(-1) for grp in self.groups if grp.culled}
         if self.shadows:
             sh, dropped, path, shadow_totals = self._shadowed_batch(p + 1e-4 * n, hit & (lam > 0), light, c, r, vis,
-                                                                    caps)
+                                                                    world_caps, caps)
             lam = lam * (1.0 - sh)
         rgb, depth, seg = jax.vmap(self._compose, in_axes=(0, 0, 0, 0, None, 0, 0))(hit, gi, t, n, d, lam, rgba)
         return rgb, depth, seg, dropped, path, shadow_totals
 
-    def _shadowed_batch(self, p, active, light, c, r, vis, caps):
+    def _shadowed_batch(self, p, active, light, c, r, vis, world_caps, caps):
         """Shadow rays of the batch-list branch: p [B,T,P,3], active [B,T,P], light [B,3] -> (1.0 where
         shadowed [B,T,P], dropped [B], path int32 (0 batch lists, 2 per-world lists), totals per
         ``shadow_<type>``). Falls back (``lax.cond``) to the per-world ``_shadowed_pairs`` like the primary rays."""
         nb, ntiles, npix = active.shape
         size = jnp.asarray(self.g_size)
-        overlap = jax.vmap(self._light_overlap)(p, active, light, c, vis)                  # [B, T, G]
-        totals, fits = self._batch_fit(overlap, caps, "shadow_")
+        overlap = jax.vmap(self._light_overlap)(p, active, light, c, r, vis)               # [B, T, G]
+        totals, fits = self._batch_fit(overlap, world_caps, caps, "shadow_")
         culled = [grp for grp in self.groups if grp.culled]
         names = list(totals)
 
@@ -725,8 +802,8 @@ class Renderer:
             return jnp.where(active, shadow > 0, False).astype(jnp.float32), jnp.zeros(nb, jnp.int32), jnp.int32(0)
 
         def per_world_lists(_):
-            sh, dropped = jax.vmap(lambda p_, a_, l_, c_, r_, v_, o_: self._shadowed_pairs(
-                p_, a_, l_, c_, r_, size, v_, o_))(p, active, light, c, r, vis, overlap)
+            sh, dropped, _ = jax.vmap(lambda p_, a_, l_, c_, r_, v_, o_: self._shadowed_pairs(
+                p_, a_, l_, c_, r_, size, v_, world_caps, o_))(p, active, light, c, r, vis, overlap)
             return sh, dropped, jnp.int32(2)
 
         sh, dropped, path = jax.lax.cond(fits, batch_lists, per_world_lists, None)
@@ -755,31 +832,50 @@ def _k_per_type(k_cull) -> Dict[str, int]:
     return {**DEFAULT_K_CULL, **{t: int(v) for t, v in k_cull.items()}}
 
 
-# Work items (tile, geom) per world for cull="pairs", at tile 8 (scaled by (8 / tile)**2), with
-# headroom over the most measured on the task scenes (primary: boxes 610 in the object-library
-# scene, cylinders 751 in PatternLock's grid; shadow rays: the arm's capsules 775 in RouteStick,
-# cylinders 793 in PatternLock). Shadow work is keyed ``shadow_<type>``.
-# Scenes with many geoms of a type need more: VideoUnmask's hard episodes (15 containers, 95 boxes)
-# need ~2,400 box items at tile 8, 25 per box; every scene gets at least PAIRS_PER_GEOM per geom
-# (tile 8; 32 leaves the object-library scene's 37 boxes at the default).
+# Work items (tile, geom) per world for cull="pairs" at 256x256, tile 8 (scaled by (8 / tile)**2),
+# per camera kind. Measured on the 16 task scenes (test episodes 38 and 0 at reset; the arm reaching:
+# the TCP at each object's grasp height and 5 / 15 cm above it, random joint poses with the hand
+# 0.12-0.4 m over the table, and 1,100-2,500 IK poses per scene with the TCP anywhere over the table,
+# x -0.35..0.2 m, z 0.02-0.4 m). Most items any task scene needed, tile 8 / 16:
+# * DEFAULT_PAIR_CAP, cameras fixed in the world (the front camera): boxes 1,276 / 497 (VideoUnmask,
+#   which gets PAIRS_PER_GEOM; 661 / 225 in the object library), the arm's capsules 936 / 260 with the
+#   TCP at x <= 0.15 m (every task object is at x <= 0.14 m) and 1,431 / 379 at x 0.15-0.2 m,
+#   cylinders 433 / 162 (PatternLock), shadow boxes 1,851 / 1,189 (VideoUnmask), shadow capsules
+#   732 / 320, shadow cylinders 488 / 247.
+# * MOVING_PAIR_CAP, cameras on a moving body (the wrist camera on the hand, fovy 90, looking down past
+#   the fingers at what the arm reaches for): near geoms fill its view. Boxes 4,309 / 1,107 (the hand
+#   low among ButtonUnmask's containers), capsules 1,029 / 283 (the stick tool), cylinders 2,096 / 618
+#   (PatternLock's targets), shadow boxes 2,302 / 1,243 (VideoUnmask), shadow capsules 2,968 / 799 (the
+#   arm right above what the camera sees, under the overhead light), shadow cylinders 627 / 299.
+# No task scene has culled spheres or ellipsoids. The capacities leave >= 1.2x headroom over those
+# (>= 1.45x for the front camera's capsules over the task workspace). Scenes with many geoms of a
+# type need more: VideoUnmask's hard episodes (15 containers, 95 boxes) need ~2,400 box items on the
+# front camera at tile 8, 25 per box; every scene gets at least PAIRS_PER_GEOM per geom (tile 8; 32
+# leaves the object-library scene's 37 boxes at the default). A list that still overflows drops its
+# last items and counts them (``render_debug`` / ``render_batch_debug``: dropped, info["overflow"];
+# the bench's JSON). Shadow work is keyed ``shadow_<type>``.
 PAIRS_PER_GEOM = 32
-DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1024, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
+DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1536, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
                     "shadow_box": 1536, "shadow_capsule": 1536, "shadow_cylinder": 1536, "shadow_sphere": 384,
                     "shadow_ellipsoid": 128}
+MOVING_PAIR_CAP = {"box": 6144, "capsule": 1536, "cylinder": 3072, "sphere": 256, "ellipsoid": 128,
+                   "shadow_box": 3072, "shadow_capsule": 4096, "shadow_cylinder": 1536, "shadow_sphere": 384,
+                   "shadow_ellipsoid": 128}
 
 
-def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None) -> Dict[str, int]:
+def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None,
+               base: Dict[str, int] = DEFAULT_PAIR_CAP) -> Dict[str, int]:
     """Per culled type (and ``shadow_<type>``) the work-item capacity of ``cull="pairs"``: the
-    defaults, raised to ``PAIRS_PER_GEOM`` items per geom of the type for scenes with many of them
-    (``counts``: culled geoms per type), both scaled to the tile size; one int for all, or a dict
-    overriding some."""
+    camera's defaults ``base`` (``DEFAULT_PAIR_CAP`` or ``MOVING_PAIR_CAP``), raised to
+    ``PAIRS_PER_GEOM`` items per geom of the type for scenes with many of them (``counts``: culled
+    geoms per type), both scaled to the tile size; ``cap``: one int for all, or a dict overriding some."""
     # a geom of s pixels overlaps ~(s / tile + 1)^2 tiles: the defaults (sized on large scene totals)
     # scale with the tile area, the per-geom allowance (small geoms, ~ one tile wide) with its side
     scale = (8.0 / tile) ** 2
     counts = counts or {}
     out = {t: max(16, int(np.ceil(v * scale)),
                   int(np.ceil(PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0) * 8.0 / tile)))
-           for t, v in DEFAULT_PAIR_CAP.items()}
+           for t, v in base.items()}
     out = _override(out, cap, "pair_cap", int)
     for t, v in out.items():
         if v <= 0:
@@ -807,8 +903,10 @@ def _override(base: Dict[str, Any], value, field: str, cast) -> Dict[str, Any]:
 # and 16, arm at home or reaching 0.12-0.4 m over the table, with ~20% headroom: boxes 0.44 (library),
 # capsules 0.49 (arm reaching; 0.02 at home), cylinders 0.18 (PatternLock), shadow boxes 0.62, shadow
 # capsules 0.65 (tile 16: 0.96, which falls back), shadow cylinders 0.32. No scene has culled spheres
-# or ellipsoids.
-DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.6, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
+# or ellipsoids. Those were measured with the earlier capacities (capsules 1,024) and bounding-sphere
+# shadow culling; the shadow fractions are lower now. The capsule fraction was 0.6 of 1,024: 0.4 of
+# 1,536 keeps the front camera's batch lists the same size.
+DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.4, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
                       "shadow_box": 0.75, "shadow_capsule": 0.8, "shadow_cylinder": 0.4, "shadow_sphere": 0.5,
                       "shadow_ellipsoid": 0.5}
 BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's info["path"]
@@ -822,6 +920,25 @@ def _batch_fracs(frac) -> Dict[str, float]:
         if not v > 0:
             raise ValueError(f"batch_frac[{k!r}]={v}: must be a positive fraction of pair_cap (at most 1 is useful)")
     return out
+
+
+def _swept_spheres(gtype, size, half):
+    """Per geom a segment and a radius whose swept sphere contains it (host, static): (local axis
+    index [G], segment half-length [G], radius [G]). Capsules and cylinders: their own axis and
+    radius; spheres and ellipsoids: a point (their largest radius); boxes (and planes): the longest
+    half-extent, radius the norm of the other two."""
+    axis = np.full(len(gtype), 2, np.int32)
+    seg = np.zeros(len(gtype), np.float32)
+    rad = np.zeros(len(gtype), np.float32)
+    for i, (t, s, hf) in enumerate(zip(gtype, size, half)):
+        if t in (G.CAPSULE, G.CYLINDER):
+            seg[i], rad[i] = s[1], s[0]
+        elif t in (G.SPHERE, G.ELLIPSOID):
+            rad[i] = np.max(hf)
+        else:
+            k = int(np.argmax(hf))
+            axis[i], seg[i], rad[i] = k, hf[k], np.linalg.norm(np.delete(hf, k))
+    return axis, seg, rad
 
 
 def _entity_samples(rend: Renderer, n: int):

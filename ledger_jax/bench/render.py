@@ -9,12 +9,17 @@ the same process): ``batch`` is ``Renderer.render_batch`` (work lists sized to t
 ``--backend cpu`` runs JAX on the CPU; ``mjx`` on the accelerator (errors if there is none).
 Prints a human summary per path, and with ``--json`` one JSON object as the last line: the first
 path's timing at top level (``path`` names it), the per-world one under ``per_world`` when both ran.
+Each path reports ``overflow`` (some world's work lists dropped items: geoms or shadows missing from
+its picture; also warned on stderr), ``overflow_tiles_max`` (the most dropped per world), the
+camera's per-world capacities ``pair_cap`` and the most items any world asked for (``items_max``,
+per-world path) or the batch's items (``batch_items``, batch path).
 """
 from __future__ import annotations
 
 import argparse
 import difflib
 import json
+import sys
 import time
 
 import numpy as np
@@ -123,6 +128,7 @@ def main(argv=None) -> int:
                          "--cull tiles has only per-world")
 
     import jax
+    import jax.numpy as jnp
     from envs.physics import enable_compilation_cache
     from envs.render import Renderer
     from envs.render.renderer import BATCH_PATHS
@@ -151,10 +157,10 @@ def main(argv=None) -> int:
 
     def per_world(p, q, c):
         def one(p, q, c):
-            rgb, _, seg, overflow = rend.render_debug(p, q, c, args.camera)
-            return rgb, seg, overflow
-        rgb, seg, overflow = jax.vmap(one)(p, q, c)
-        return rgb, seg, overflow, {}
+            rgb, _, seg, dropped, info = rend.render_debug(p, q, c, args.camera)
+            return rgb, seg, dropped, info
+        rgb, seg, dropped, info = jax.vmap(one)(p, q, c)
+        return rgb, seg, dropped, jax.tree.map(jnp.max, info)   # per key: the most any world asked for
 
     def batch(p, q, c):
         rgb, _, seg, dropped, info = rend.render_batch_debug(p, q, c, args.camera)
@@ -172,18 +178,29 @@ def main(argv=None) -> int:
             times.append(time.perf_counter() - t0)
         best = min(times)
         fps = args.worlds / best
+        dropped = int(np.max(np.asarray(out[2])))
+        # overflow: some world dropped work items (pairs; geoms or shadows missing from its picture)
+        # or overflowed a tile's candidates (tiles); overflow_tiles_max keeps its old name for both
         res = {"path": name, "first_call_s": round(compile_s, 3), "step_s_best": round(best, 6),
                "step_s_median": round(float(np.median(times)), 6), "frames_per_s": round(fps, 1),
                "pixels_per_s": round(fps * args.res * args.res, 1),
-               "overflow_tiles_max": int(np.max(np.asarray(out[2])))}
+               "overflow_tiles_max": dropped, "overflow": dropped > 0}
         info = jax.device_get(out[3])
+        culled = [k for k in info if k not in ("path", "overflow")]   # the scene's culled types, shadow_ keys
+        if args.cull == "pairs":
+            res["pair_cap"] = {k: rend.pair_caps(args.camera)[k] for k in culled}
         if name == "batch":
-            culled = [k for k in info if k != "path"]   # the scene's culled types and their shadow_ keys
-            caps = rend.batch_caps(args.worlds)
+            caps = rend.batch_caps(args.worlds, args.camera)
             res.update(batch_path_taken=BATCH_PATHS[int(info["path"])],
                        batch_frac={k: rend.batch_frac[k] for k in culled},
                        batch_cap={k: caps[k] for k in culled},
                        batch_items={k: int(info[k]) for k in culled})   # -1: not counted (per-world path)
+        elif args.cull == "pairs":
+            res["items_max"] = {k: int(info[k]) for k in culled}       # per world, over the batch
+        if dropped:
+            print(f"warning: render {name}: work lists dropped up to {dropped} items per world "
+                  f"(pair_cap {res.get('pair_cap')}, items {res.get('items_max', res.get('batch_items'))})",
+                  file=sys.stderr)
         print(f"render[{args.backend}:{getattr(device, 'device_kind', device.platform)}] {name} {args.scene}/"
               f"{args.camera} {args.worlds} worlds {args.res}x{args.res}: {fps:,.0f} frames/s, "
               f"{fps * args.res ** 2 / 1e9:.3f} Gpx/s (first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)"

@@ -6,6 +6,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import cv2
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -327,70 +328,35 @@ def _task_worlds(name, indices):
     return (scene, *_poses(scene, states))
 
 
-def test_pair_capacity_holds_the_busiest_task_scene():
-    """VideoUnmask's hard episodes put 15 containers (95 boxes) on the table: the pair work lists are
-    sized per scene (``PAIRS_PER_GEOM``), so nothing is dropped; the old fixed default dropped
-    ~1,100 items there (whole container walls missing from the picture)."""
-    from envs.render.renderer import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
-    scene, xpos, xquat, rgba = _task_worlds("VideoUnmask", [38])   # hard, 15 containers
-    rend = Renderer(scene, 256, 256)
-    nbox = sum(len(g.gids) for g in rend.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box")
-    caps = rend.pair_caps("front")
-    assert caps["box"] == max(DEFAULT_PAIR_CAP["box"], PAIRS_PER_GEOM * nbox) > DEFAULT_PAIR_CAP["box"]
-    assert int(jax.jit(lambda p, q, c: rend.render_debug(p, q, c, "front")[3])(xpos[0], xquat[0], rgba[0])) == 0
-
-
-def _reach(scene, state, targets):
-    """``state`` (qpos, mocap_pos, mocap_quat, rgba) with the arm moved by the controller's IK so the
-    TCP is at each of ``targets`` [B,3] (gripper pointing down, fingers along world x) -> B states."""
-    import jax.numpy as jnp
+def _reach(scene, state, targets, iters=100):
+    """``state`` (qpos, mocap_pos, mocap_quat, rgba) with the arm moved so the TCP is at each of
+    ``targets`` [n,3], the gripper pointing down with the fingers along world x (damped least squares
+    on C MuJoCo's TCP-site Jacobian, host: no JAX program to compile) -> n states."""
     from envs import controller
-    down = controller.quat_from_rpy(jnp.array([np.pi, 0.0, np.pi / 2]))
-    q7 = np.asarray(jax.jit(jax.vmap(lambda t: controller.ik(scene, scene.home_q, t, down, iters=60)))(targets))
-    tcp = np.asarray(jax.vmap(lambda q: controller.arm_fk(scene, q)[0])(q7))
-    assert np.abs(tcp - targets).max() < 0.005, tcp - targets
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    down = np.zeros(9)
+    mujoco.mju_quat2Mat(down, np.asarray(controller.quat_from_rpy(np.array([np.pi, 0.0, np.pi / 2])), np.float64))
+    down = down.reshape(3, 3)
+    adr, dof, site = scene.arm_qpos_adr, scene.arm_dof_adr, scene.tcp_site
+    jp, jr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
     states = []
-    for q in q7:
-        qpos = state[0].copy()
-        qpos[scene.arm_qpos_adr] = q
-        states.append((qpos, *state[1:]))
+    for target in np.asarray(targets, np.float64):
+        d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = state[:3]
+        for _ in range(iters):
+            mujoco.mj_kinematics(m, d)
+            mujoco.mj_comPos(m, d)
+            rot = d.site_xmat[site].reshape(3, 3)
+            err = np.concatenate([target - d.site_xpos[site], 0.5 * np.cross(rot.T, down.T).sum(0)])
+            mujoco.mj_jacSite(m, d, jp, jr, site)
+            jac = np.concatenate([jp[:, dof], jr[:, dof]])
+            dq = jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(6), err)
+            d.qpos[adr] = np.clip(d.qpos[adr] + dq, scene.arm_range[:, 0], scene.arm_range[:, 1])
+        mujoco.mj_kinematics(m, d)
+        assert np.abs(d.site_xpos[site] - target).max() < 1e-3, (target, d.site_xpos[site])
+        assert np.abs(d.site_xmat[site].reshape(3, 3) - down).max() < 1e-3
+        states.append((d.qpos.copy(), *state[1:]))
     return states
-
-
-def test_wrist_and_front_lists_hold_the_arm_reaching():
-    """ButtonUnmaskSwap's hard episode 38 with the hand at a cube between the containers (open
-    gripper around it) and reaching towards the front camera. With one capacity for every camera
-    and bounding-sphere shadow culling, the lists dropped items silently there: the wrist camera's
-    3,738 at tile 8 (896 pixels of the containers' walls beside the cube missing, the arm's shadow
-    on 22,257), the front camera's 280 at tile 8 and 88 at tile 16 (2,462 pixels of the arm
-    missing). Now no list overflows (front camera at tile 8 and 16, wrist camera at tile 8; the
-    measured items scale alike to tile 16) and the pictures equal those of lists that hold every
-    item."""
-    from envs.render.renderer import DEFAULT_PAIR_CAP
-    scene, (state,) = _episode_states("ButtonUnmaskSwap", [38])
-    xpos = _poses(scene, [state])[0][0]
-    cube = next(i for i in range(scene.nobj) if scene.obj_kind[i] == "cube"
-                and np.abs(xpos[scene.obj_body[i], :2]).max() < 0.5)                     # on the table
-    targets = np.array([xpos[scene.obj_body[cube]], [0.165, 0.0, 0.12]], np.float32)
-    xpos, xquat, rgba = _poses(scene, _reach(scene, state, targets))
-    ref = Renderer(scene, 256, 256, pair_cap=16384)                                        # holds every item
-    for cam, tiles in (("front", (8, 16)), ("wrist", (8,))):
-        r0, d0, s0, o0, _ = jax.device_get(_jitted(ref, cam)[0](xpos, xquat, rgba))
-        assert not o0.any()
-        for tile in tiles:
-            rend = Renderer(scene, 256, 256, tile=tile)
-            assert rend.camera_moves(cam) == (cam == "wrist")
-            rgb, depth, seg, dropped, info = jax.device_get(_jitted(rend, cam)[0](xpos, xquat, rgba))
-            caps = rend.pair_caps(cam)
-            assert not dropped.any() and not info.pop("overflow").any(), (cam, tile, dropped)
-            assert all((v <= caps[k]).all() for k, v in info.items()), (cam, tile, info, caps)
-            np.testing.assert_array_equal(seg, s0)
-            np.testing.assert_array_equal(rgb, r0)
-            np.testing.assert_array_equal(depth, d0)
-            if tile == 8 and cam == "wrist":      # at the cube: more boxes than the front camera's list holds
-                assert info["box"][0] > rend.pair_caps("front")["box"] == DEFAULT_PAIR_CAP["box"]
-            if tile == 8 and cam == "front":      # reaching towards it: more capsules than the old 1,024
-                assert info["capsule"][1] > 1024
 
 
 @functools.lru_cache(maxsize=None)
@@ -399,6 +365,83 @@ def _jitted(rend, cam):
     renderer, camera and batch shape however often a test calls them."""
     return (jax.jit(jax.vmap(lambda p, q, c: rend.render_debug(p, q, c, cam))),
             jax.jit(lambda p, q, c: rend.render_batch_debug(p, q, c, cam)))
+
+
+@pytest.fixture(scope="module")
+def video_unmask():
+    """VideoUnmask's hard test episode 38 (15 containers, 95 boxes on the table; at reset the three
+    cubes lie under raised containers) at reset and with the arm reaching: the TCP 5 cm above the
+    first container, at the first cube (inside its container) and towards the front camera (x 0.19 m,
+    12 cm up: about as far as the gripper reaches pointing down). -> (scene, Renderer at the
+    defaults, xpos [4,nbody,3], xquat [4,nbody,4], rgba [4,ngeom,4], world labels)."""
+    scene, (state,) = _episode_states("VideoUnmask", [38])
+    obj = _poses(scene, [state])[0][0][scene.obj_body]
+    on_table = np.abs(obj[:, :2]).max(-1) < 0.5
+    container, cube = (next(i for i in range(scene.nobj) if on_table[i] and scene.obj_kind[i] == k)
+                       for k in ("container", "cube"))
+    targets = [obj[container] + [0.0, 0.0, 0.05], obj[cube], [0.19, 0.0, 0.12]]
+    labels = ("reset", "above a container", "at a cube", "towards the front camera")
+    return (scene, Renderer(scene, 256, 256), *_poses(scene, [state] + _reach(scene, state, targets)), labels)
+
+
+def test_pair_capacity_holds_the_busiest_task_scene(video_unmask):
+    """VideoUnmask's hard episodes put 15 containers (95 boxes) on the table: the pair work lists are
+    sized per scene (``PAIRS_PER_GEOM``), so nothing is dropped (front camera, at reset and with the
+    arm reaching); the old fixed default dropped ~1,100 items there (whole container walls missing
+    from the picture)."""
+    from envs.render.renderer import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
+    scene, rend, xpos, xquat, rgba, _ = video_unmask
+    nbox = sum(len(g.gids) for g in rend.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box")
+    caps = rend.pair_caps("front")
+    assert caps["box"] == max(DEFAULT_PAIR_CAP["box"], PAIRS_PER_GEOM * nbox) > DEFAULT_PAIR_CAP["box"]
+    assert not jax.device_get(_jitted(rend, "front")[0](xpos, xquat, rgba))[3].any()
+
+
+class _Unculled(Renderer):
+    """``cull="pairs"`` without culling: every (tile, visible geom) pair is a primary and a shadow work
+    item (give it ``pair_cap`` >= tiles x geoms of a type): brute force through the same kernels."""
+
+    def _frame_setup(self, xpos, xquat, geom_rgba, camera):
+        *head, overlap, near_z = super()._frame_setup(xpos, xquat, geom_rgba, camera)
+        return (*head, jnp.broadcast_to(head[2][None], overlap.shape), near_z)     # head[2]: visible [G]
+
+    def _light_overlap(self, p, active, light, c, r, vis):
+        return jnp.broadcast_to(vis[None], (p.shape[0], vis.shape[0]))
+
+
+def test_wrist_camera_lists_hold_the_arm_reaching(video_unmask):
+    """The wrist camera rides on the hand, so what the arm reaches for (container walls) and the arm's
+    own shadow fill its view. With one capacity for every camera and the old culling (bounding
+    rectangle on screen, bounding sphere across the light; f887af6) the wrist camera's lists dropped
+    3,175, 4,511 and 666 items in the three reaching worlds here (~17,000 pixels of shadow missing
+    above the container and at the cube) and the front camera's 612 with the arm reaching towards it
+    (5,341 pixels of the arm missing; still 60 with a 1,536-item capsule list). Now nothing is
+    dropped on either camera, and the pictures equal brute force (``_Unculled``: no culling, nothing
+    dropped), which also checks that the swept-sphere and light-extent culling lose no hit."""
+    scene, rend, xpos, xquat, rgba, labels = video_unmask
+    ntiles = len(rend._tile_rect)
+    brute = _Unculled(scene, 256, 256, pair_cap={
+        pre + G.TYPE_NAMES[g.gtype]: ntiles * len(g.gids) for g in rend.groups if g.culled for pre in ("", "shadow_")})
+    info = {}
+    for cam in ("wrist", "front"):
+        rgb, depth, seg, dropped, *more = jax.device_get(_jitted(rend, cam)[0](xpos, xquat, rgba))
+        assert not dropped.any(), (cam, dict(zip(labels, dropped.tolist())))
+        one = jax.jit(lambda p, q, c, cam=cam: brute.render_debug(p, q, c, cam))
+        for b in range(len(labels)):           # one world at a time: the unculled lists are large
+            r0, d0, s0, o0, _ = jax.device_get(one(xpos[b], xquat[b], rgba[b]))
+            assert int(o0) == 0
+            np.testing.assert_array_equal(seg[b], s0, err_msg=f"{cam}, {labels[b]}")
+            np.testing.assert_array_equal(rgb[b], r0, err_msg=f"{cam}, {labels[b]}")
+            np.testing.assert_array_equal(depth[b], d0, err_msg=f"{cam}, {labels[b]}")
+        info[cam] = more[0]
+        assert not info[cam].pop("overflow").any()
+        caps = rend.pair_caps(cam)
+        assert all(v.max() <= caps[k] for k, v in info[cam].items()), (cam, info[cam], caps)
+    assert rend.camera_moves("wrist") and not rend.camera_moves("front")
+    # why the wrist camera has its own capacities (MOVING_PAIR_CAP): it needs more than the front's
+    assert info["wrist"]["shadow_capsule"].max() > rend.pair_caps("front")["shadow_capsule"], info["wrist"]
+    # and why the front camera's capsule list grew from 1,024 to 2,048: the arm reaching towards it
+    assert info["front"]["capsule"][3] > 1536, info["front"]
 
 
 def _batch_vs_vmap(rend, xpos, xquat, rgba, cam="front", ref=None):

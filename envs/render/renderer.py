@@ -20,10 +20,11 @@ Design (why it is fast and memory-bounded):
   The older scheme (``cull="tiles"``) is described next.
 - Tile culling: the image is cut into ``tile x tile`` pixel tiles. Per world, each geom's
   screen-space bounding rectangle (its local bounding box clipped to the near plane, projected)
-  is tested against every tile; each tile keeps its ``k_cull[type]`` nearest overlapping geoms of
-  each type (``lax.top_k``). Pixels then test only their tile's candidates. Large geoms (planes, the table:
-  bounding radius > ``dense_radius``) are tested at every pixel. Shadow rays are culled the
-  same way in light space, per tile, from the bounds of the tile's hit points.
+  and swept-sphere image are tested against every tile (the same test as ``cull="pairs"``); each
+  tile keeps its ``k_cull[type]`` nearest overlapping geoms of each type (``lax.top_k``). Pixels
+  then test only their tile's candidates. Large geoms (planes, the table: bounding radius >
+  ``dense_radius``) are tested at every pixel. Shadow rays are culled the same way in light space,
+  per tile, from the bounds of the tile's hit points (``_light_overlap``).
 - Tiles are processed in chunks with ``lax.map(batch_size=tile_chunk)``, so live memory is
   ``tile_chunk * tile**2 * k`` per world, never ``pixels * geoms``.
 If more than ``k_cull[type]`` geoms of one type overlap a tile, the farthest are dropped
@@ -152,8 +153,7 @@ class Renderer:
         self.groups = tuple(groups_)
         self._culled_counts = {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled}
         self._pair_cap_arg = pair_cap
-        for base in (DEFAULT_PAIR_CAP, MOVING_PAIR_CAP):   # checks the overrides now, camera or not
-            _pair_caps(pair_cap, self.tile, self._culled_counts, base)
+        _pair_caps(pair_cap, self.tile, self._culled_counts)   # checks the overrides now, cameras or not
         self.batch_frac = _batch_fracs(batch_frac)
 
         self.cameras: Dict[str, Camera] = {}
@@ -486,8 +486,9 @@ class Renderer:
         lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
         gc = c @ basis                                                    # [G,3]
-        ext = G.half_extent_along(self.g_type, self.g_size, self.g_half,
-                                  jnp.einsum("ik,gij->gkj", basis, r))    # [G,3]: across (u, v), along light
+        # [G,3]: across (u, v) and along the light; + 10 um for rounding (p @ basis here, the ray hit in
+        # the geom's frame in _item_blocked)
+        ext = G.half_extent_along(self.g_type, self.g_size, self.g_half, jnp.einsum("ik,gij->gkj", basis, r)) + 1e-5
         top, bot = gc + ext, gc - ext
         return ((top[None, :, 0] >= lo[:, None, 0]) & (bot[None, :, 0] <= hi[:, None, 0])
                 & (top[None, :, 1] >= lo[:, None, 1]) & (bot[None, :, 1] <= hi[:, None, 1])
@@ -685,7 +686,7 @@ class Renderer:
 
         Runs on device, in one jitted program. The (world, tile, geom) overlaps of each culled type
         are compacted over the whole batch into one work list of static capacity
-        ``batch_caps(B)[type]`` (a fraction ``batch_frac`` of B per-world lists); each item gathers
+        ``batch_caps(B, camera)[type]`` (a fraction ``batch_frac`` of B per-world lists); each item gathers
         its world's geom pose and intersects its tile's pixels (camera-frame directions are shared by
         all worlds); a scatter-min into keys [B, T, P] keeps the nearest hit. Shadow rays likewise,
         once the primary hits are known. The batch lists are used only if they hold every item and
@@ -832,30 +833,30 @@ def _k_per_type(k_cull) -> Dict[str, int]:
     return {**DEFAULT_K_CULL, **{t: int(v) for t, v in k_cull.items()}}
 
 
-# Work items (tile, geom) per world for cull="pairs" at 256x256, tile 8 (scaled by (8 / tile)**2),
-# per camera kind. Measured on the 16 task scenes (test episodes 38 and 0 at reset; the arm reaching:
-# the TCP at each object's grasp height and 5 / 15 cm above it, random joint poses with the hand
-# 0.12-0.4 m over the table, and 1,100-2,500 IK poses per scene with the TCP anywhere over the table,
-# x -0.35..0.2 m, z 0.02-0.4 m). Most items any task scene needed, tile 8 / 16:
-# * DEFAULT_PAIR_CAP, cameras fixed in the world (the front camera): boxes 1,276 / 497 (VideoUnmask,
-#   which gets PAIRS_PER_GEOM; 661 / 225 in the object library), the arm's capsules 936 / 260 with the
-#   TCP at x <= 0.15 m (every task object is at x <= 0.14 m) and 1,431 / 379 at x 0.15-0.2 m,
-#   cylinders 433 / 162 (PatternLock), shadow boxes 1,851 / 1,189 (VideoUnmask), shadow capsules
-#   732 / 320, shadow cylinders 488 / 247.
-# * MOVING_PAIR_CAP, cameras on a moving body (the wrist camera on the hand, fovy 90, looking down past
-#   the fingers at what the arm reaches for): near geoms fill its view. Boxes 4,309 / 1,107 (the hand
-#   low among ButtonUnmask's containers), capsules 1,029 / 283 (the stick tool), cylinders 2,096 / 618
-#   (PatternLock's targets), shadow boxes 2,302 / 1,243 (VideoUnmask), shadow capsules 2,968 / 799 (the
-#   arm right above what the camera sees, under the overhead light), shadow cylinders 627 / 299.
-# No task scene has culled spheres or ellipsoids. The capacities leave >= 1.2x headroom over those
-# (>= 1.45x for the front camera's capsules over the task workspace). Scenes with many geoms of a
-# type need more: VideoUnmask's hard episodes (15 containers, 95 boxes) need ~2,400 box items on the
-# front camera at tile 8, 25 per box; every scene gets at least PAIRS_PER_GEOM per geom (tile 8; 32
-# leaves the object-library scene's 37 boxes at the default). A list that still overflows drops its
-# last items and counts them (``render_debug`` / ``render_batch_debug``: dropped, info["overflow"];
-# the bench's JSON). Shadow work is keyed ``shadow_<type>``.
+# Work items (tile, geom) per world for cull="pairs" at tile 8 (scaled by (8 / tile)**2; sized at
+# 256x256), per camera kind. Shadow work is keyed ``shadow_<type>``. Measured (CPU) on the 16 task
+# scenes at 256x256, test episodes 38 and 0, at reset and with the arm reaching (gripper pointing
+# down): the TCP at each on-table object's origin and 5 / 15 cm above it, and towards the front camera
+# at x 0.165 m and 0.2 m (reached to within 1 cm), 12 cm up; 840 worlds. Most items any world needed,
+# tile 8 / 16:
+# * DEFAULT_PAIR_CAP, cameras fixed in the world (the front camera): boxes 1,214 / 481 (VideoUnmask,
+#   whose 95 boxes get PAIRS_PER_GEOM), the arm's capsules 1,603 / 440 (reaching towards the camera,
+#   x ~0.19 m; 1,300 at x 0.165 m: hence 2,048, not 1,024), cylinders 417 / 158 (PatternLock), shadow
+#   boxes 1,667 / 1,030 (VideoUnmask), shadow capsules 719 / 300, shadow cylinders 451 / 275.
+# * MOVING_PAIR_CAP, cameras on a moving body (the wrist camera on the hand, looking down past the
+#   fingers at what the arm reaches for): near geoms fill its view. Boxes 2,504 / 796 (VideoUnmask's
+#   containers), capsules 660 / 187 (RouteStick's stick), cylinders 1,294 / 417 (PatternLock), shadow
+#   boxes 1,835 / 980 (VideoUnmask), shadow capsules 2,528 / 665 (the arm between the light and what
+#   the camera sees), shadow cylinders 650 / 292. Its capacities also cover the larger counts an
+#   earlier, wider sample reported (random and IK poses all over the table, tile 8: boxes 4,309,
+#   cylinders 2,096, shadow boxes 2,302, shadow capsules 2,968; not re-run).
+# No task scene has culled spheres or ellipsoids. Every scene gets at least PAIRS_PER_GEOM items per
+# geom of a type (tile 8; scaled by 8 / tile): VideoUnmask's hard episodes (15 containers, 95 boxes)
+# get 3,040 box items on the front camera; 32 leaves the object-library scene's 37 boxes at the
+# default. A list that still overflows drops its last items and counts them (``render_debug`` /
+# ``render_batch_debug``: dropped, info["overflow"]; the bench's JSON).
 PAIRS_PER_GEOM = 32
-DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 1536, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
+DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 2048, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
                     "shadow_box": 1536, "shadow_capsule": 1536, "shadow_cylinder": 1536, "shadow_sphere": 384,
                     "shadow_ellipsoid": 128}
 MOVING_PAIR_CAP = {"box": 6144, "capsule": 1536, "cylinder": 3072, "sphere": 256, "ellipsoid": 128,
@@ -903,10 +904,12 @@ def _override(base: Dict[str, Any], value, field: str, cast) -> Dict[str, Any]:
 # and 16, arm at home or reaching 0.12-0.4 m over the table, with ~20% headroom: boxes 0.44 (library),
 # capsules 0.49 (arm reaching; 0.02 at home), cylinders 0.18 (PatternLock), shadow boxes 0.62, shadow
 # capsules 0.65 (tile 16: 0.96, which falls back), shadow cylinders 0.32. No scene has culled spheres
-# or ellipsoids. Those were measured with the earlier capacities (capsules 1,024) and bounding-sphere
-# shadow culling; the shadow fractions are lower now. The capsule fraction was 0.6 of 1,024: 0.4 of
-# 1,536 keeps the front camera's batch lists the same size.
-DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.4, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
+# or ellipsoids. Those were measured with the earlier capacities (capsules 1,024) and culling (the
+# screen rectangle alone, bounding spheres across the light), which kept a superset of today's items
+# (but for the 10 um rounding margin), so no more items are needed now. The capsule fraction was 0.6
+# of 1,024: 0.3 of 2,048 keeps the front camera's batch lists the same size. Cameras on a moving body
+# take the same fractions of their larger capacities (not measured there; the fallback covers it).
+DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.3, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
                       "shadow_box": 0.75, "shadow_capsule": 0.8, "shadow_cylinder": 0.4, "shadow_sphere": 0.5,
                       "shadow_ellipsoid": 0.5}
 BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's info["path"]

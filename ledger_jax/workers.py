@@ -112,13 +112,12 @@ def part_index(task: str, registry: Mapping[str, Any]) -> int:
     return list(registry).index(task)
 
 
-def task_cost(spec: Any, pending: int, task: Optional[str] = None) -> float:
+def task_cost(spec: Any, pending: int, task: str) -> float:
     """Estimated seconds of a task's child: pending episodes x its measured seconds per episode
     (``MEASURED_S_PER_EPISODE``), or for a task not measured x (demonstration steps +
     ``ROLLOUT_STEPS``) x ``S_PER_STATIC_STEP``. Only the order matters (longest first)."""
-    name = task if task is not None else getattr(spec, "name", None)
-    if name in MEASURED_S_PER_EPISODE:
-        return pending * MEASURED_S_PER_EPISODE[name]
+    if task in MEASURED_S_PER_EPISODE:
+        return pending * MEASURED_S_PER_EPISODE[task]
     return pending * (int(getattr(spec, "demo_steps", 0)) + ROLLOUT_STEPS) * S_PER_STATIC_STEP
 
 

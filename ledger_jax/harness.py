@@ -322,8 +322,10 @@ class TaskRunner:
                     continue
                 t_chunk = time.time()
                 self._before_chunk(host)
+                c0, t1 = tm.compile_s, time.time()
                 self.slots, rec = self._jit_chunk(self.slots)
-                tm.chunk(int(runnable.sum()), self.K)
+                jax.block_until_ready(rec)      # the loop reads rec next anyway; this times the device
+                tm.chunk(int(runnable.sum()), self.K, time.time() - t1 - (tm.compile_s - c0))
                 self._collect_demo(host, rec)
                 if self.record_video:
                     self._collect_video(host, rec["video"])
@@ -694,7 +696,9 @@ class RunTiming:
     ``compile_s``: JAX tracing, lowering and XLA compilation (or persistent-cache loads) seen by
     ``jax.monitoring`` while the run was active; ``steady_s`` = wall - compile. ``chunks``: device
     chunks launched; ``slot_steps``: control steps of slots that were runnable when their chunk
-    started (the rest of the batch was waiting for a plan, finished or empty)."""
+    started (the rest of the batch was waiting for a plan, finished or empty). ``device_s``: time
+    from launching each chunk until its outputs were ready, compile time taken out (the device's
+    share of the steady state); ``host_s`` = steady - device (planner, refills, bookkeeping)."""
     _lock = threading.Lock()
     _active: List["RunTiming"] = []
     _registered = False
@@ -702,6 +706,7 @@ class RunTiming:
     def __init__(self, batch: int):
         self.batch, self.t0 = batch, time.time()
         self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
+        self.device_s = 0.0
         with RunTiming._lock:
             if not RunTiming._registered:
                 jax.monitoring.register_event_duration_secs_listener(RunTiming._listen)
@@ -714,7 +719,10 @@ class RunTiming:
             for t in list(RunTiming._active):
                 t.compile_s += duration
 
-    def chunk(self, runnable: int, K: int) -> None:
+    def chunk(self, runnable: int, K: int, waited_s: float = 0.0) -> None:
+        """One chunk launched with ``runnable`` slots of K steps; ``waited_s``: launch to outputs
+        ready, compile time included (``device_time`` takes it out)."""
+        self.device_s += max(0.0, waited_s)
         self.chunks += 1
         self.control_steps += K
         self.slot_steps += runnable * K
@@ -731,7 +739,9 @@ class RunTiming:
                "steady_s": round(steady, 3), "chunks": self.chunks, "control_steps": self.control_steps,
                "slot_steps": self.slot_steps,
                "ms_per_control_step": round(1e3 * steady / max(self.control_steps, 1), 3),
-               "slot_steps_per_s": round(self.slot_steps / steady, 1)}
+               "slot_steps_per_s": round(self.slot_steps / steady, 1),
+               "device_s": round(min(self.device_s, steady), 3),
+               "host_s": round(max(steady - self.device_s, 0.0), 3)}
         peak = device_peak_bytes()
         if peak is not None:     # accelerators only: how close this batch came to the memory limit
             out["device_peak_bytes"], out["device_bytes_limit"] = peak
@@ -810,9 +820,12 @@ def runner_class(policy_name: str):
     return TaskRunner
 
 
-def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None) -> Dict[str, Any]:
+def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None,
+             timings: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
     """# host: run the (seed, index) episodes of ``queue`` for one task; returns its timing
     (``RunTiming.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
+    ``timings``: also stored there under the task's name, even when the run is interrupted
+    (then with ``"interrupted": True``), so a stopped sweep still reports where its time went.
 
     Runners (and so their compiled chunks) are cached per task, backend, batch, chunk length,
     split and decision loop, so further seeds or a resumed sweep in the same process reuse them."""
@@ -836,9 +849,15 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     def counted(rec):
         finished[0] += 1
         on_done(rec)
+    done = False
     try:
         runner.run(queue, counted, should_stop)
+        done = True
     finally:
         timing = runner.timing.as_dict() if runner.timing is not None else {}
         timing["episodes"] = finished[0]
+        if not done:
+            timing["interrupted"] = True
+        if timings is not None:
+            timings[task.name] = timing
     return timing

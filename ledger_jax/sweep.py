@@ -227,6 +227,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         meta["finished" if final else "updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
         meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev,
                                          sum(v.get("compile_s", 0.0) for v in timing.values()))
+        meta["throughput"]["device_s"] = round(sum(v.get("device_s", 0.0) for v in timing.values()), 3)
         if cluster.multi:    # derived files come from the merge; each host keeps its own metadata
             R.atomic_write(cluster.meta_path(cfg.out), json.dumps(meta, indent=2, default=R._json_default))
             return R.aggregate(records, suites, meta)
@@ -240,8 +241,8 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         for t in task_names:
             if not pending[t]:
                 continue
-            timing[t] = H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done,
-                                   should_stop=_check_stop)
+            H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done,
+                       should_stop=_check_stop, timings=timing)
             flush()
             _check_stop()
     except KeyboardInterrupt:
@@ -297,7 +298,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     tp = res.get("metadata", {}).get("throughput") or {}
     if tp.get("episodes"):
         print(f"this run: {tp['episodes']} episodes in {tp['wall_s']:.1f} s ({tp['compile_s']:.1f} s compiling): "
-              f"{tp['episodes_per_hour']:.0f} episodes/hour, {tp['episodes_per_hour_steady']:.0f} without compile")
+              f"{tp['episodes_per_hour']:.0f} episodes/hour, {tp['episodes_per_hour_steady']:.0f} without compile; "
+              f"{tp.get('device_s', 0.0):.1f} s waiting for the device")
     return 0
 
 

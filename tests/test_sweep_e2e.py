@@ -47,6 +47,10 @@ def test_outputs_are_consistent(first_run):
     assert t["success_rate"] == pytest.approx(sum(r["status"] == "success" for r in recs) / 3)
     assert on_disk["suites"]["Permanence"] == pytest.approx(t["success_rate"])
     assert on_disk["metadata"]["config"]["planner"] == "ledger"
+    tm = on_disk["metadata"]["timing"][TASK]           # where the wall time went
+    assert tm["episodes"] == 3 and tm["chunks"] > 0 and "interrupted" not in tm
+    assert tm["device_s"] > 0 and tm["host_s"] >= 0
+    assert tm["device_s"] + tm["host_s"] == pytest.approx(tm["steady_s"], abs=0.01)
     for r in recs:
         assert r["demo_steps"] > 0                      # the demonstration was played first
         assert r["decisions"], "every episode starts with a decision"
@@ -114,6 +118,8 @@ def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):
     assert 1 <= len(recs) < 4
     res = json.load(open(out / "results.json"))            # whole, parseable, and matches the log
     assert res["tasks"][TASK]["episodes"] == len(recs)
+    tm = res["metadata"]["timing"][TASK]                   # the stopped task's timing is kept too
+    assert tm["interrupted"] is True and tm["episodes"] == len(recs) and tm["chunks"] > 0
     # Resume finishes the rest without redoing what was kept.
     kept = {(r["seed"], r["index"]) for r in recs}
     sweep.run(_cfg(out, episodes=4, batch=1, resume=True), progress=False)

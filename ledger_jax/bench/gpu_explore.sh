@@ -5,6 +5,7 @@
 #   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
 #   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA, PAPER_ARGS)
 #   repro (session 6: the same episodes twice, plain and with deterministic XLA ops; REPRO_TASKS)
+#   batchfit (session 7: batches above 1024, each stopped after BATCH_S s; BATCHES)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -70,6 +71,19 @@ grp_batch() {    # episodes/hour at large batches (one task, continuous batching
     --no-progress --out "$OUT/batch_1024"
   run batch_4096 420 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 4096 --batch 4096 --backend mjx \
     --no-progress --out "$OUT/batch_4096"
+}
+grp_batchfit() { # the largest batch that fits (session 7): one task, BATCHES (default 4096 8192), each
+  # stopped by SIGTERM after BATCH_S s (default 170; the sweep stops at a chunk boundary and keeps its
+  # files); results.json's metadata.timing has peak device bytes, device vs host seconds, slot steps/s
+  for b in ${BATCHES:-4096 8192}; do
+    run "batch_$b" "${BATCH_S:-170}" python3 -m ledger_jax.sweep --tasks PickXtimes --episodes $(( 2 * b )) --batch "$b" \
+      --backend mjx --no-progress --out "$OUT/batch_$b"
+    python3 - "$OUT/batch_$b/results.json" <<'PY' 2>&1 | tee -a "$OUT/summary.txt"
+import json, sys
+m = json.load(open(sys.argv[1]))["metadata"]
+print(json.dumps({"batch_timing": m.get("timing"), "throughput": m.get("throughput")}))
+PY
+  done
 }
 grp_mps() {      # workers sharing one GPU: time-sliced (run 4) vs CUDA MPS (kernels of the
   # processes run concurrently). MPS is a user-space daemon; it is stopped again at the end.
@@ -177,7 +191,7 @@ grp_render3() {  # render_batch vs vmap(render) in the same process (bench defau
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

@@ -315,6 +315,11 @@ class TaskRunner:
                     qi = self._fill(host, queue, qi, finished)
                     continue
                 started = self._request_decisions(host, aplanner, st)
+                if started and getattr(self.planner, "answers_at_once", False):
+                    # A local planner's plans are ready within milliseconds: apply them now, so the
+                    # episodes that just reached a boundary step in this chunk instead of the next.
+                    self._wait_all(host)
+                    continue
                 runnable = st[0] & ~st[1] & (st[2] == TB.RUNNING)
                 if not runnable.any():
                     if not started:
@@ -322,6 +327,8 @@ class TaskRunner:
                     continue
                 t_chunk = time.time()
                 self._before_chunk(host)
+                tm.plan_wait_slot_steps += self.K * sum(
+                    1 for i in range(B) if host[i] is not None and host[i].pending is not None)
                 c0, t1 = tm.compile_s, time.time()
                 self.slots, rec = self._jit_chunk(self.slots)
                 jax.block_until_ready(rec)      # the loop reads rec next anyway; this times the device
@@ -585,6 +592,11 @@ class TaskRunner:
                 return c.step.objs[0] if c.step.objs else None
         return None
 
+    def _wait_all(self, host, timeout: float = 60.0):
+        futs = [h.pending for h in host if h is not None and h.pending is not None]
+        if futs:
+            concurrent.futures.wait(futs, timeout=timeout)
+
     def _wait_any(self, host):
         futs = [h.pending for h in host if h is not None and h.pending is not None]
         if futs:
@@ -698,7 +710,9 @@ class RunTiming:
     chunks launched; ``slot_steps``: control steps of slots that were runnable when their chunk
     started (the rest of the batch was waiting for a plan, finished or empty). ``device_s``: time
     from launching each chunk until its outputs were ready, compile time taken out (the device's
-    share of the steady state); ``host_s`` = steady - device (planner, refills, bookkeeping)."""
+    share of the steady state); ``host_s`` = steady - device (planner, refills, bookkeeping).
+    ``plan_wait_slot_steps``: control steps that episodes sat out, frozen, because their plan had
+    not arrived when a chunk started (0 with a local planner: ``Planner.answers_at_once``)."""
     _lock = threading.Lock()
     _active: List["RunTiming"] = []
     _registered = False
@@ -706,7 +720,7 @@ class RunTiming:
     def __init__(self, batch: int):
         self.batch, self.t0 = batch, time.time()
         self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
-        self.device_s = 0.0
+        self.device_s, self.plan_wait_slot_steps = 0.0, 0
         with RunTiming._lock:
             if not RunTiming._registered:
                 jax.monitoring.register_event_duration_secs_listener(RunTiming._listen)
@@ -741,7 +755,8 @@ class RunTiming:
                "ms_per_control_step": round(1e3 * steady / max(self.control_steps, 1), 3),
                "slot_steps_per_s": round(self.slot_steps / steady, 1),
                "device_s": round(min(self.device_s, steady), 3),
-               "host_s": round(max(steady - self.device_s, 0.0), 3)}
+               "host_s": round(max(steady - self.device_s, 0.0), 3),
+               "plan_wait_slot_steps": self.plan_wait_slot_steps}
         peak = device_peak_bytes()
         if peak is not None:     # accelerators only: how close this batch came to the memory limit
             out["device_peak_bytes"], out["device_bytes_limit"] = peak

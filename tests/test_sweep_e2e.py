@@ -51,6 +51,7 @@ def test_outputs_are_consistent(first_run):
     assert tm["episodes"] == 3 and tm["chunks"] > 0 and "interrupted" not in tm
     assert tm["device_s"] > 0 and tm["host_s"] >= 0
     assert tm["device_s"] + tm["host_s"] == pytest.approx(tm["steady_s"], abs=0.01)
+    assert tm["plan_wait_slot_steps"] == 0      # the ledger planner's plans are applied before the next chunk
     for r in recs:
         assert r["demo_steps"] > 0                      # the demonstration was played first
         assert r["decisions"], "every episode starts with a decision"
@@ -94,6 +95,23 @@ def test_results_do_not_depend_on_batch_size(first_run, tmp_path):
     sweep.run(_cfg(tmp_path / "b3", batch=3), progress=False)
     got = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / "b3" / "episodes.jsonl"))}
     assert got == ref
+
+
+def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
+    """The rule planner treated as a remote one (its plans applied at the next chunk boundary, the
+    waiting episodes frozen meanwhile) gives the same episodes step for step as applying them at
+    once, but spends chunks waiting. ButtonUnmask: its episodes reach boundaries out of step."""
+    from ledger_jax.planner.backends import LedgerPlanner
+    cfg = dict(tasks=("ButtonUnmask",), episodes=3, batch=3, videos=0)
+    at_once = sweep.run(_cfg(tmp_path / "now", **cfg), progress=False)
+    monkeypatch.setattr(LedgerPlanner, "answers_at_once", False)
+    late = sweep.run(_cfg(tmp_path / "late", **cfg), progress=False)
+    eps = [{(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / d / "episodes.jsonl"))}
+           for d in ("now", "late")]
+    assert len(eps[0]) == 3 and eps[0] == eps[1]
+    t_now, t_late = (x["metadata"]["timing"]["ButtonUnmask"] for x in (at_once, late))
+    assert t_now["plan_wait_slot_steps"] == 0 < t_late["plan_wait_slot_steps"]
+    assert t_now["control_steps"] < t_late["control_steps"]
 
 
 def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):

@@ -155,11 +155,11 @@ grp_repro() {   # GPU reproducibility: the same episodes twice, plain and with d
   # 4 sweeps at once under MPS; then per-episode differences (bench compare). REPRO_TASKS narrows.
   local T=${REPRO_TASKS:-InsertPeg} on=0 t0
   mps_on && on=1
-  RS="python3 -m ledger_jax.sweep --tasks $T --episodes 50 --seeds 7,42,0 --backend mjx --mps off --no-progress"
+  RS="python3 -m ledger_jax.sweep --tasks $T --episodes ${REPRO_EPISODES:-50} --seeds ${REPRO_SEEDS:-7,42,0} --backend mjx --mps off --no-progress"
   echo "=== repro: 4 x $RS (2 plain, 2 with --xla_gpu_deterministic_ops=true)" | tee -a "$OUT/summary.txt"
   t0=$(date +%s)
-  for v in plain_a plain_b; do timeout $(( DEADLINE - SECONDS - 20 )) $RS --out "$OUT/repro_$v" > "$OUT/repro_$v.log" 2>&1 & done
-  for v in det_a det_b; do XLA_FLAGS="--xla_gpu_deterministic_ops=true" timeout $(( DEADLINE - SECONDS - 20 )) \
+  for v in plain_a plain_b; do timeout $(( ${REPRO_S:-DEADLINE - SECONDS - 20} )) $RS --out "$OUT/repro_$v" > "$OUT/repro_$v.log" 2>&1 & done
+  for v in det_a det_b; do XLA_FLAGS="--xla_gpu_deterministic_ops=true" timeout $(( ${REPRO_S:-DEADLINE - SECONDS - 20} )) \
     $RS --out "$OUT/repro_$v" > "$OUT/repro_$v.log" 2>&1 & done; wait
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
   [ $on = 1 ] && mps_off

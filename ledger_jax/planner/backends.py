@@ -18,8 +18,14 @@ from ledger_jax.planner.validate import PlanError, steps_json, validate
 
 
 class Planner:
-    """Base class. Subclasses implement ``decide_batch``; ``check`` fails fast on bad configuration."""
+    """Base class. Subclasses implement ``decide_batch``; ``check`` fails fast on bad configuration.
+
+    ``answers_at_once``: the backend answers on this host within milliseconds (no network); the
+    harness then applies its plans before the next device chunk instead of letting the waiting
+    episodes sit one chunk out. Waiting episodes are frozen (world, clock, RNG), so this changes
+    wall time only, never an episode's result."""
     name = "planner"
+    answers_at_once = False
 
     def check(self) -> None:
         """Raise a clear error now (before a sweep starts) if this backend cannot run."""
@@ -44,6 +50,7 @@ def _finish(d: Decision, r: PlanResult) -> PlanResult:
 class RulePlanner(Planner):
     """Deterministic planner over the prompt text (``rules.reply``); history=False is the Tracker view."""
     history = True
+    answers_at_once = True
 
     def reply(self, prompt: str) -> str:
         return rules.reply(prompt, history=self.history)
@@ -91,6 +98,7 @@ def _as_step(s, i: int) -> Step:
 class OraclePlanner(Planner):
     """``oracle``: the task's ground-truth steps, passed in ``Decision.oracle_steps`` by the harness."""
     name = "oracle"
+    answers_at_once = True
 
     async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
         out = []

@@ -52,6 +52,7 @@ class SweepConfig:
     devices: Union[int, str] = 1     # local devices the batch is sharded over; 'all' = every one
     workers: int = 1                 # worker processes on this machine, one task each (ledger_jax.workers)
     mps: str = "auto"                # CUDA MPS for the workers on one GPU: auto | on | off (ledger_jax.mps)
+    deterministic: bool = False      # GPU: XLA's deterministic ops, reproducible episodes (BENCHMARKS: 1.7x device time)
     decision_loop: str = "carry"
     out: str = "runs/smoke"
     resume: bool = False

@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
                                                "once on the same device (ledger_jax.workers); 1 = one process")
     p.add_argument("--mps", help="CUDA MPS for --workers on one GPU: auto (default: when workers > 1, a GPU "
                                  "backend and nvidia-cuda-mps-control) | on | off (time slicing); ledger_jax.mps")
+    p.add_argument("--deterministic", action="store_true", default=None,
+                   help="GPU: XLA's deterministic ops (--xla_gpu_deterministic_ops=true), so the same episodes "
+                        "repeat step for step run to run; about 1.7x the device time of a contact-rich task")
     p.add_argument("--worker-part", dest="worker_part", type=int, help=argparse.SUPPRESS)  # a --workers child
     g = p.add_argument_group("multi-host (one process per host; see docs/MULTIHOST.md)")
     g.add_argument("--coordinator", help="HOST:PORT of process 0's coordination service "
@@ -80,6 +83,26 @@ def load_config(argv: Optional[Sequence[str]] = None) -> tuple[C.SweepConfig, ar
     if overrides:
         cfg = C.from_mapping(overrides, cfg, source="command line")
     return cfg, args
+
+
+DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
+
+
+def apply_xla_flags(cfg: C.SweepConfig) -> None:
+    """``deterministic``: add XLA's deterministic-ops flag to ``XLA_FLAGS`` (read once, when JAX starts
+    its backend). GPU runs are otherwise not reproducible episode by episode (unordered float32
+    scatter-adds in MJX); CPU runs are deterministic either way, and the flag is a no-op there."""
+    if not cfg.deterministic:
+        return
+    flags = os.environ.get("XLA_FLAGS", "")
+    if DETERMINISTIC_FLAG in flags.split():
+        return
+    from jax._src import xla_bridge
+    if xla_bridge.backends_are_initialized():
+        raise C.ConfigError("field 'deterministic': JAX's backend already runs in this process, so XLA flags "
+                            f"can no longer change; set XLA_FLAGS={DETERMINISTIC_FLAG} before Python starts, or "
+                            "pass --deterministic to python -m ledger_jax.sweep")
+    os.environ["XLA_FLAGS"] = (flags + " " + DETERMINISTIC_FLAG).strip()
 
 
 def _versions() -> Dict[str, str]:
@@ -176,6 +199,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     from ledger_jax.planner import make_planner
 
     cluster = cluster or DI.Cluster()
+    apply_xla_flags(cfg)                           # before anything starts JAX's backend
     enable_compilation_cache()
     n_dev = SH.resolve(cfg.devices, cfg.batch)     # more than exist / batch not a multiple: named error now
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
@@ -206,7 +230,9 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     total = len(wanted)
     run_cfg = dataclasses.replace(cfg, devices=n_dev)
     meta = {"config": cfg.to_dict(), "versions": _versions(), "device": _device(n_dev), "devices": n_dev,
-            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}"}
+            "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+            "deterministic": DETERMINISTIC_FLAG in os.environ.get("XLA_FLAGS", "").split()}
     if cluster.multi:
         meta.update(host_index=cluster.host_index, num_hosts=cluster.num_hosts)
     n_before = len(records)
@@ -278,6 +304,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             res = run(cfg, progress=False, cluster=W.WorkerPart(part=args.worker_part))
             print(f"worker part {args.worker_part}: {res['episodes']} episodes in {cfg.out}")
             return 0
+        apply_xla_flags(cfg)
         cluster = DI.from_flags(args.coordinator, args.num_hosts, args.host_index)
         if cfg.workers > 1:
             return _main_workers(cfg, args, cluster)

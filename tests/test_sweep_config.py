@@ -112,3 +112,32 @@ def test_write_all_outputs(tmp_path):
     for f in ("table.md", "variance.md", "summary.png"):
         assert os.path.getsize(tmp_path / f) > 0
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_deterministic_sets_xla_flags_before_jax_starts():
+    """--deterministic adds XLA's deterministic-ops flag to XLA_FLAGS when JAX has not started its
+    backend yet (a fresh process); the flag reaches XLA (which accepts it on CPU too)."""
+    import subprocess
+    import sys
+    code = ("import os; from ledger_jax import config as C, sweep; "
+            "cfg, _ = sweep.load_config(['--deterministic', '--tasks', 'BinFill']); assert cfg.deterministic; "
+            "os.environ['XLA_FLAGS'] = '--xla_cpu_enable_fast_math=false'; sweep.apply_xla_flags(cfg); "
+            "sweep.apply_xla_flags(cfg); import jax; jax.numpy.ones(2).sum().block_until_ready(); "
+            "print(os.environ['XLA_FLAGS'])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split("\n")[-2] == "--xla_cpu_enable_fast_math=false --xla_gpu_deterministic_ops=true"
+
+
+def test_deterministic_after_jax_started_is_a_named_error(monkeypatch):
+    import jax
+    from ledger_jax import sweep
+    jax.numpy.ones(1).block_until_ready()          # this process's backend is running
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    with pytest.raises(C.ConfigError, match=r"field 'deterministic'.*XLA_FLAGS=--xla_gpu_deterministic_ops=true"):
+        sweep.apply_xla_flags(C.SweepConfig(deterministic=True))
+    sweep.apply_xla_flags(C.SweepConfig())            # off: nothing to do
+    monkeypatch.setenv("XLA_FLAGS", sweep.DETERMINISTIC_FLAG)
+    sweep.apply_xla_flags(C.SweepConfig(deterministic=True))   # already set by the user: fine
+    with pytest.raises(C.ConfigError, match=r"'deterministic'"):
+        C.from_mapping({"deterministic": "maybe"})

@@ -611,7 +611,7 @@ class TaskRunner:
             return
         pos = np.asarray(jax.device_get(self.slots.trk.position))
         mask = np.zeros(self.B, bool)
-        subs = [sg._np(sg.empty()) for _ in range(self.B)]
+        subs = {}                                    # slot -> its first step's SubgoalArray (numpy)
         events = np.full(self.B, EVENTS.index("none"), np.int32)
         stop = np.zeros(self.B, bool)
         for i in ready:
@@ -661,7 +661,12 @@ class TaskRunner:
         if stop.any():
             self.slots = self._jit_stop(self.slots, jnp.asarray(stop))
         if mask.any():
-            sub_b = jax.tree.map(lambda *xs: jnp.asarray(np.stack(xs)), *subs)
+            batch = sg.empty_np(self.B)              # empty subgoals, then the filled steps' rows
+            leaves = jax.tree.leaves(batch)
+            for i, sub in subs.items():
+                for dst, src in zip(leaves, jax.tree.leaves(sub)):
+                    dst[i] = src
+            sub_b = jax.tree.map(jnp.asarray, batch)
             self.slots = self._jit_begin(self.slots, jnp.asarray(mask), sub_b, jnp.asarray(events))
 
     # -- results

@@ -68,6 +68,17 @@ def test_subgoal_encode_roundtrip():
         sg.encode("fly to the moon")
 
 
+def test_empty_np_matches_the_device_empty_subgoal():
+    ref = jax.tree.map(np.asarray, sg.empty())
+    one, many = sg.empty_np(), sg.empty_np(5)
+    for r, a, b in zip(jax.tree.leaves(ref), jax.tree.leaves(one), jax.tree.leaves(many)):
+        assert a.dtype == r.dtype and a.shape == r.shape and (a == r).all()
+        assert b.dtype == r.dtype and b.shape == (5,) + r.shape and (b == r[None]).all()
+    one.yx[0, 0] = 7.0
+    many.slots[2, 0] = 3                                   # fresh copies: the cached template is untouched
+    assert float(sg.empty_np().yx[0, 0]) == 0.0 and int(sg.empty_np(5).slots[2, 0]) == -1
+
+
 def _obs(nobj, pos, grasped, depth=(0.0,)):
     z = jnp.zeros
     return base.Obs(q=z(7), grip=jnp.float32(0.03), tcp_pos=z(3), tcp_quat=jnp.array([1.0, 0, 0, 0]),

@@ -84,7 +84,7 @@ def stack(subs: Sequence[SubgoalArray]) -> SubgoalArray:
 def encode(sentence: Optional[str]) -> SubgoalArray:  # host
     """Sentence (filled ``<y, x>``) -> SubgoalArray (numpy leaves). None / "" -> empty."""
     if sentence is None or not sentence.strip():
-        return _np(empty())
+        return empty_np()
     ps = vocab.parse(sentence)
     t = ps.template
     if t.n_coords and not ps.filled:
@@ -110,6 +110,23 @@ def sentence(sub: SubgoalArray, with_coords: bool = True) -> str:  # host
     vals = {k: vocab.SLOT_VALUES[k][int(sub.slots[SLOT_NAMES.index(k)])] for k in t.slots}
     coords = [tuple(map(float, np.asarray(sub.yx)[i])) for i in range(t.n_coords)] if with_coords else ()
     return vocab.format_subgoal(t, coords, **vals)
+
+
+_EMPTY_NP: Optional[SubgoalArray] = None
+
+
+def empty_np(batch: Optional[int] = None) -> SubgoalArray:  # host
+    """The empty subgoal with numpy leaves (fresh copies), or ``batch`` of them stacked
+    ([batch, ...] leaves): host code builds per-slot subgoal batches from it without
+    dispatching a device op per slot."""
+    global _EMPTY_NP
+    if _EMPTY_NP is None:
+        _EMPTY_NP = _np(empty())
+    if batch is None:
+        return SubgoalArray(*(np.array(x) for x in (_EMPTY_NP.tid, _EMPTY_NP.action, _EMPTY_NP.yx,
+                                                  _EMPTY_NP.n_coords, _EMPTY_NP.slots, _EMPTY_NP.obj)))
+    return SubgoalArray(*(np.repeat(np.asarray(x)[None], batch, axis=0) for x in (
+        _EMPTY_NP.tid, _EMPTY_NP.action, _EMPTY_NP.yx, _EMPTY_NP.n_coords, _EMPTY_NP.slots, _EMPTY_NP.obj)))
 
 
 def _np(sub: SubgoalArray) -> SubgoalArray:

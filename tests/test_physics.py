@@ -97,11 +97,16 @@ def test_diverged_world_flagged_and_frozen(tmp_path, monkeypatch):
 def test_compilation_cache_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("LEDGER_JAX_CACHE_DIR", str(tmp_path / "c"))
     old = jax.config.jax_compilation_cache_dir
+    old_min = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
         assert enable_compilation_cache() == str(tmp_path / "c") and os.path.isdir(tmp_path / "c")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0     # quick programs cached too
+        monkeypatch.setenv("LEDGER_JAX_CACHE_MIN_S", "2.5")
         assert enable_compilation_cache(str(tmp_path / "d")) == str(tmp_path / "d")
+        assert jax.config.jax_persistent_cache_min_compile_time_secs == 2.5
     finally:
         jax.config.update("jax_compilation_cache_dir", old)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", old_min)
 
 
 def test_scene_over_capacity_names_field():

@@ -49,12 +49,16 @@ def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache (entry points call this; never at import).
 
     Directory: ``path``, else ``$LEDGER_JAX_CACHE_DIR``, else ``~/.cache/ledger_jax/jax``.
+    Every program is cached, however quick its compile (``$LEDGER_JAX_CACHE_MIN_S``, default 0: a
+    task's runner compiles ~100 programs, most under 0.5 s, which JAX's default would recompile on
+    every run). Programs with host callbacks (the ``cpu`` physics backend's chunk) are never cached
+    by JAX.
     """
     path = path or os.environ.get("LEDGER_JAX_CACHE_DIR") or os.path.join(
         os.path.expanduser("~"), ".cache", "ledger_jax", "jax")
     os.makedirs(path, exist_ok=True)
     jax.config.update("jax_compilation_cache_dir", path)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(os.environ.get("LEDGER_JAX_CACHE_MIN_S", "0")))
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     return path
 

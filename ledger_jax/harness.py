@@ -488,7 +488,8 @@ class TaskRunner:
         if not waiting:
             return False
         slots = self.slots
-        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped))
+        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped,
+                               self.tracker.view_batch(slots.trk)))
         for i in waiting:
             self._refresh_tracks(host[i], np.asarray(view[0].obj[i]))
         # A completed step is recorded once per boundary; a release step whose held object slipped
@@ -520,7 +521,8 @@ class TaskRunner:
         for i in decide:
             h = host[i]
             trk_i = jax.tree.map(lambda x: x[i], view[0])
-            memory = self.tracker.memory(trk_i, h.descriptions, h.transcript)
+            memory = self.tracker.memory(trk_i, h.descriptions, h.transcript,
+                                         view=jax.tree.map(lambda x: x[i], view[4]))
             gripper = self._gripper(h, np.nonzero(view[1][i])[0])
             letter = {s: l for s, l in zip(h.track_slots, h.letters)}
             remaining = h.plan if self.mode == "carry" else None

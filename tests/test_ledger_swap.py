@@ -80,3 +80,18 @@ def test_covers_and_swaps_in_the_ledger(scenario):
             rb = [r for r in before[b] if r["t"][0] > t][0]
             ra_prev = [r for r in before[a] if r["t"][0] <= t][-1]
             assert near(ra["position"], rb_prev["position"]) and near(rb["position"], ra_prev["position"])
+
+
+def test_memory_from_the_batched_view_matches_the_single_episode_view(scenario):
+    """The harness computes every episode's rests and events in one ``view_batch`` call; each row
+    gives the same MEMORY as the per-episode path (real swap episodes with covers and rests)."""
+    d, tr, runs = scenario
+    finals = [runs[e][2] for e in sorted(runs)]
+    batch = jax.tree.map(lambda *xs: jnp.stack(xs), *finals)
+    view = jax.device_get(tr.view_batch(batch))
+    for i, e in enumerate(sorted(runs)):
+        desc = [str(x) for x in d[f"desc_{e}"]]
+        mine = tr.memory(finals[i], desc, view=jax.tree.map(lambda x: x[i], view))
+        ref = tr.memory(finals[i], desc)
+        assert json.dumps(mine, sort_keys=True) == json.dumps(ref, sort_keys=True)
+        assert any(o.get("rests") for o in ref["objects"])        # the comparison covers real intervals

@@ -300,6 +300,11 @@ def _view_jit(cfg: TrackerConfig):
     return jax.jit(functools.partial(tracker_view, cfg))
 
 
+@functools.lru_cache(maxsize=None)
+def _view_batch_jit(cfg: TrackerConfig):
+    return jax.jit(jax.vmap(functools.partial(tracker_view, cfg)))
+
+
 # --------------------------------------------------------------------------- adapters
 @runtime_checkable
 class SegmentationTracker(Protocol):
@@ -394,11 +399,19 @@ class SimTracker:
             raise ValueError(f"n_tracks: at most {len(LETTERS)} letters, got {n}")
         return list(LETTERS[:n])
 
-    def memory(self, state: TrackState, descriptions: Sequence[str], demonstration: Optional[str] = None) -> dict:
-        """# host: the MEMORY dict of ONE episode (``state`` without a batch axis)."""
+    def view_batch(self, state: TrackState):
+        """Device: ``tracker_view`` (rests, events) of every episode of a batch in one call; row i
+        is what ``memory(..., view=...)`` takes for episode i (the harness asks once per chunk
+        instead of one device round trip per decision)."""
+        return _view_batch_jit(self.cfg)(state)
+
+    def memory(self, state: TrackState, descriptions: Sequence[str], demonstration: Optional[str] = None,
+               view=None) -> dict:
+        """# host: the MEMORY dict of ONE episode (``state`` without a batch axis). ``view``: this
+        episode's (rests, events) row of ``view_batch``, if already computed."""
         from ledger_jax.ledger.memory import memory_dict
         st = jax.device_get(state)
-        rests, events = jax.device_get(_view_jit(self.cfg)(state))
+        rests, events = jax.device_get(view if view is not None else _view_jit(self.cfg)(state))
         n = int(np.sum(np.asarray(st.obj) >= 0))
         if len(descriptions) != n:
             raise ValueError(f"descriptions: expected {n} (one per used track), got {len(descriptions)}")

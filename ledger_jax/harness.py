@@ -318,7 +318,7 @@ class TaskRunner:
                 if started and getattr(self.planner, "answers_at_once", False):
                     # A local planner's plans are ready within milliseconds: apply them now, so the
                     # episodes that just reached a boundary step in this chunk instead of the next.
-                    self._wait_all(host)
+                    self._wait_any(host, concurrent.futures.ALL_COMPLETED, timeout=60.0)
                     continue
                 runnable = st[0] & ~st[1] & (st[2] == TB.RUNNING)
                 if not runnable.any():
@@ -594,15 +594,11 @@ class TaskRunner:
                 return c.step.objs[0] if c.step.objs else None
         return None
 
-    def _wait_all(self, host, timeout: float = 60.0):
+    def _wait_any(self, host, when=concurrent.futures.FIRST_COMPLETED, timeout: float = 1.0):
+        """# host: wait for a pending plan (``when=ALL_COMPLETED``: for all of them)."""
         futs = [h.pending for h in host if h is not None and h.pending is not None]
         if futs:
-            concurrent.futures.wait(futs, timeout=timeout)
-
-    def _wait_any(self, host):
-        futs = [h.pending for h in host if h is not None and h.pending is not None]
-        if futs:
-            concurrent.futures.wait(futs, return_when=concurrent.futures.FIRST_COMPLETED, timeout=1.0)
+            concurrent.futures.wait(futs, return_when=when, timeout=timeout)
 
     def _apply_ready(self, host):
         """# host: apply every plan that has arrived: fill the first step from the live tracks."""
@@ -741,8 +737,8 @@ class RunTiming:
                 t.compile_s += duration
 
     def chunk(self, runnable: int, K: int, waited_s: float = 0.0) -> None:
-        """One chunk launched with ``runnable`` slots of K steps; ``waited_s``: launch to outputs
-        ready, compile time included (``device_time`` takes it out)."""
+        """One chunk launched with ``runnable`` slots of K steps; ``waited_s``: from its launch to
+        its outputs being ready, the compile time of that launch already taken out."""
         self.device_s += max(0.0, waited_s)
         self.chunks += 1
         self.control_steps += K

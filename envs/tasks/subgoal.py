@@ -119,14 +119,13 @@ def empty_np(batch: Optional[int] = None) -> SubgoalArray:  # host
     """The empty subgoal with numpy leaves (fresh copies), or ``batch`` of them stacked
     ([batch, ...] leaves): host code builds per-slot subgoal batches from it without
     dispatching a device op per slot."""
+    import jax
     global _EMPTY_NP
     if _EMPTY_NP is None:
         _EMPTY_NP = _np(empty())
     if batch is None:
-        return SubgoalArray(*(np.array(x) for x in (_EMPTY_NP.tid, _EMPTY_NP.action, _EMPTY_NP.yx,
-                                                  _EMPTY_NP.n_coords, _EMPTY_NP.slots, _EMPTY_NP.obj)))
-    return SubgoalArray(*(np.repeat(np.asarray(x)[None], batch, axis=0) for x in (
-        _EMPTY_NP.tid, _EMPTY_NP.action, _EMPTY_NP.yx, _EMPTY_NP.n_coords, _EMPTY_NP.slots, _EMPTY_NP.obj)))
+        return jax.tree.map(np.array, _EMPTY_NP)
+    return jax.tree.map(lambda x: np.repeat(x[None], batch, axis=0), _EMPTY_NP)
 
 
 def _np(sub: SubgoalArray) -> SubgoalArray:

@@ -488,8 +488,7 @@ class TaskRunner:
         if not waiting:
             return False
         slots = self.slots
-        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped,
-                               self.tracker.view_batch(slots.trk)))
+        view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped))
         for i in waiting:
             self._refresh_tracks(host[i], np.asarray(view[0].obj[i]))
         # A completed step is recorded once per boundary; a release step whose held object slipped
@@ -513,6 +512,7 @@ class TaskRunner:
                 decide.append(i)
         if not decide:
             return True
+        rests_events = jax.device_get(self.tracker.view_batch(slots.trk))   # every slot's, in one call
         oracle = None
         if self.cfg.planner == "oracle":
             subs, objs = jax.device_get(self._jit_oracle(slots.ep, slots.s))
@@ -522,7 +522,7 @@ class TaskRunner:
             h = host[i]
             trk_i = jax.tree.map(lambda x: x[i], view[0])
             memory = self.tracker.memory(trk_i, h.descriptions, h.transcript,
-                                         view=jax.tree.map(lambda x: x[i], view[4]))
+                                         view=jax.tree.map(lambda x: x[i], rests_events))
             gripper = self._gripper(h, np.nonzero(view[1][i])[0])
             letter = {s: l for s, l in zip(h.track_slots, h.letters)}
             remaining = h.plan if self.mode == "carry" else None

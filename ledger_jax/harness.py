@@ -168,12 +168,38 @@ class TaskRunner:
         self.n_dev = SH.resolve(getattr(cfg, "devices", 1), self.B)
         self.mesh = SH.episode_mesh(self.n_dev)
         shard = functools.partial(SH.over_episodes, mesh=self.mesh)
-        self._jit_chunk = _jit(shard(self._chunk, in_axes=(0,), out_axes=(0, 1)), donate_argnums=0)
-        self._jit_refill = _jit(shard(self._refill, in_axes=(0,) * 5, out_axes=0), donate_argnums=0)
-        self._jit_begin = _jit(shard(self._begin, in_axes=(0,) * 4, out_axes=0), donate_argnums=0)
+        # The big units go through the traced-program cache where it applies (``_program``).
+        self._export = self._export_key(env)
+        self._jit_chunk = self._program("chunk", shard(self._chunk, in_axes=(0,), out_axes=(0, 1)), donate=(0,))
+        self._jit_fresh = self._program("fresh", shard(jax.vmap(self._fresh), in_axes=(0,) * 3, out_axes=0))
+        self._jit_select = _jit(shard(self._select, in_axes=(0,) * 3, out_axes=0), donate_argnums=2)
+        self._jit_begin = self._program("begin", shard(self._begin, in_axes=(0,) * 4, out_axes=0), donate=(0,))
         self._jit_stop = _jit(shard(self._stop, in_axes=(0, 0), out_axes=0), donate_argnums=0)
         self._jit_oracle = _jit(jax.vmap(self.env.oracle))
-        self._jit_episodes = _jit(jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
+        self._jit_episodes = self._program("episodes", jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
+
+    # Subclasses whose programs close over large constants (pi0.5 weights) set this False.
+    exportable = True
+
+    def _export_key(self, env):
+        """What the runner's device programs close over, for ``ledger_jax.export_cache`` (None: that
+        cache is off for this runner: no directory set, a caller's own env, host-callback physics
+        (``cpu``), several devices, or an ``exportable = False`` subclass)."""
+        from ledger_jax import export_cache as EC
+        if (EC.directory() is None or env is not None or not type(self).exportable
+                or self.env.physics.backend != "mjx" or self.n_dev != 1):
+            return None
+        c = self.cfg
+        return (type(self).__module__, type(self).__qualname__, self.task.name, c.backend, self.B, self.n_dev,
+                self.K, c.split, c.decision_loop, c.planner, c.policy, c.checkpoint, self.record_video,
+                self.exec_fallback, jax.default_backend())
+
+    def _program(self, name, fn, donate=()):
+        """# host: ``fn`` jitted: through the traced-program cache when this runner may use it."""
+        if self._export is None:
+            return _jit(fn, donate_argnums=donate)
+        from ledger_jax import export_cache as EC
+        return EC.ExportedJit(name, fn, self._export, donate_argnums=donate, **_jit_kw())
 
     # ------------------------------------------------------------------ device (single episode)
     def _observe(self, s, ep, ref_rgba):
@@ -273,9 +299,14 @@ class TaskRunner:
         step = jax.vmap(self._step)
         return jax.lax.scan(lambda c, _: step(c), slots, None, length=self.K)
 
-    def _refill(self, slots: Slot, mask, eps, cands, keys):
-        new = jax.vmap(self._fresh)(eps, cands, keys)
+    def _select(self, mask, new: Slot, slots: Slot):
+        """Slots where ``mask`` from ``new`` (fresh episodes), the rest unchanged."""
         return jax.tree.map(lambda a, b: jnp.where(_bcast(mask, a), a, b), new, slots)
+
+    def _refill(self, slots: Slot, mask, eps, cands, keys):
+        """# host: fresh episodes ``eps`` into the slots where ``mask`` (two programs: the fresh
+        slots, then the selection, so the slots' shapes come from the first without tracing)."""
+        return self._jit_select(mask, self._jit_fresh(eps, cands, keys), slots)
 
     def _begin(self, slots: Slot, mask, subs, events):
         def one(sl, sub, ev):
@@ -355,11 +386,14 @@ class TaskRunner:
         eps = self._jit_episodes(seeds, idx)
         cands = jnp.zeros((B, self.scene.nobj), bool)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
-        shapes = jax.eval_shape(jax.vmap(self._fresh), eps, cands, keys)
+        if hasattr(self._jit_fresh, "out_shapes"):
+            shapes = self._jit_fresh.out_shapes(eps, cands, keys)
+        else:
+            shapes = jax.eval_shape(jax.vmap(self._fresh), eps, cands, keys)
         slots = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
         if pad:
             every = jnp.ones((B,), bool)
-            slots = self._jit_stop(self._jit_refill(slots, every, eps, cands, keys), every)
+            slots = self._jit_stop(self._refill(slots, every, eps, cands, keys), every)
         return slots
 
     def _fill(self, host, queue, qi, free) -> int:
@@ -387,7 +421,7 @@ class TaskRunner:
             infos[i] = (ep_i, {t.slot: t.description for t in tracked})
         keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 7919), i))(
             jnp.asarray(seeds), jnp.asarray(idx))
-        self.slots = self._jit_refill(self.slots, jnp.asarray(mask), eps, jnp.asarray(cands), keys)
+        self.slots = self._refill(self.slots, jnp.asarray(mask), eps, jnp.asarray(cands), keys)
         track_obj = np.asarray(jax.device_get(self.slots.trk.obj))
         for i in take:
             ep_i, desc = infos[i]
@@ -724,6 +758,7 @@ class RunTiming:
         self.batch, self.t0 = batch, time.time()
         self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
         self.device_s, self.plan_wait_slot_steps = 0.0, 0
+        self.compile_parts: Dict[str, float] = {}
         with RunTiming._lock:
             if not RunTiming._registered:
                 jax.monitoring.register_event_duration_secs_listener(RunTiming._listen)
@@ -733,8 +768,10 @@ class RunTiming:
     @staticmethod
     def _listen(event: str, duration: float, **_kw) -> None:
         if event.startswith("/jax/core/compile/"):
+            part = _COMPILE_PARTS.get(event.rsplit("/", 1)[-1], "other")
             for t in list(RunTiming._active):
                 t.compile_s += duration
+                t.compile_parts[part] = t.compile_parts.get(part, 0.0) + duration
 
     def chunk(self, runnable: int, K: int, waited_s: float = 0.0) -> None:
         """One chunk launched with ``runnable`` slots of K steps; ``waited_s``: from its launch to
@@ -759,11 +796,19 @@ class RunTiming:
                "slot_steps_per_s": round(self.slot_steps / steady, 1),
                "device_s": round(min(self.device_s, steady), 3),
                "host_s": round(max(steady - self.device_s, 0.0), 3),
-               "plan_wait_slot_steps": self.plan_wait_slot_steps}
+               "plan_wait_slot_steps": self.plan_wait_slot_steps,
+               "compile_parts_s": {k: round(v, 3) for k, v in sorted(self.compile_parts.items())}}
         peak = device_peak_bytes()
         if peak is not None:     # accelerators only: how close this batch came to the memory limit
             out["device_peak_bytes"], out["device_bytes_limit"] = peak
         return out
+
+
+# JAX's compile events -> the parts of ``compile_s``: Python tracing, lowering to StableHLO, XLA
+# (a persistent-cache hit is counted here too: loading the compiled program), and reading traced
+# programs from ledger_jax.export_cache.
+_COMPILE_PARTS = {"jaxpr_trace_duration": "trace", "jaxpr_to_mlir_module_duration": "lower",
+                  "backend_compile_duration": "xla", "ledger_export_load_duration": "export_load"}
 
 
 def device_peak_bytes():
@@ -796,13 +841,18 @@ def _discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:
     return trk.replace(obj=obj)
 
 
-def _jit(fn, **kw):
-    """``jax.jit`` with cheaper XLA code generation on CPU: compile time dominates CPU sweeps
-    (tens of seconds per task), while the step itself barely changes speed (measured on the
-    PickXtimes chunk: 35% less compile time, same run time)."""
+def _jit_kw() -> Dict[str, Any]:
+    """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
+    task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
+    compile time, same run time)."""
     if jax.default_backend() == "cpu":
-        kw["compiler_options"] = {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}
-    return jax.jit(fn, **kw)
+        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
+    return {}
+
+
+def _jit(fn, **kw):
+    """``jax.jit`` with ``_jit_kw``'s options."""
+    return jax.jit(fn, **kw, **_jit_kw())
 
 
 def _bcast(mask, leaf):

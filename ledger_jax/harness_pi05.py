@@ -71,6 +71,7 @@ class Pi05Runner(TaskRunner):
     """``TaskRunner`` whose rollout actions come from ``Pi05Policy`` (``policy.options["model"]``)."""
 
     exec_fallback = False     # boundaries from proprioception only (the policy has no step_done)
+    exportable = False        # its programs close over the model's weights (ledger_jax.export_cache)
 
     def __init__(self, task, cfg, planner, policy, env=None):
         from policies.pi05 import CHUNK, EXECUTE

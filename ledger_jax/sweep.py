@@ -88,6 +88,18 @@ def load_config(argv: Optional[Sequence[str]] = None) -> tuple[C.SweepConfig, ar
 DETERMINISTIC_FLAG = "--xla_gpu_deterministic_ops=true"
 
 
+def enable_export_cache(compile_cache_dir: str) -> Optional[str]:
+    """Traced programs on disk beside JAX's compilation cache (``ledger_jax.export_cache``): a warm
+    run skips tracing and lowering too. Directory ``$LEDGER_JAX_EXPORT_DIR``, else
+    ``<compilation cache>-traced``; ``LEDGER_JAX_EXPORTS=0`` turns it off."""
+    from ledger_jax import export_cache as EC
+    if os.environ.get("LEDGER_JAX_EXPORTS", "1") == "0":
+        EC.set_directory(None)
+        return None
+    EC.set_directory(os.environ.get("LEDGER_JAX_EXPORT_DIR") or compile_cache_dir.rstrip("/") + "-traced")
+    return EC.directory()
+
+
 def apply_xla_flags(cfg: C.SweepConfig) -> None:
     """``deterministic``: add XLA's deterministic-ops flag to ``XLA_FLAGS`` (read once, when JAX starts
     its backend). GPU runs are otherwise not reproducible episode by episode (unordered float32
@@ -200,7 +212,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
 
     cluster = cluster or DI.Cluster()
     apply_xla_flags(cfg)                           # before anything starts JAX's backend
-    enable_compilation_cache()
+    enable_export_cache(enable_compilation_cache())
     n_dev = SH.resolve(cfg.devices, cfg.batch)     # more than exist / batch not a multiple: named error now
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
     try:
@@ -254,6 +266,8 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev,
                                          sum(v.get("compile_s", 0.0) for v in timing.values()))
         meta["throughput"]["device_s"] = round(sum(v.get("device_s", 0.0) for v in timing.values()), 3)
+        from ledger_jax import export_cache as EC
+        meta["export_cache"] = {"dir": EC.directory(), **EC.STATS}    # traced programs loaded / exported
         if cluster.multi:    # derived files come from the merge; each host keeps its own metadata
             R.atomic_write(cluster.meta_path(cfg.out), json.dumps(meta, indent=2, default=R._json_default))
             return R.aggregate(records, suites, meta)

@@ -1,0 +1,199 @@
+"""Traced programs kept on disk (``jax.export``), so a warm run skips Python tracing and lowering.
+
+Host code. JAX's persistent compilation cache skips XLA's compilation, but every new process still
+traces each program in Python and lowers it to StableHLO before it can look the compiled program
+up. For a task's closed-loop chunk (MJX physics, tracker, ledger, executor, vmapped, in a scan)
+that alone took 20.9 s of tracing and 3.7 s of lowering on the development CPU (ButtonUnmaskSwap,
+150 slots), and the warm-cache paper runs on the GPU spent 23-54 s per task "compiling".
+
+``ExportedJit(name, fn, key)`` behaves like ``jax.jit(fn, donate_argnums=...)``. On its first call
+with a given argument signature it looks for ``<dir>/<name>-<hash>.jaxexport``: the program
+serialised by ``jax.export`` together with its output tree. Found: it is deserialised and called
+(lowering embeds the stored module; no Python tracing of ``fn``). Missing: ``fn`` is traced and
+exported once, the file written atomically, then called the same way, so the first run and every
+later run execute the same module (and share one persistent-cache entry).
+
+The hash covers everything the trace can depend on: the source of ``envs``, ``ledger_jax`` and
+``policies`` (every ``.py`` file), the versions of jax, jaxlib, mujoco and mujoco-mjx, JAX's x64
+flag, the caller's ``key`` (task, backend, batch, chunk, ...; what the runner's closure captured),
+and the argument tree with every leaf's shape and dtype. A changed line of code is a new file, never
+a stale program. A file that cannot be read (corrupt, from another jax) is reported once, replaced
+by a fresh export, and the run goes on.
+
+Not for programs with host callbacks (``jax.export`` cannot serialise them: the ``cpu`` physics
+backend) or with large closed-over constants (pi0.5 weights); callers use plain ``jax.jit`` there.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import tempfile
+import time
+import warnings
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple
+
+import jax
+
+FORMAT = 1
+LOAD_EVENT = "/jax/core/compile/ledger_export_load_duration"
+_PACKAGES = ("envs", "ledger_jax", "policies")
+_DIR: Optional[str] = None
+STATS = {"loaded": 0, "exported": 0, "replaced": 0}
+
+
+def set_directory(path: Optional[str]) -> None:
+    """Where exports live (``None``: off, every ``ExportedJit`` is a plain ``jax.jit``)."""
+    global _DIR
+    if path:
+        try:
+            import flatbuffers  # noqa: F401  (jax.export's serialisation needs it)
+        except ImportError:
+            warnings.warn("ledger_jax export cache off: the 'flatbuffers' package is missing "
+                          "(pip install flatbuffers); every run traces its programs again")
+            path = None
+    _DIR = path
+    if path:
+        os.makedirs(path, exist_ok=True)
+
+
+def directory() -> Optional[str]:
+    return _DIR
+
+
+@functools.lru_cache(maxsize=None)
+def code_fingerprint() -> str:
+    """sha256 over the project's Python sources and the versions that shape a trace."""
+    import importlib
+    h = hashlib.sha256(f"format {FORMAT}\n".encode())
+    for pkg in _PACKAGES:
+        mod = importlib.import_module(pkg)
+        root = os.path.dirname(os.path.abspath(mod.__file__))
+        for dirpath, dirnames, files in os.walk(root):
+            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+            for f in sorted(files):
+                if f.endswith(".py"):
+                    p = os.path.join(dirpath, f)
+                    h.update(os.path.relpath(p, os.path.dirname(root)).encode() + b"\0")
+                    with open(p, "rb") as fh:
+                        h.update(hashlib.sha256(fh.read()).digest())
+    vers = []
+    for m in ("jax", "jaxlib", "mujoco", "mujoco.mjx"):
+        try:
+            mod = importlib.import_module(m)
+            vers.append(f"{m}={getattr(mod, '__version__', '?')}")
+        except ImportError:
+            vers.append(f"{m}=absent")
+    vers.append(f"x64={jax.config.jax_enable_x64}")
+    h.update("\n".join(vers).encode())
+    return h.hexdigest()
+
+
+def _struct(x) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=bool(getattr(x, "weak_type", False)))
+
+
+class ExportedJit:
+    """``jax.jit(fn, donate_argnums=donate)`` whose trace is exported to and loaded from disk
+    (module docstring). ``key``: a hashable description of everything ``fn`` closes over."""
+
+    def __init__(self, name: str, fn: Callable, key: Tuple[Any, ...], donate_argnums: Sequence[int] = (),
+                 **jit_kw):
+        self.name, self.fn, self.key = name, fn, tuple(key)
+        self.donate, self.jit_kw = tuple(donate_argnums), jit_kw
+        self._calls: Dict[Any, Tuple[Callable, Any]] = {}
+        self._plain = None
+
+    # -- signature and file
+    def _signature(self, args):
+        leaves, tree = jax.tree.flatten(args)
+        return leaves, tree, (str(tree), tuple((tuple(l.shape), str(l.dtype), bool(getattr(l, "weak_type", False)))
+                                               for l in leaves))
+
+    def path_for(self, sig) -> str:
+        h = hashlib.sha256(repr((code_fingerprint(), self.name, self.key, sig)).encode()).hexdigest()[:32]
+        return os.path.join(_DIR, f"{self.name}-{h}.jaxexport")
+
+    def _load(self, path, n_in):
+        with open(path, "rb") as f:
+            blob = pickle.load(f)
+        if blob.get("format") != FORMAT:
+            raise ValueError(f"format {blob.get('format')!r}, expected {FORMAT}")
+        exp = jax.export.deserialize(bytearray(blob["exported"]))
+        if len(exp.in_avals) != n_in:
+            raise ValueError(f"{len(exp.in_avals)} inputs, expected {n_in}")
+        return exp, blob["out_tree"]
+
+    def _export(self, path, tree, leaves):
+        box = {}
+
+        def flat(*xs):
+            out = self.fn(*jax.tree.unflatten(tree, xs))
+            out_leaves, box["out_tree"] = jax.tree.flatten(out)
+            return out_leaves
+
+        exp = jax.export.export(jax.jit(flat))(*[_struct(l) for l in leaves])
+        blob = {"format": FORMAT, "name": self.name, "exported": bytes(exp.serialize()),
+                "out_tree": box["out_tree"]}
+        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=".jaxexport")
+        try:
+            with os.fdopen(fd, "wb") as f:
+                pickle.dump(blob, f, protocol=pickle.HIGHEST_PROTOCOL)
+            os.replace(tmp, path)          # atomic: a concurrent worker sees the old file or the new one
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return exp, box["out_tree"]
+
+    def _resolve(self, args):
+        leaves, tree, sig = self._signature(args)
+        hit = self._calls.get(sig)
+        if hit is not None:
+            return leaves, hit
+        path = self.path_for(sig)
+        exp = None
+        if os.path.exists(path):
+            try:
+                t0 = time.perf_counter()
+                exp, out_tree = self._load(path, len(leaves))
+                STATS["loaded"] += 1
+                # Reported like JAX's own compile events, so run timings count it as start-up.
+                jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0)
+            except Exception as e:  # noqa: BLE001  (corrupt or foreign file: export afresh)
+                warnings.warn(f"ledger_jax export cache: cannot load {path} ({type(e).__name__}: {e}); "
+                              f"tracing {self.name!r} again and replacing the file")
+                STATS["replaced"] += 1
+                exp = None
+        if exp is None:
+            exp, out_tree = self._export(path, tree, leaves)
+            STATS["exported"] += 1
+        # Donation in flat terms: every leaf of a donated positional argument.
+        sizes = [len(jax.tree.leaves(a)) for a in args]
+        starts = [sum(sizes[:i]) for i in range(len(sizes))]
+        donate = tuple(j for i in self.donate for j in range(starts[i], starts[i] + sizes[i]))
+        call = jax.jit(exp.call, donate_argnums=donate, **self.jit_kw)
+        hit = self._calls[sig] = (call, out_tree, exp)
+        return leaves, hit
+
+    def out_shapes(self, *args):
+        """The outputs' ``ShapeDtypeStruct`` tree for these arguments (loads or exports; runs nothing)."""
+        if _DIR is None:
+            return jax.eval_shape(self.fn, *args)
+        _, (_, out_tree, exp) = self._resolve(args)
+        return jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals])
+
+    def __call__(self, *args):
+        if _DIR is None:
+            if self._plain is None:
+                self._plain = jax.jit(self.fn, donate_argnums=self.donate, **self.jit_kw)
+            return self._plain(*args)
+        leaves, (call, out_tree, _) = self._resolve(args)
+        return jax.tree.unflatten(out_tree, call(*leaves))
+
+
+def summary() -> str:
+    return (f"export cache {_DIR}: {STATS['loaded']} loaded, {STATS['exported']} exported"
+            + (f", {STATS['replaced']} replaced" if STATS["replaced"] else ""))
+

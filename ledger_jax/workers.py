@@ -51,17 +51,16 @@ from ledger_jax import results as R
 CHILD_MAIN: List[str] = ["-m", "ledger_jax.sweep"]
 POLL_S = 0.5
 # Cost model for the start order. Measured: wall seconds per episode of each task's worker in
-# the paper protocol on one H100 (docs/bench/h100-run6/paper_warm_results.json, 2026-12-13: 8
-# workers under CUDA MPS, warm compile cache, 150 episodes per task, start to end of the child;
-# ButtonUnmaskSwap's is a lower bound, 149 of 150 done when stopped). A task's child lasts about
-# as long as its longest episodes (all its slots start at once), which the static estimate below
-# cannot see: in that run it started the Button* tasks (no demonstration) late, and
-# ButtonUnmaskSwap, the slowest, finished 170 s after every other task.
+# the paper protocol on one H100 (docs/bench/h100-run7/paper_warm_results.json, 2026-12-13: 8
+# workers under CUDA MPS, warm compile cache, 150 episodes per task, start to end of the child).
+# A task's child lasts about as long as its longest episodes (all its slots start at once),
+# which the static estimate below cannot see: run 6's static order started the Button* tasks
+# (no demonstration) late, and ButtonUnmaskSwap, the slowest, finished 170 s after every other task.
 MEASURED_S_PER_EPISODE: Dict[str, float] = {
-    "BinFill": 1.613, "PickXtimes": 0.871, "SwingXtimes": 0.584, "StopCube": 0.888,
-    "VideoUnmask": 0.865, "ButtonUnmask": 1.222, "VideoUnmaskSwap": 0.721, "ButtonUnmaskSwap": 2.106,
-    "PickHighlight": 0.871, "VideoRepick": 1.405, "VideoPlaceButton": 0.624, "VideoPlaceOrder": 0.881,
-    "MoveCube": 0.734, "InsertPeg": 1.552, "PatternLock": 0.344, "RouteStick": 0.427,
+    "BinFill": 1.989, "PickXtimes": 0.961, "SwingXtimes": 0.447, "StopCube": 1.081,
+    "VideoUnmask": 1.165, "ButtonUnmask": 1.789, "VideoUnmaskSwap": 0.694, "ButtonUnmaskSwap": 2.390,
+    "PickHighlight": 1.105, "VideoRepick": 1.879, "VideoPlaceButton": 0.567, "VideoPlaceOrder": 0.914,
+    "MoveCube": 1.061, "InsertPeg": 2.203, "PatternLock": 0.310, "RouteStick": 0.390,
 }
 # Static fallback for a task not measured (a new task): control steps per episode = its
 # demonstration + a typical rollout (closed-loop oracle runs on CPU: 75 to 410 steps after the

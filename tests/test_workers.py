@@ -255,8 +255,8 @@ def test_most_expensive_tasks_start_first():
     import envs
     pending = {t: [(7, 0)] for t in ("PickXtimes", "InsertPeg", "VideoUnmask", "SwingXtimes")}
     pending["BinFill"] = []
-    # measured seconds per episode (run 6): InsertPeg 1.55, PickXtimes 0.87, VideoUnmask 0.865, SwingXtimes 0.58
-    assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "PickXtimes", "VideoUnmask", "SwingXtimes"]
+    # measured seconds per episode (run 7): InsertPeg 2.20, VideoUnmask 1.17, PickXtimes 0.96, SwingXtimes 0.45
+    assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "VideoUnmask", "PickXtimes", "SwingXtimes"]
     pending["SwingXtimes"] = [(7, i) for i in range(10)]          # ten episodes outweigh one
     assert W.schedule(pending, envs.TASKS)[0] == "SwingXtimes"
     # the slowest measured task has no demonstration: the static estimate alone put it last
@@ -266,9 +266,9 @@ def test_most_expensive_tasks_start_first():
     # a task with no measurement falls back to (demo + ROLLOUT_STEPS) x S_PER_STATIC_STEP
     import types
     reg = dict(envs.TASKS)
-    reg["NewTask"] = types.SimpleNamespace(demo_steps=700)
+    reg["NewTask"] = types.SimpleNamespace(demo_steps=900)
     cost = W.task_cost(reg["NewTask"], 3, "NewTask")
-    assert cost == pytest.approx(3 * (700 + W.ROLLOUT_STEPS) * W.S_PER_STATIC_STEP)
+    assert cost == pytest.approx(3 * (900 + W.ROLLOUT_STEPS) * W.S_PER_STATIC_STEP)
     order = W.schedule({"NewTask": [(7, 0)], "InsertPeg": [(7, 0)], "PatternLock": [(7, 0)]}, reg)
-    assert order == ["NewTask", "InsertPeg", "PatternLock"]          # 2.1 s > 1.55 s > 0.34 s
+    assert order == ["NewTask", "InsertPeg", "PatternLock"]          # 2.52 s > 2.20 s > 0.31 s
     assert W.part_index("PickXtimes", envs.TASKS) == 1

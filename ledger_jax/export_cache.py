@@ -40,7 +40,7 @@ FORMAT = 1
 LOAD_EVENT = "/jax/core/compile/ledger_export_load_duration"
 _PACKAGES = ("envs", "ledger_jax", "policies")
 _DIR: Optional[str] = None
-STATS = {"loaded": 0, "exported": 0, "replaced": 0}
+STATS = {"loaded": 0, "exported": 0, "replaced": 0, "failed": 0}
 
 
 def set_directory(path: Optional[str]) -> None:
@@ -149,9 +149,8 @@ class ExportedJit:
 
     def _resolve(self, args):
         leaves, tree, sig = self._signature(args)
-        hit = self._calls.get(sig)
-        if hit is not None:
-            return leaves, hit
+        if sig in self._calls:
+            return leaves, self._calls[sig]
         path = self.path_for(sig)
         exp = None
         if os.path.exists(path):
@@ -167,8 +166,15 @@ class ExportedJit:
                 STATS["replaced"] += 1
                 exp = None
         if exp is None:
-            exp, out_tree = self._export(path, tree, leaves)
-            STATS["exported"] += 1
+            try:
+                exp, out_tree = self._export(path, tree, leaves)
+                STATS["exported"] += 1
+            except Exception as e:  # noqa: BLE001  (not exportable, e.g. a host callback: plain jit)
+                warnings.warn(f"ledger_jax export cache: cannot export {self.name!r} ({type(e).__name__}: "
+                              f"{str(e)[:300]}); using a plain jax.jit for it")
+                STATS["failed"] += 1
+                hit = self._calls[sig] = None
+                return leaves, hit
         # Donation in flat terms: every leaf of a donated positional argument.
         sizes = [len(jax.tree.leaves(a)) for a in args]
         starts = [sum(sizes[:i]) for i in range(len(sizes))]
@@ -179,21 +185,24 @@ class ExportedJit:
 
     def out_shapes(self, *args):
         """The outputs' ``ShapeDtypeStruct`` tree for these arguments (loads or exports; runs nothing)."""
-        if _DIR is None:
+        hit = None if _DIR is None else self._resolve(args)[1]
+        if hit is None:
             return jax.eval_shape(self.fn, *args)
-        _, (_, out_tree, exp) = self._resolve(args)
+        _, out_tree, exp = hit
         return jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals])
 
     def __call__(self, *args):
-        if _DIR is None:
+        hit = None if _DIR is None else self._resolve(args)[1]
+        if hit is None:
             if self._plain is None:
                 self._plain = jax.jit(self.fn, donate_argnums=self.donate, **self.jit_kw)
             return self._plain(*args)
-        leaves, (call, out_tree, _) = self._resolve(args)
-        return jax.tree.unflatten(out_tree, call(*leaves))
+        call, out_tree, _ = hit
+        return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(args)))
 
 
 def summary() -> str:
     return (f"export cache {_DIR}: {STATS['loaded']} loaded, {STATS['exported']} exported"
-            + (f", {STATS['replaced']} replaced" if STATS["replaced"] else ""))
+            + (f", {STATS['replaced']} replaced" if STATS["replaced"] else "")
+            + (f", {STATS['failed']} not exportable" if STATS["failed"] else ""))
 

@@ -98,6 +98,18 @@ def test_corrupt_file_is_replaced_with_a_warning(export_dir):
         EC.ExportedJit("step", step, ("k",))(*_args())
 
 
+def test_a_program_that_cannot_be_exported_runs_as_a_plain_jit(export_dir):
+    def with_callback(x):
+        y = jax.pure_callback(lambda v: np.asarray(v) * 3, jax.ShapeDtypeStruct(x.shape, x.dtype), x)
+        return y + 1
+    a = EC.ExportedJit("cb", with_callback, ("k",))
+    with pytest.warns(UserWarning, match="cannot export"):
+        out = a(jnp.arange(3.0))
+    np.testing.assert_array_equal(np.asarray(out), [1.0, 4.0, 7.0])
+    np.testing.assert_array_equal(np.asarray(a(jnp.arange(3.0))), [1.0, 4.0, 7.0])
+    assert a.out_shapes(jnp.arange(3.0)).shape == (3,) and os.listdir(export_dir) == []
+
+
 def test_off_without_a_directory():
     old = EC.directory()
     EC.set_directory(None)

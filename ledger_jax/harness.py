@@ -8,7 +8,8 @@ Device side (pure, single episode, ``vmap`` over the B slots at one edge, one ``
               update -> step-boundary detection. An episode that waits for a decision, or is
               finished, is frozen (its state is not advanced), so what the planner takes in
               wall time never changes an episode's outcome.
-  ``chunk``   ``lax.scan`` of ``_step`` over K control steps for all slots (``jit``, donated).
+  ``chunk``   ``_step`` for all slots, up to K control steps (``while_loop``; ``jit``, donated),
+              ending early once enough of its running slots reached a boundary or ended.
 Host side (between chunks only; labelled ``# host``):
   decisions for the episodes that reached the start or a confirmed step boundary are built
   from the ledger (MEMORY JSON) and sent to the planner asynchronously, in one batch per
@@ -170,7 +171,8 @@ class TaskRunner:
         shard = functools.partial(SH.over_episodes, mesh=self.mesh)
         # The big units go through the traced-program cache where it applies (``_program``).
         self._export = self._export_key(env)
-        self._jit_chunk = self._program("chunk", shard(self._chunk, in_axes=(0,), out_axes=(0, 1)), donate=(0,))
+        self._jit_chunk = self._program("chunk", shard(self._chunk, in_axes=(0, None), out_axes=(0, 1, None)),
+                                        donate=(0,))
         self._jit_fresh = self._program("fresh", shard(jax.vmap(self._fresh), in_axes=(0,) * 3, out_axes=0))
         self._jit_select = _jit(shard(self._select, in_axes=(0,) * 3, out_axes=0), donate_argnums=2)
         self._jit_begin = self._program("begin", shard(self._begin, in_axes=(0,) * 4, out_axes=0), donate=(0,))
@@ -192,7 +194,7 @@ class TaskRunner:
         c = self.cfg
         return (type(self).__module__, type(self).__qualname__, self.task.name, c.backend, self.B, self.n_dev,
                 self.K, c.split, c.decision_loop, c.planner, c.policy, c.checkpoint, self.record_video,
-                self.exec_fallback, jax.default_backend())
+                self.exec_fallback, self.early_exit, jax.default_backend())
 
     def _program(self, name, fn, donate=()):
         """# host: ``fn`` jitted: through the traced-program cache when this runner may use it."""
@@ -295,9 +297,45 @@ class TaskRunner:
         return out, rec
 
     # ------------------------------------------------------------------ device (batched units)
-    def _chunk(self, slots: Slot):
-        step = jax.vmap(self._step)
-        return jax.lax.scan(lambda c, _: step(c), slots, None, length=self.K)
+    def _chunk(self, slots: Slot, stop_after):
+        """Up to K control steps of every slot (``while_loop``); returns (slots, record [K, B, ...],
+        steps taken). With ``early_exit`` the chunk ends as soon as ``stop_after`` of the slots that
+        were running at its start have stopped (a step boundary or the episode's end), or none is
+        running, so the host serves them at once instead of leaving them frozen for the rest of
+        the chunk. Record rows past the steps taken are zeros (``in_demo`` / ``stepped`` False).
+        Waiting slots are frozen either way, so where a chunk ends never changes an episode."""
+        step = jax.jit(jax.vmap(self._step))        # traced once: eval_shape and the loop share it
+        rec_shape = jax.eval_shape(step, slots)[1]
+        rec0 = jax.tree.map(lambda x: jnp.zeros((self.K,) + x.shape, x.dtype), rec_shape)
+
+        def running(sl):
+            return sl.active & ~sl.waiting & (sl.s.task.status == TB.RUNNING)
+
+        r0 = running(slots)
+
+        def body(c):
+            i, sl, rec, _ = c
+            sl, r = step(sl)
+            rec = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), rec, r)
+            now = running(sl)
+            # Over every device's block (shard_map): all devices stop at the same step.
+            stopped = jax.lax.psum(jnp.sum(r0 & ~now, dtype=jnp.int32), SH.AXIS)
+            left = jax.lax.psum(jnp.sum(now, dtype=jnp.int32), SH.AXIS)
+            go = ((stopped < stop_after) & (left > 0)) if self.early_exit else jnp.bool_(True)
+            return i + 1, sl, rec, go
+
+        n, slots, rec, _ = jax.lax.while_loop(lambda c: (c[0] < self.K) & c[3], body,
+                                              (jnp.int32(0), slots, rec0, jnp.bool_(True)))
+        return slots, rec, n
+
+    # A chunk ends early once this fraction (1 / EXIT_DIV, at least one) of its running slots has
+    # stopped. Off for learned policies that execute fixed action chunks (their chunk is the policy's).
+    early_exit = True
+    EXIT_DIV = 8
+
+    def _stop_after(self, runnable: int) -> np.int32:
+        """# host: how many running slots must stop before a chunk ends early."""
+        return np.int32(max(1, -(-runnable // self.EXIT_DIV)) if self.early_exit else self.B + 1)
 
     def _select(self, mask, new: Slot, slots: Slot):
         """Slots where ``mask`` from ``new`` (fresh episodes), the rest unchanged."""
@@ -358,12 +396,12 @@ class TaskRunner:
                     continue
                 t_chunk = time.time()
                 self._before_chunk(host)
-                tm.plan_wait_slot_steps += self.K * sum(
-                    1 for i in range(B) if host[i] is not None and host[i].pending is not None)
+                n_pending = sum(1 for i in range(B) if host[i] is not None and host[i].pending is not None)
                 c0, t1 = tm.compile_s, time.time()
-                self.slots, rec = self._jit_chunk(self.slots)
-                jax.block_until_ready(rec)      # the loop reads rec next anyway; this times the device
-                tm.chunk(int(runnable.sum()), self.K, time.time() - t1 - (tm.compile_s - c0))
+                self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(int(runnable.sum())))
+                n = int(n)                      # waits for the device: this times the chunk
+                tm.chunk(int(runnable.sum()), n, time.time() - t1 - (tm.compile_s - c0))
+                tm.plan_wait_slot_steps += n * n_pending
                 self._collect_demo(host, rec)
                 if self.record_video:
                     self._collect_video(host, rec["video"])
@@ -901,7 +939,7 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
     B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
     key = (task.name, cfg.backend, B, n_dev, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner)
-    key = key + (cfg.policy, cfg.checkpoint, cfg.videos > 0)
+    key = key + (cfg.policy, cfg.checkpoint, cfg.videos > 0, runner_class(cfg.policy).early_exit)
     runner = _RUNNERS.get(key) if env is None else None
     if runner is None:
         runner = runner_class(cfg.policy)(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy,

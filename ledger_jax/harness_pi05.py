@@ -72,6 +72,7 @@ class Pi05Runner(TaskRunner):
 
     exec_fallback = False     # boundaries from proprioception only (the policy has no step_done)
     exportable = False        # its programs close over the model's weights (ledger_jax.export_cache)
+    early_exit = False        # a chunk is the executed part of the policy's action chunk
 
     def __init__(self, task, cfg, planner, policy, env=None):
         from policies.pi05 import CHUNK, EXECUTE

@@ -112,6 +112,15 @@ def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
     t_now, t_late = (x["metadata"]["timing"]["ButtonUnmask"] for x in (at_once, late))
     assert t_now["plan_wait_slot_steps"] == 0 < t_late["plan_wait_slot_steps"]
     assert t_now["control_steps"] < t_late["control_steps"]
+    # Chunks of a fixed K steps (no early exit): the same episodes again, more control steps.
+    from ledger_jax import harness as H
+    monkeypatch.setattr(LedgerPlanner, "answers_at_once", True)
+    monkeypatch.setattr(H.TaskRunner, "early_exit", False)      # (part of the runner cache's key)
+    fixed = sweep.run(_cfg(tmp_path / "fixed", **cfg), progress=False)
+    assert {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / "fixed" / "episodes.jsonl"))} == eps[0]
+    t_fixed = fixed["metadata"]["timing"]["ButtonUnmask"]
+    assert t_now["control_steps"] < t_fixed["control_steps"] and t_fixed["control_steps"] % 25 == 0
+    assert t_now["chunks"] > t_fixed["chunks"]
 
 
 def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):

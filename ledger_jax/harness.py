@@ -288,13 +288,18 @@ class TaskRunner:
                          n_fallback=sl.n_fallback + (by_fallback & ~by_event))
         frozen = ~sl.active | sl.waiting | (s.task.status != TB.RUNNING)
         out = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), sl, new)
-        o = s.obs
-        rec = dict(in_demo=in_demo & ~frozen, q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos,
+        return out, self._record(sl, out, frozen)
+
+    def _record(self, sl: Slot, out: Slot, frozen):
+        """The chunk's per-step record of one slot: the observation before the step (kept for
+        demonstration transcripts) and, with videos, the frame state after it."""
+        o = sl.s.obs
+        rec = dict(in_demo=sl.s.task.in_demo & ~frozen, q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos,
                    obj_quat=o.obj_quat, grasped=o.grasped, button_depth=o.button_depth)
         if self.record_video:
             rec["video"] = dict(stepped=~frozen, xpos=out.s.phys.xpos, xquat=out.s.phys.xquat, rgba=out.s.rgba,
                                 pos=out.trk.position, vis=out.trk.visible, cov=out.trk.covered_since)
-        return out, rec
+        return rec
 
     # ------------------------------------------------------------------ device (batched units)
     def _chunk(self, slots: Slot, stop_after):
@@ -304,8 +309,9 @@ class TaskRunner:
         running, so the host serves them at once instead of leaving them frozen for the rest of
         the chunk. Record rows past the steps taken are zeros (``in_demo`` / ``stepped`` False).
         Waiting slots are frozen either way, so where a chunk ends never changes an episode."""
-        step = jax.jit(jax.vmap(self._step))        # traced once: eval_shape and the loop share it
-        rec_shape = jax.eval_shape(step, slots)[1]
+        step = jax.vmap(self._step)
+        # The record's shapes without tracing the step twice (a frozen record of the input slots).
+        rec_shape = jax.eval_shape(jax.vmap(lambda sl: self._record(sl, sl, jnp.bool_(True))), slots)
         rec0 = jax.tree.map(lambda x: jnp.zeros((self.K,) + x.shape, x.dtype), rec_shape)
 
         def running(sl):
@@ -400,6 +406,8 @@ class TaskRunner:
                 c0, t1 = tm.compile_s, time.time()
                 self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(int(runnable.sum())))
                 n = int(n)                      # waits for the device: this times the chunk
+                if DEBUG:
+                    print(f"[harness] chunk n={n} runnable={int(runnable.sum())} {time.time() - t1:.3f}s", file=sys.stderr)
                 tm.chunk(int(runnable.sum()), n, time.time() - t1 - (tm.compile_s - c0))
                 tm.plan_wait_slot_steps += n * n_pending
                 self._collect_demo(host, rec)

@@ -350,7 +350,7 @@ def _run_entry(out: str, w: _Worker, stopping: bool, t0: float) -> Dict[str, Any
             with open(meta_path) as f:
                 m = json.load(f)
             entry.update(timing=m.get("timing", {}).get(w.task), throughput=m.get("throughput"),
-                         device=m.get("device"), versions=m.get("versions"))
+                         device=m.get("device"), versions=m.get("versions"), export_cache=m.get("export_cache"))
     except (OSError, json.JSONDecodeError):
         pass
     return entry
@@ -376,7 +376,12 @@ def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
             "wall_s": round(wall_s, 3), "throughput": tp,
             "timing": {r["task"]: r["timing"] for r in runs if r.get("timing")},
-            "worker_runs": [{k: v for k, v in r.items() if k not in ("device", "versions", "timing")} for r in runs],
+            "worker_runs": [{k: v for k, v in r.items() if k not in ("device", "versions", "timing", "export_cache")}
+                            for r in runs],
             "merged_parts": [os.path.basename(p) for p in DI.part_files(cfg.out)]}
+    caches = [r["export_cache"] for r in runs if r.get("export_cache")]
+    if caches:      # the children's traced-program cache, summed (ledger_jax.export_cache)
+        meta["export_cache"] = {"dir": caches[0].get("dir"),
+                                **{k: sum(c.get(k, 0) for c in caches) for k in ("loaded", "exported", "replaced", "failed")}}
     method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}.get(cfg.planner, cfg.planner)
     return R.write_all(cfg.out, records, suites, meta, method, plot=True)

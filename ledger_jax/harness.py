@@ -403,19 +403,19 @@ class TaskRunner:
                 t_chunk = time.time()
                 self._before_chunk(host)
                 n_pending = sum(1 for i in range(B) if host[i] is not None and host[i].pending is not None)
+                n_run = int(runnable.sum())
                 c0, t1 = tm.compile_s, time.time()
-                self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(int(runnable.sum())))
+                self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(n_run))
                 n = int(n)                      # waits for the device: this times the chunk
-                if DEBUG:
-                    print(f"[harness] chunk n={n} runnable={int(runnable.sum())} {time.time() - t1:.3f}s", file=sys.stderr)
-                tm.chunk(int(runnable.sum()), n, time.time() - t1 - (tm.compile_s - c0))
+                tm.chunk(n_run, n, time.time() - t1 - (tm.compile_s - c0))
                 tm.plan_wait_slot_steps += n * n_pending
                 self._collect_demo(host, rec)
                 if self.record_video:
                     self._collect_video(host, rec["video"])
                 if DEBUG:
                     tt = jax.device_get(self.slots.s.task.t)
-                    print(f"[harness] {self.task.name} chunk {time.time() - t_chunk:.2f}s t={tt.tolist()} "
+                    print(f"[harness] {self.task.name} chunk of {n} steps, {n_run} running, "
+                          f"{time.time() - t_chunk:.2f}s t={tt.tolist()} "
                           f"status={st[2].tolist()} waiting={st[1].astype(int).tolist()}", file=sys.stderr)
         finally:
             aplanner.close()

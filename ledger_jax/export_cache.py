@@ -2,7 +2,7 @@
 
 Host code. JAX's persistent compilation cache skips XLA's compilation, but every new process still
 traces each program in Python and lowers it to StableHLO before it can look the compiled program
-up. For a task's closed-loop chunk (MJX physics, tracker, ledger, executor, vmapped, in a scan)
+up. For a task's closed-loop chunk (MJX physics, tracker, ledger, executor, vmapped, in a loop)
 that alone took 20.9 s of tracing and 3.7 s of lowering on the development CPU (ButtonUnmaskSwap,
 150 slots), and the warm-cache paper runs on the GPU spent 23-54 s per task "compiling".
 
@@ -108,11 +108,12 @@ class ExportedJit:
     # -- signature and file
     def _signature(self, args):
         leaves, tree = jax.tree.flatten(args)
-        return leaves, tree, (str(tree), tuple((tuple(l.shape), str(l.dtype), bool(getattr(l, "weak_type", False)))
-                                               for l in leaves))
+        return leaves, tree, (tree, tuple((tuple(l.shape), str(l.dtype), bool(getattr(l, "weak_type", False)))
+                                          for l in leaves))
 
     def path_for(self, sig) -> str:
-        h = hashlib.sha256(repr((code_fingerprint(), self.name, self.key, sig)).encode()).hexdigest()[:32]
+        tree, avals = sig
+        h = hashlib.sha256(repr((code_fingerprint(), self.name, self.key, str(tree), avals)).encode()).hexdigest()[:32]
         return os.path.join(_DIR, f"{self.name}-{h}.jaxexport")
 
     def _load(self, path, n_in):
@@ -192,17 +193,10 @@ class ExportedJit:
         return jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals])
 
     def __call__(self, *args):
-        hit = None if _DIR is None else self._resolve(args)[1]
+        leaves, hit = (None, None) if _DIR is None else self._resolve(args)
         if hit is None:
             if self._plain is None:
                 self._plain = jax.jit(self.fn, donate_argnums=self.donate, **self.jit_kw)
             return self._plain(*args)
         call, out_tree, _ = hit
-        return jax.tree.unflatten(out_tree, call(*jax.tree.leaves(args)))
-
-
-def summary() -> str:
-    return (f"export cache {_DIR}: {STATS['loaded']} loaded, {STATS['exported']} exported"
-            + (f", {STATS['replaced']} replaced" if STATS["replaced"] else "")
-            + (f", {STATS['failed']} not exportable" if STATS["failed"] else ""))
-
+        return jax.tree.unflatten(out_tree, call(*leaves))

@@ -151,6 +151,37 @@ def _mjx_active_contacts(scene, qpos):
     return sorted(zip(pairs, np.round(dist[act], 5))), len(dist)
 
 
+def test_mjx_max_contact_points_keeps_active_contacts():
+    """SceneSpec.max_contact_points (MJX's cap on contact rows per condim group, smallest distance
+    first): a tower of 3 cubes + 1 cube settled by C MuJoCo has 16 active contacts (4 cubes x 4
+    table / cube-below corners). A cap of 24 keeps all 16 (the diagnostic counts none dropped) and
+    MJX emits 24 rows instead of 146; a cap of 12 must drop 4, and the diagnostic says so."""
+    from mujoco.mjx._src.collision_driver import make_condim
+
+    from envs.physics.mjx_backend import active_contacts
+    pos = np.array([[-0.1, 0.1, 0.0199], [-0.1, 0.1, 0.0598], [-0.1, 0.1, 0.0997], [0.1, -0.2, 0.0199]], np.float32)
+    got = {}
+    for cap in (24, 12):
+        scene = build_scene(SceneSpec(cube=4, max_geom_pairs=16, max_contact_points=cap))
+        q, mp, mq = default_state(scene)
+        q, mp, mq = place_objects(scene, q, mp, mq, pos, np.tile([1.0, 0, 0, 0], (4, 1)).astype(np.float32),
+                                  np.ones(4, bool))
+        m = scene.mj_model
+        d = mujoco.MjData(m)
+        d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = q, mp, mq
+        d.ctrl[:7] = scene.home_q
+        for _ in range(100):   # settle (C MuJoCo ignores the cap)
+            mujoco.mj_step(m, d)
+        c_active = sum(1 for c in d.contact[:d.ncon] if c.dist < 0)
+        assert len(make_condim(m)) == cap
+        kept, every = jax.jit(lambda q: active_contacts(scene, q, mp, mq))(d.qpos.astype(np.float32))
+        got[cap] = (int(kept), int(every), c_active)
+    assert got[24] == (16, 16, 16)
+    assert got[12] == (12, 16, 16)
+    with pytest.raises(ValueError, match="SceneSpec.max_contact_points"):
+        build_scene(SceneSpec(cube=1, max_contact_points=0))
+
+
 def test_mjx_max_geom_pairs_keeps_touching_pairs():
     """SceneSpec.max_geom_pairs (MJX's narrow-phase budget per collision group): a tower of 3
     cubes has 2 touching cube-cube pairs among 6 cube-cube + 8 finger-pad-cube box pairs. With a

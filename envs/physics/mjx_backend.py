@@ -82,3 +82,28 @@ class MjxBackend:
         c = d._impl.contact
         contact = finger_contact_jnp(self.geom_obj, self.geom_side, self.scene.nobj, c.geom, c.dist)
         return (d.qpos, d.qvel, d.qacc_warmstart, d.time, d.xpos, d.xquat, contact, jnp.zeros((), bool))
+
+
+def active_contacts(scene: Scene, qpos, mocap_pos, mocap_quat):
+    """Active contacts (dist < includemargin) of one world as MJX emits them: ``(kept, every)``.
+
+    ``kept`` counts the rows of the scene's own model (with its ``max_contact_points`` cap, if
+    any); ``every`` those of the same model without the cap. ``every - kept`` active contacts
+    were dropped by the cap; 0 means the cap cost nothing at this state. Diagnostic for benches
+    and tests (two collision passes), not for the stepping loop.
+    """
+    m_cap = mjx.put_model(scene.mj_model, impl="jax")
+    mm = scene.mj_model.__copy__()
+    nid = mujoco.mj_name2id(mm, mujoco.mjtObj.mjOBJ_NUMERIC, "max_contact_points")
+    if nid >= 0:
+        mm.numeric_data[mm.numeric_adr[nid]] = -1
+    m_all = mjx.put_model(mm, impl="jax")
+    f = jnp.float32
+
+    def count(m):
+        d = mjx.make_data(m).replace(qpos=jnp.asarray(qpos, f), mocap_pos=jnp.asarray(mocap_pos, f),
+                                     mocap_quat=jnp.asarray(mocap_quat, f))
+        c = mjx.collision(m, mjx.kinematics(m, d))._impl.contact
+        return jnp.sum(c.dist < c.includemargin)
+    return count(m_cap), count(m_all)
+

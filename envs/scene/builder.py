@@ -49,6 +49,12 @@ class SceneSpec:
     object_contacts: bool = True
     # MJX narrow-phase pair budget per collision group (see MJX_MAX_GEOM_PAIRS); -1 = every pair.
     max_geom_pairs: int = MJX_MAX_GEOM_PAIRS
+    # MJX contact-point cap per condim group (MJX's max_contact_points numeric; -1 = off, C
+    # MuJoCo ignores it): after the narrow phase only the K contacts with the smallest distance
+    # become constraint rows. Every row costs solver work each substep whether or not it is
+    # active; an active contact (dist < margin) is dropped only when more than K are active at
+    # once, which ``envs.physics.contact_saturated`` reports.
+    max_contact_points: int = -1
 
     def validate(self) -> "SceneSpec":
         for kind in objects.KINDS:
@@ -61,6 +67,10 @@ class SceneSpec:
                 or (self.max_geom_pairs < 1 and self.max_geom_pairs != -1)):
             raise ValueError(f"SceneSpec.max_geom_pairs: must be an int >= 1 or -1 (every pair), "
                              f"got {self.max_geom_pairs!r}")
+        if (not isinstance(self.max_contact_points, (int, np.integer)) or isinstance(self.max_contact_points, bool)
+                or (self.max_contact_points < 1 and self.max_contact_points != -1)):
+            raise ValueError(f"SceneSpec.max_contact_points: must be an int >= 1 or -1 (off), "
+                             f"got {self.max_contact_points!r}")
         if self.tool not in ("gripper", "stick"):
             raise ValueError(f"SceneSpec.tool: unknown tool {self.tool!r} (valid: gripper, stick)")
         total = sum(getattr(self, k) for k in objects.KINDS)
@@ -149,8 +159,10 @@ def scene_xml(spec: SceneSpec) -> str:
     tendon, equality, actuators = franka.robot_extras_xml(spec.tool)
     equality += "".join(objects.button_weld_xml(i) for i, k in enumerate(kinds) if k == "button")
     w, h = CAMERA_RES
-    custom = (f'<custom><numeric name="max_geom_pairs" data="{int(spec.max_geom_pairs)}"/></custom>'
-              if spec.max_geom_pairs > 0 else "")
+    numerics = [(name, v) for name, v in (("max_geom_pairs", spec.max_geom_pairs),
+                                          ("max_contact_points", spec.max_contact_points)) if v > 0]
+    custom = ("<custom>" + "".join(f'<numeric name="{name}" data="{int(v)}"/>' for name, v in numerics)
+              + "</custom>") if numerics else ""
     return f"""<mujoco model="ledger_franka">
   {custom}
   <compiler angle="radian" autolimits="true"/>

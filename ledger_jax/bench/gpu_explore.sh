@@ -2,10 +2,11 @@
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
-#   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   latency solver2 solver3 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
 #   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA, PAPER_ARGS)
 #   repro (session 6: the same episodes twice, plain and with deterministic XLA ops; REPRO_TASKS)
 #   batchfit (session 7: batches above 1024, each stopped after BATCH_S s; BATCHES)
+#   render4 (session 9: the renderer's pair-list layout, new vs --legacy-lists, tile 8 and 16)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -117,6 +118,17 @@ grp_solver2() {  # throughput at 8192 worlds: the mass-matrix layout and the CG 
   run s2_dense_i2 90 $P --jacobian dense --iterations 2 --ls-iterations 4
   run s2_elliptic 90 $P --cone elliptic
 }
+grp_solver3() {  # session 9: MJX's contact-point cap (max_contact_points) at 8192 worlds, baseline first
+  local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --json"
+  run s3_base 90 $Q
+  run s3_cap64 90 $Q --max-contact-points 64
+  run s3_i2 90 $Q --iterations 2 --ls-iterations 4
+  run s3_cap64_i2 90 $Q --max-contact-points 64 --iterations 2 --ls-iterations 4
+  run s3_cap64_i2_dense 90 $Q --max-contact-points 64 --iterations 2 --ls-iterations 4 --jacobian dense
+  run s3_cap64_cg 90 $Q --max-contact-points 64 --solver cg --iterations 4 --ls-iterations 8
+  run s3_cap64_i2_16k 120 python3 -m ledger_jax.bench physics --backend mjx --worlds 16384 --steps 10 --repeats 1 \
+    --max-contact-points 64 --iterations 2 --ls-iterations 4 --json
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -188,10 +200,18 @@ grp_render3() {  # render_batch vs vmap(render) in the same process (bench defau
   run rend3_t16 150 $R --worlds 2048 --iters 3 --tile 16 --profile /tmp/prof_rend16
   run rend3_t16_8k 240 $R --worlds 8192 --iters 2 --tile 16 --path batch
 }
+grp_render4() {  # session 9: the pair lists' new layout (unused slots skipped, two-level prefix count) vs the
+  # old one (--legacy-lists, baseline first), same pictures; per-world path, then render_batch; 2048 worlds
+  run rend4_t8_legacy 100 $R --worlds 2048 --iters 3 --path per-world --legacy-lists
+  run rend4_t16_legacy 100 $R --worlds 2048 --iters 3 --path per-world --legacy-lists --tile 16
+  run rend4_t8 100 $R --worlds 2048 --iters 3 --path per-world
+  run rend4_t16 100 $R --worlds 2048 --iters 3 --path per-world --tile 16 --profile /tmp/prof_rend4_t16
+  run rend4_t16_batch 100 $R --worlds 2048 --iters 3 --path batch --tile 16
+}
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

@@ -88,7 +88,8 @@ JACOBIANS = {"dense": "mjJAC_DENSE", "sparse": "mjJAC_SPARSE", "auto": "mjJAC_AU
 
 
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
-        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None, cone=None):
+        max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None, cone=None,
+        max_contact_points=None):
     import jax
     import jax.numpy as jnp
 
@@ -99,6 +100,8 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     spec = dict(SCENES[scene_name])
     if max_geom_pairs is not None:
         spec["max_geom_pairs"] = max_geom_pairs
+    if max_contact_points is not None:
+        spec["max_contact_points"] = max_contact_points
     scene = build_scene(SceneSpec(**spec))
     opt = scene.mj_model.opt   # solver overrides apply to both the baseline and the backend
     for field, v, table, enum in (("solver", solver, SOLVERS, mujoco.mjtSolver), ("cone", cone, CONES, mujoco.mjtCone),
@@ -151,6 +154,13 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     adr = np.asarray(scene.obj_qpos_adr)[cubes][:, None] + np.arange(3)[None, :]
     drift = (np.linalg.norm(np.asarray(out.qpos)[:, adr] - q[adr][None], axis=-1) * 1e3 if cubes
              else np.zeros((1, 1)))
+    # what the contact-point cap dropped at the final state of every world: active contacts
+    # (dist < margin) among the rows kept vs among every row MJX would emit without the cap
+    kept_act = every_act = None
+    if name == "mjx" and scene.spec.max_contact_points > 0:
+        from envs.physics.mjx_backend import active_contacts
+        kept, every = jax.jit(jax.vmap(lambda s: active_contacts(scene, s.qpos, s.mocap_pos, s.mocap_quat)))(out)
+        kept_act, every_act = np.asarray(kept), np.asarray(every)
     res = {
         "bench": "physics", "backend": name, "device": str(jax.devices()[0].device_kind),
         "platform": jax.devices()[0].platform, "scene": scene_name, "nobj": scene.nobj,
@@ -165,7 +175,9 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
         "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
         "ncon_single_world": ncon, "max_geom_pairs": scene.spec.max_geom_pairs,
-        "mjx_contacts": _mjx_contacts(scene), "diverged_worlds": int(np.asarray(out.diverged).sum()),
+        "mjx_contacts": _mjx_contacts(scene), "max_contact_points": scene.spec.max_contact_points,
+        "active_contacts_max": None if kept_act is None else int(every_act.max()),
+        "active_contacts_dropped": None if kept_act is None else int((every_act - kept_act).sum()), "diverged_worlds": int(np.asarray(out.diverged).sum()),
         "cube_drift_mm_max": round(float(np.nanmax(drift)), 3), "cube_drift_mm_mean": round(float(np.nanmean(drift)), 3),
     }
     if prof is not None:
@@ -184,6 +196,8 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--max-geom-pairs", type=int, default=None,
                    help="MJX narrow-phase pairs per collision group (-1 = every pair; default: the scene's)")
+    p.add_argument("--max-contact-points", type=int, default=None,
+                   help="MJX: keep only the K contacts with the smallest distance per condim group (-1 = off)")
     p.add_argument("--solver", default=None, help="override the scene's constraint solver: newton or cg")
     p.add_argument("--cone", default=None, help="override the friction cone: pyramidal or elliptic")
     p.add_argument("--jacobian", default=None, help="override the Jacobian/mass-matrix layout: dense, sparse or auto")
@@ -197,7 +211,8 @@ def main(argv=None) -> int:
         p.error("--worlds and --steps must be >= 1")
     try:
         res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs,
-                  a.solver, a.iterations, a.ls_iterations, a.profile, a.jacobian, a.cone)
+                  a.solver, a.iterations, a.ls_iterations, a.profile, a.jacobian, a.cone,
+                  a.max_contact_points)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -10,7 +10,10 @@ Design (why it is fast and memory-bounded):
 - Culling (``cull="pairs"``, the default; see ``_render_pairs``): per world the (tile, geom)
   overlaps are compacted into fixed-capacity work lists (sized per scene and camera,
   ``pair_caps``: a camera on the moving hand sees near geoms large), so the work follows what each
-  tile really overlaps. A geom overlaps a tile if both its screen rectangle and the image of a
+  tile really overlaps (the lists' unused slots point one past the last tile, so the scatters that
+  merge the items' hits skip them without evaluating their ray tests; the compaction counts per tile,
+  then across tiles, not over the flat overlaps: see ``_compact``). A geom overlaps a tile if both its
+  screen rectangle and the image of a
   swept sphere containing it reach the tile (``_swept_overlap``); shadow rays test each geom's exact
   extent across the light (``_light_overlap``). Overflowing items are dropped and counted
   (``render_debug``, ``render_batch_debug``). ``render_batch`` (see ``render_batch_debug``)
@@ -102,7 +105,7 @@ class Renderer:
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24,
                  cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None,
-                 batch_frac: Union[float, Dict[str, float], None] = None):
+                 batch_frac: Union[float, Dict[str, float], None] = None, legacy_lists: bool = False):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
@@ -118,6 +121,9 @@ class Renderer:
         if cull not in ("tiles", "pairs"):
             raise ValueError(f"Renderer(cull={cull!r}): valid: tiles, pairs")
         self.cull = cull
+        # the work-list layout before session 9 (same pictures, slower on GPU: see _pairs_legacy);
+        # kept only so the bench can time both in one process (--legacy-lists)
+        self.legacy_lists = bool(legacy_lists)
         self.entity_names = names
         self.nentity = max(len(names), int(geom_entity.max()) + 1)
 
@@ -481,7 +487,10 @@ class Renderer:
         u = u / jnp.linalg.norm(u)
         v = jnp.cross(light, u)
         basis = jnp.stack([u, v, light], -1)                              # [3,3]
-        pp = p @ basis                                                    # [T,P,3]
+        # [T,P,3]; elementwise, not p @ basis: a batched matmul with K = 3 was a GEMM kernel of its own
+        # on the GPU (reading and writing every hit point; TF32 there, too) instead of fusing into the
+        # min / max below
+        pp = p @ basis if self.legacy_lists else G.mtv(basis, p)
         big = 1e9
         lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
@@ -514,8 +523,21 @@ class Renderer:
     # ------------------------------------------------------------------ pair-list culling
     def _pairs(self, overlap, cap):
         """Compact the True entries of ``overlap`` [T, Gg] into at most ``cap`` (tile, geom) work
-        items (prefix count + scatter; no sort): (tile [cap], local geom [cap], valid [cap], entries n;
-        the ``max(n - cap, 0)`` past the capacity are dropped)."""
+        items, in (tile, geom) order: (tile [cap], local geom [cap], valid [cap], entries n; the
+        ``max(n - cap, 0)`` past the capacity are dropped). Unused slots get tile ``T``, one past the
+        last: the scatters into [T, P] skip them (out of bounds), on the GPU without evaluating their
+        ray tests (see ``_compact``). ``legacy_lists``: the earlier layout (unused slots on tile 0)."""
+        if self.legacy_lists:
+            return self._pairs_legacy(overlap, cap)
+        ntiles, ng = overlap.shape
+        item, valid, n = _compact(overlap, cap, ntiles * ng)
+        return item // ng, item % ng, valid, n
+
+    @staticmethod
+    def _pairs_legacy(overlap, cap):
+        """``_pairs`` before session 9 (kept to time against, ``legacy_lists``): one prefix count
+        over the flat [T * Gg] overlaps (on GPU a multi-pass scan), unused slots on item 0, so
+        their ray tests ran and their scatter updates all landed on tile 0's pixels."""
         ng = overlap.shape[1]
         flat = overlap.reshape(-1)
         pos = jnp.cumsum(flat) - 1
@@ -621,7 +643,7 @@ class Renderer:
             dropped = dropped + jnp.maximum(items[k] - caps[k], 0)
             g = jnp.asarray(grp.gids)[gl]                                                # [cap]
             t = self._item_hits(grp.gtype, r[g], c[g], size[g], d[ti], valid)            # [cap, P]
-            keys = keys.at[ti].min(self._pack(t, g[:, None]))
+            keys = keys.at[ti].min(self._pack(t, g[:, None]), mode="drop")    # unused slots: tile T, skipped
         hit, gi, t, p, n, light, lam = self._surface(keys, d, c, r, crot)
         if self.shadows:
             sh, drop, shadow_items = self._shadowed_pairs(p + 1e-4 * n, hit & (lam > 0), light, c, r, size, vis, caps)
@@ -646,16 +668,24 @@ class Renderer:
             g = jnp.asarray(grp.gids)[gl]
             blocked = self._item_blocked(grp.gtype, r[g], c[g], size[g], p[ti],
                                          jnp.broadcast_to(light, (g.shape[0], 3)), valid)
-            shadow = shadow.at[ti].max(blocked.astype(jnp.int32))
+            shadow = shadow.at[ti].max(blocked.astype(jnp.int32), mode="drop")
         return jnp.where(active, shadow > 0, False).astype(jnp.float32), dropped, items
 
     # ------------------------------------------------------------------ batch-level pair lists
-    @staticmethod
-    def _batch_pairs(overlap, cap):
+    def _batch_pairs(self, overlap, cap):
         """Compact the True entries of ``overlap`` [R, Gg] (rows: world-major (world, tile)) into
-        exactly ``cap`` work items: (row [cap], local geom [cap], valid [cap]). As ``_pairs``, but
-        entries past ``cap`` (never reached: the caller checked the count) and False entries are
-        scattered out of bounds and skipped (``mode="drop"``), not all onto one spare slot."""
+        exactly ``cap`` work items: (row [cap], local geom [cap], valid [cap]). As ``_pairs`` (the
+        caller checked that the count fits ``cap``); unused slots get row ``R``, out of bounds of the
+        [R, P] scatters, which skip them."""
+        if self.legacy_lists:
+            return self._batch_pairs_legacy(overlap, cap)
+        nrows, ng = overlap.shape
+        item, valid, _ = _compact(overlap, cap, nrows * ng)
+        return item // ng, item % ng, valid
+
+    @staticmethod
+    def _batch_pairs_legacy(overlap, cap):
+        """``_batch_pairs`` before session 9 (``legacy_lists``): a flat prefix count, unused slots on row 0."""
         ng = overlap.shape[1]
         flat = overlap.reshape(-1)
         pos = jnp.cumsum(flat, dtype=jnp.int32) - 1
@@ -766,7 +796,7 @@ class Renderer:
             b, ti = row // ntiles, row % ntiles
             g = jnp.asarray(grp.gids)[gl]
             t = self._item_hits(grp.gtype, r[b, g], c[b, g], size[g], d[ti], valid)
-            keys = keys.at[row].min(self._pack(t, g[:, None]))
+            keys = keys.at[row].min(self._pack(t, g[:, None]), mode="drop")   # unused slots: row B * T, skipped
         keys = keys.reshape((nb, ntiles) + keys.shape[1:])
         hit, gi, t, p, n, light, lam = jax.vmap(self._surface, in_axes=(0, None, 0, 0, 0))(keys, d, c, r, crot)
         dropped = jnp.zeros(nb, jnp.int32)
@@ -798,7 +828,7 @@ class Renderer:
                 b = row // ntiles
                 g = jnp.asarray(grp.gids)[gl]
                 blocked = self._item_blocked(grp.gtype, r[b, g], c[b, g], size[g], pf[row], light[b], valid)
-                shadow = shadow.at[row].max(blocked.astype(jnp.int32))
+                shadow = shadow.at[row].max(blocked.astype(jnp.int32), mode="drop")
             shadow = shadow.reshape(nb, ntiles, npix)
             return jnp.where(active, shadow > 0, False).astype(jnp.float32), jnp.zeros(nb, jnp.int32), jnp.int32(0)
 
@@ -815,6 +845,35 @@ class Renderer:
         a = a.reshape((self.nty, self.ntx, tile, tile) + a.shape[2:])
         a = jnp.swapaxes(a, 1, 2).reshape((self.nty * tile, self.ntx * tile) + a.shape[4:])
         return a[: self.height, : self.width]
+
+
+def _compact(overlap, cap: int, fill: int):
+    """The True entries of ``overlap`` [R, Gg] as flat indices ``row * Gg + col`` in row-major order, in
+    a list of static length ``cap``: (item int32 [cap], ``fill`` in the unused slots; valid [cap];
+    entries n int32, of which those past ``cap`` are dropped).
+
+    Why not one prefix count over the flat [R * Gg] entries: XLA rewrites a long cumsum into a
+    hierarchical scan (slices, pads and adds, several passes over the whole array; probably part of
+    the slice kernels of the profiled GPU frame, not verified). Here each row's count is reduced
+    first, the running count is taken over the R rows only, and the rank inside a row over its Gg
+    entries (a short axis); the positions are the same. Entries that get no slot (False, or past
+    ``cap``) are scattered out of bounds and skipped, not all onto one spare slot (every one of them
+    a write to the same address).
+
+    Why unused slots point out of bounds (``fill``, chosen by the caller one past the last row): the
+    [R, P] scatters that merge the items' hits skip an update whose index is out of bounds, and XLA's
+    GPU scatter emitter tests the index before it evaluates the fused update (the item's ray tests),
+    so an unused slot costs one index read. Before, they all pointed at row 0: their ray tests ran
+    and their atomics all hit row 0's pixels (on the bench scene 87% of the primary and 84% of the
+    shadow slots are unused)."""
+    nrows, ng = overlap.shape
+    per_row = jnp.sum(overlap, -1, dtype=jnp.int32)                                   # [R]
+    start = jnp.cumsum(per_row) - per_row                                              # exclusive
+    pos = start[:, None] + jnp.cumsum(overlap, -1, dtype=jnp.int32) - 1                # [R, Gg]
+    n = start[-1] + per_row[-1]
+    slot = jnp.where(overlap & (pos < cap), pos, cap).reshape(-1)
+    item = jnp.full(cap, fill, jnp.int32).at[slot].set(jnp.arange(nrows * ng, dtype=jnp.int32), mode="drop")
+    return item, jnp.arange(cap) < n, n
 
 
 DEFAULT_K_CULL = {"box": 8, "capsule": 6, "cylinder": 4, "sphere": 4, "ellipsoid": 4}

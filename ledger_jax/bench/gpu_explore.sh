@@ -122,10 +122,10 @@ grp_solver3() {  # session 9: MJX's contact-point cap (max_contact_points) at 81
   local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --json"
   run s3_base 90 $Q
   run s3_cap64 90 $Q --max-contact-points 64
-  run s3_i2 90 $Q --iterations 2 --ls-iterations 4
+  [ -n "${S3_ALL:-}" ] && run s3_i2 90 $Q --iterations 2 --ls-iterations 4
   run s3_cap64_i2 90 $Q --max-contact-points 64 --iterations 2 --ls-iterations 4
-  run s3_cap64_i2_dense 90 $Q --max-contact-points 64 --iterations 2 --ls-iterations 4 --jacobian dense
-  run s3_cap64_cg 90 $Q --max-contact-points 64 --solver cg --iterations 4 --ls-iterations 8
+  [ -n "${S3_ALL:-}" ] && run s3_cap64_i2_dense 90 $Q --max-contact-points 64 --iterations 2 --ls-iterations 4 --jacobian dense
+  [ -n "${S3_ALL:-}" ] && run s3_cap64_cg 90 $Q --max-contact-points 64 --solver cg --iterations 4 --ls-iterations 8
   run s3_cap64_i2_16k 120 python3 -m ledger_jax.bench physics --backend mjx --worlds 16384 --steps 10 --repeats 1 \
     --max-contact-points 64 --iterations 2 --ls-iterations 4 --json
 }
@@ -200,13 +200,14 @@ grp_render3() {  # render_batch vs vmap(render) in the same process (bench defau
   run rend3_t16 150 $R --worlds 2048 --iters 3 --tile 16 --profile /tmp/prof_rend16
   run rend3_t16_8k 240 $R --worlds 8192 --iters 2 --tile 16 --path batch
 }
-grp_render4() {  # session 9: the pair lists' new layout (unused slots skipped, two-level prefix count) vs the
-  # old one (--legacy-lists, baseline first), same pictures; per-world path, then render_batch; 2048 worlds
-  run rend4_t8_legacy 100 $R --worlds 2048 --iters 3 --path per-world --legacy-lists
-  run rend4_t16_legacy 100 $R --worlds 2048 --iters 3 --path per-world --legacy-lists --tile 16
-  run rend4_t8 100 $R --worlds 2048 --iters 3 --path per-world
-  run rend4_t16 100 $R --worlds 2048 --iters 3 --path per-world --tile 16 --profile /tmp/prof_rend4_t16
-  run rend4_t16_batch 100 $R --worlds 2048 --iters 3 --path batch --tile 16
+grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots skipped by the scatters, two-level
+  # prefix count, elementwise light-space projection) vs the layout before it (--legacy-lists: same pictures),
+  # baseline first: the old default (tile 8, old layout), then tile 16 (a candidate default), 2048 worlds
+  run rend4_t8_legacy 60 $R --worlds 2048 --iters 3 --path per-world --tile 8 --legacy-lists
+  run rend4_t16_legacy 60 $R --worlds 2048 --iters 3 --path per-world --tile 16 --legacy-lists
+  run rend4_t8 60 $R --worlds 2048 --iters 3 --path per-world --tile 8
+  run rend4_t16 60 $R --worlds 2048 --iters 3 --path per-world --tile 16 --profile /tmp/prof_rend4_t16
+  run rend4_t16_batch 60 $R --worlds 2048 --iters 3 --path batch --tile 16
 }
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }

@@ -101,7 +101,7 @@ def main(argv=None) -> int:
     ap.add_argument("--scene", default="library", help="library | demo | a task name from envs.TASKS")
     ap.add_argument("--camera", default="front")
     ap.add_argument("--iters", type=int, default=5)
-    ap.add_argument("--tile", type=int, default=8)
+    ap.add_argument("--tile", type=int, default=None, help="pixel tile side (default: the renderer's, 8)")
     ap.add_argument("--k-cull", type=int, default=None, help="candidates per tile for every geom type "
                     "(default: the renderer's per-type capacities)")
     ap.add_argument("--k-shadow", type=int, default=4)
@@ -116,6 +116,9 @@ def main(argv=None) -> int:
                     help="render_batch's work lists: this fraction of the per-world pair capacities per world, "
                     "for every type (F) or for some (e.g. capsule=0.1,shadow_capsule=0.6; keys as pair_cap); "
                     "default: the renderer's DEFAULT_BATCH_FRAC")
+    ap.add_argument("--legacy-lists", action="store_true",
+                    help="the pair work lists as before session 9 (unused slots scattered onto tile 0, flat prefix "
+                    "count, light-space matmul): same pictures, to time against the current layout")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="trace 3 calls with jax.profiler into DIR and summarise the device kernels")
     ap.add_argument("--json", action="store_true")
@@ -145,9 +148,10 @@ def main(argv=None) -> int:
         device = accel[0]
     scene = _scene(args.scene)
     try:
-        rend = Renderer(scene, args.res, args.res, tile=args.tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
+        tile = {} if args.tile is None else {"tile": args.tile}
+        rend = Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
                         tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                        cull=args.cull, batch_frac=args.batch_frac)
+                        cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists)
         rend.camera(args.camera)  # validates the name
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
@@ -221,8 +225,8 @@ def main(argv=None) -> int:
         "bench": "render", "backend": args.backend, "device": str(device),
         "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
-        "shadows": not args.no_shadows, "tile": args.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
-        "tile_chunk": args.tile_chunk, "cull": args.cull, **first,
+        "shadows": not args.no_shadows, "tile": rend.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
+        "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, **first,
     }
     if len(runs) == 2:
         other = runs[1][1]

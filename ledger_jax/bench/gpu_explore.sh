@@ -2,7 +2,7 @@
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
-#   latency solver2 solver3 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   latency solver2 solver3 solver4 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
 #   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA, PAPER_ARGS)
 #   repro (session 6: the same episodes twice, plain and with deterministic XLA ops; REPRO_TASKS)
 #   batchfit (session 7: batches above 1024, each stopped after BATCH_S s; BATCHES)
@@ -129,6 +129,15 @@ grp_solver3() {  # session 9: MJX's contact-point cap (max_contact_points) at 81
   run s3_cap64_i2_16k 120 python3 -m ledger_jax.bench physics --backend mjx --worlds 16384 --steps 10 --repeats 1 \
     --max-contact-points 64 --iterations 2 --ls-iterations 4 --json
 }
+grp_solver4() {  # next after run 9: what bounds the capped step (profile), then the levers left, at 8192 worlds
+  local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --max-contact-points 64 --json"
+  run s4_cap64_i2_prof 120 $Q --iterations 2 --ls-iterations 4 --profile /tmp/prof_s4
+  run s4_cap64_i2_gp8 90 $Q --iterations 2 --ls-iterations 4 --max-geom-pairs 8
+  run s4_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
+  run s4_cap64_cg 90 $Q --solver cg --iterations 4 --ls-iterations 8
+  run s4_cap56_i2 90 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 \
+    --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -212,7 +221,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

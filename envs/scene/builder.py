@@ -53,7 +53,7 @@ class SceneSpec:
     # MuJoCo ignores it): after the narrow phase only the K contacts with the smallest distance
     # become constraint rows. Every row costs solver work each substep whether or not it is
     # active; an active contact (dist < margin) is dropped only when more than K are active at
-    # once, which ``envs.physics.contact_saturated`` reports.
+    # once, which ``envs.physics.mjx_backend.active_contacts`` counts.
     max_contact_points: int = -1
 
     def validate(self) -> "SceneSpec":

@@ -2,11 +2,12 @@
 # Sensitivity runs on the GPU machine (what the contact budget and the renderer's culling knobs
 # cost): bash ledger_jax/bench/gpu_explore.sh [groups...]
 #   groups: physics render policy (sessions 1-2); solver render2 policy2 loop batch mps objmem1-3 (run 4's plan);
-#   latency solver2 solver3 solver4 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
+#   latency solver2 mpsphys objwarm objmem render3 (session 4, run in the order named; OBJ_TASKS="A B" narrows objwarm/objmem)
 #   paper (session 5: the paper protocol; PAPER_WORKERS, PAPER_MPS=1, PAPER_XLA, PAPER_ARGS)
 #   repro (session 6: the same episodes twice, plain and with deterministic XLA ops; REPRO_TASKS)
 #   batchfit (session 7: batches above 1024, each stopped after BATCH_S s; BATCHES)
-#   render4 (session 9: the renderer's pair-list layout, new vs --legacy-lists, tile 8 and 16)
+#   solver3 render4 (session 9: MJX's contact-point cap; the renderer's pair-list layout vs --legacy-lists)
+#   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"

@@ -177,7 +177,8 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         "ncon_single_world": ncon, "max_geom_pairs": scene.spec.max_geom_pairs,
         "mjx_contacts": _mjx_contacts(scene), "max_contact_points": scene.spec.max_contact_points,
         "active_contacts_max": None if kept_act is None else int(every_act.max()),
-        "active_contacts_dropped": None if kept_act is None else int((every_act - kept_act).sum()), "diverged_worlds": int(np.asarray(out.diverged).sum()),
+        "active_contacts_dropped": None if kept_act is None else int((every_act - kept_act).sum()),
+        "diverged_worlds": int(np.asarray(out.diverged).sum()),
         "cube_drift_mm_max": round(float(np.nanmax(drift)), 3), "cube_drift_mm_mean": round(float(np.nanmean(drift)), 3),
     }
     if prof is not None:

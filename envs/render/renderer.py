@@ -679,9 +679,7 @@ class Renderer:
         [R, P] scatters, which skip them."""
         if self.legacy_lists:
             return self._batch_pairs_legacy(overlap, cap)
-        nrows, ng = overlap.shape
-        item, valid, _ = _compact(overlap, cap, nrows * ng)
-        return item // ng, item % ng, valid
+        return self._pairs(overlap, cap)[:3]
 
     @staticmethod
     def _batch_pairs_legacy(overlap, cap):

@@ -74,11 +74,12 @@ grp_batch() {    # episodes/hour at large batches (one task, continuous batching
   run batch_4096 420 python3 -m ledger_jax.sweep --tasks PickXtimes --episodes 4096 --batch 4096 --backend mjx \
     --no-progress --out "$OUT/batch_4096"
 }
-grp_batchfit() { # the largest batch that fits (session 7): one task, BATCHES (default 4096 8192), each
+grp_batchfit() { # the largest batch that fits (session 7): one task, BATCHES (default 4096 8192), WAVES
+  # batches of episodes each (default 2: the second wave refills the slots, continuous batching), each
   # stopped by SIGTERM after BATCH_S s (default 170; the sweep stops at a chunk boundary and keeps its
   # files); results.json's metadata.timing has peak device bytes, device vs host seconds, slot steps/s
   for b in ${BATCHES:-4096 8192}; do
-    run "batch_$b" "${BATCH_S:-170}" python3 -m ledger_jax.sweep --tasks PickXtimes --episodes $(( 2 * b )) --batch "$b" \
+    run "batch_$b" "${BATCH_S:-170}" python3 -m ledger_jax.sweep --tasks PickXtimes --episodes $(( ${WAVES:-2} * b )) --batch "$b" \
       --backend mjx --no-progress --out "$OUT/batch_$b"
     python3 - "$OUT/batch_$b/results.json" <<'PY' 2>&1 | tee -a "$OUT/summary.txt"
 import json, sys

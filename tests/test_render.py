@@ -535,3 +535,62 @@ def test_render_batch_bad_inputs(library):
         Renderer(scene, batch_frac={"boxes": 0.5})
     with pytest.raises(ValueError, match=r"batch_frac\['box'\]=0.0"):
         Renderer(scene, batch_frac={"box": 0.0})
+
+
+def _fused_vs_xla(scene, xpos, xquat, rgba, cam, res, tile, **kw):
+    """impl="fused" against the XLA pair-list path (same tile, capacities) on one batch: (xla, fused)
+    outputs (rgb, depth, seg, dropped) as numpy."""
+    xla = Renderer(scene, res, res, tile=tile, **kw)
+    fused = Renderer(scene, res, res, tile=tile, impl="fused", **kw)
+    ref = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: xla.render_debug(p, q, c, cam)[:4]))(xpos, xquat, rgba))
+    out = jax.device_get(jax.jit(lambda p, q, c: fused.render_batch_debug(p, q, c, cam)[:4])(xpos, xquat, rgba))
+    return ref, out
+
+
+def _assert_same_pictures(ref, out, max_seg_diff=0):
+    (r0, d0, s0, o0), (r1, d1, s1, o1) = ref, out
+    assert r1.shape == r0.shape and r1.dtype == np.uint8 and d1.dtype == np.float32 and s1.dtype == np.int32
+    assert (s1 != s0).sum() <= max_seg_diff, (s1 != s0).sum()
+    same = s1 == s0
+    # colours: the XLA path rounds half to even, the kernel half up; depth: the XLA path keeps the
+    # nearest hit as a packed key (depth to 32 - geom bits bits, relative error < 2**-17 here)
+    assert np.abs(r1.astype(int) - r0)[same].max() <= 1
+    np.testing.assert_allclose(d1[same], d0[same], rtol=2e-5, atol=1e-6)
+    np.testing.assert_array_equal(o1, o0)
+
+
+def test_fused_kernel_equals_xla_path(library):
+    """Renderer(impl="fused"), one Pallas kernel per tile (interpreted on a CPU), draws what the XLA
+    path draws: library scene, front and wrist cameras, per-world colours (an object hidden in world 1),
+    tile 16 and 8; and with a box list too small for the scene, both drop the same items."""
+    from ledger_jax.bench.render import forward, library_states
+    scene = library[0]
+    ds = [forward(scene, *st) for st in library_states(scene, 2, seed=3)]
+    xpos, xquat = (np.stack([getattr(d, k) for d in ds]).astype(np.float32) for k in ("xpos", "xquat"))
+    rgba = np.stack([scene.geom_rgba] * 2).astype(np.float32)
+    rgba[1, scene.geom_entity == int(scene.obj_entity[0]), 3] = 0.0
+    for cam, tile in (("front", 16), ("wrist", 8)):
+        ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, cam, 64, tile)
+        assert (ref[2] > 0).mean() > 0.1, cam   # objects and the arm are in view (15% of the front view)
+        _assert_same_pictures(ref, out)
+    ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 64, 16, pair_cap={"box": 8})
+    assert (out[3] > 0).all()
+    _assert_same_pictures(ref, out)
+    with pytest.raises(ValueError, match="power-of-two tile"):
+        Renderer(scene, 64, 64, tile=12, impl="fused")
+    with pytest.raises(ValueError, match=r"impl='fused'\): needs cull='pairs'"):
+        Renderer(scene, 64, 64, impl="fused", cull="tiles")
+    with pytest.raises(ValueError, match="valid: xla, fused"):
+        Renderer(scene, 64, 64, impl="triton")
+
+
+@pytest.mark.gpu
+@pytest.mark.parametrize("task", ["VideoUnmask", "PatternLock"])
+def test_fused_kernel_on_gpu_equals_xla_path(task):
+    """On the accelerator the kernel compiles through Pallas' Triton backend: task scenes at 256x256,
+    both cameras, against the XLA path on the same device (a handful of edge pixels may differ, as
+    the two compilers contract floating-point operations differently)."""
+    scene, xpos, xquat, rgba = _task_worlds(task, [38, 1, 2])
+    for cam in CAMERAS:
+        ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, cam, 256, 16)
+        _assert_same_pictures(ref, out, max_seg_diff=int(0.001 * ref[2].size))

@@ -105,7 +105,8 @@ class Renderer:
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24,
                  cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None,
-                 batch_frac: Union[float, Dict[str, float], None] = None, legacy_lists: bool = False):
+                 batch_frac: Union[float, Dict[str, float], None] = None, legacy_lists: bool = False,
+                 impl: str = "xla", num_warps: int = 4):
         m, geom_entity, names = _source_tables(source)
         k_cull = _k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
@@ -121,6 +122,16 @@ class Renderer:
         if cull not in ("tiles", "pairs"):
             raise ValueError(f"Renderer(cull={cull!r}): valid: tiles, pairs")
         self.cull = cull
+        # impl="fused": one Pallas kernel per image tile (envs.render.fused), same culling and pictures
+        if impl not in ("xla", "fused"):
+            raise ValueError(f"Renderer(impl={impl!r}): valid: xla, fused")
+        if impl == "fused":
+            from envs.render import fused
+            fused.check_tile(int(tile))
+            if cull != "pairs":
+                raise ValueError(f"Renderer(impl='fused'): needs cull='pairs', got cull={cull!r}")
+        self.impl = impl
+        self.num_warps = int(num_warps)   # impl="fused" on a GPU: warps per (world, tile) program
         # the work-list layout before session 9 (same pictures, slower on GPU: see _pairs_legacy);
         # kept only so the bench can time both in one process (--legacy-lists)
         self.legacy_lists = bool(legacy_lists)
@@ -411,6 +422,11 @@ class Renderer:
         return ~near[None] | (dist <= reach[None])
 
     def _render(self, xpos, xquat, geom_rgba, camera):
+        if self.impl == "fused":   # a batch of one world (under a caller's vmap, Pallas adds a grid axis)
+            rgb, depth, seg, dropped, info = self._render_fused(*(jnp.asarray(a)[None] for a in (
+                xpos, xquat, geom_rgba)), camera)
+            return rgb[0], depth[0], seg[0], dropped[0], {k: v[0] if jnp.ndim(v) else v for k, v in info.items()
+                                                           if k != "path"}
         if self.cull == "pairs":
             return self._render_pairs(xpos, xquat, geom_rgba, camera)
         f, geom_rgba, vis, crot, c, r, overlap, near_z = self._frame_setup(xpos, xquat, geom_rgba, camera)
@@ -734,15 +750,10 @@ class Renderer:
                              f"use jax.vmap(render)")
         cam = self.camera(camera)
         xpos, xquat, geom_rgba = (jnp.asarray(a, jnp.float32) for a in (xpos, xquat, geom_rgba))
-        nbody, ngeom = self.mj_model.nbody, self.mj_model.ngeom
-        for field, a, tail in (("xpos", xpos, (nbody, 3)), ("xquat", xquat, (nbody, 4)),
-                               ("geom_rgba", geom_rgba, (ngeom, 4))):
-            if a.ndim != 3 or a.shape[1:] != tail:
-                raise ValueError(f"render_batch({field}): expected shape (B, {tail[0]}, {tail[1]}), got {a.shape}")
+        self._check_batch(xpos, xquat, geom_rgba)
+        if self.impl == "fused":
+            return self._render_fused(xpos, xquat, geom_rgba, cam)
         nb = xpos.shape[0]
-        if xquat.shape[0] != nb or geom_rgba.shape[0] != nb:
-            raise ValueError(f"render_batch: batch sizes differ: xpos {nb}, xquat {xquat.shape[0]}, "
-                             f"geom_rgba {geom_rgba.shape[0]}")
         world_caps, caps = self.pair_caps(cam), self.batch_caps(nb, cam)
         nitems = nb * len(self._tile_rect) * max([len(g.gids) for g in self.groups if g.culled], default=0)
         if nitems >= 2 ** 31:
@@ -764,6 +775,26 @@ class Renderer:
 
         rgb, depth, seg, dropped, path, shadow_totals = jax.lax.cond(fits, batch_path, per_world_path, None)
         return rgb, depth, seg, dropped, {"path": path, "overflow": jnp.any(dropped > 0), **totals, **shadow_totals}
+
+    def _check_batch(self, xpos, xquat, geom_rgba):
+        nbody, ngeom = self.mj_model.nbody, self.mj_model.ngeom
+        for field, a, tail in (("xpos", xpos, (nbody, 3)), ("xquat", xquat, (nbody, 4)),
+                               ("geom_rgba", geom_rgba, (ngeom, 4))):
+            if a.ndim != 3 or a.shape[1:] != tail:
+                raise ValueError(f"render_batch({field}): expected shape (B, {tail[0]}, {tail[1]}), got {a.shape}")
+        nb = xpos.shape[0]
+        if xquat.shape[0] != nb or geom_rgba.shape[0] != nb:
+            raise ValueError(f"render_batch: batch sizes differ: xpos {nb}, xquat {xquat.shape[0]}, "
+                             f"geom_rgba {geom_rgba.shape[0]}")
+
+    def _render_fused(self, xpos, xquat, geom_rgba, camera):
+        """``impl="fused"``: (rgb, depth, seg, dropped [B], info) as ``render_batch_debug``'s; info has
+        ``path`` 3 (``BATCH_PATHS``: "fused"), ``overflow`` and the items per culled type [B] (shadow
+        rays need no lists here, so there are no ``shadow_`` keys)."""
+        from envs.render import fused
+        rgb, depth, seg, dropped, items = fused.render_batch(self, xpos, xquat, geom_rgba, camera,
+                                                            num_warps=self.num_warps)
+        return rgb, depth, seg, dropped, {"path": jnp.int32(3), "overflow": jnp.any(dropped > 0), **items}
 
     def _batch_fit(self, overlap, world_caps, caps, prefix: str):
         """Batch overlap [B, T, G] -> (items per culled type keyed ``prefix + type``, whether the batch
@@ -969,7 +1000,7 @@ def _override(base: Dict[str, Any], value, field: str, cast) -> Dict[str, Any]:
 DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.3, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
                       "shadow_box": 0.75, "shadow_capsule": 0.8, "shadow_cylinder": 0.4, "shadow_sphere": 0.5,
                       "shadow_ellipsoid": 0.5}
-BATCH_PATHS = ("batch", "per_world", "batch_primary")   # render_batch_debug's info["path"]
+BATCH_PATHS = ("batch", "per_world", "batch_primary", "fused")   # render_batch_debug's info["path"]
 
 
 def _batch_fracs(frac) -> Dict[str, float]:

@@ -119,6 +119,10 @@ def main(argv=None) -> int:
     ap.add_argument("--legacy-lists", action="store_true",
                     help="the pair work lists as before session 9 (unused slots scattered onto tile 0, flat prefix "
                     "count, light-space matmul): same pictures, to time against the current layout")
+    ap.add_argument("--impl", choices=("xla", "fused"), default="xla",
+                    help="xla: the renderer's XLA program; fused: one Pallas kernel per image tile "
+                    "(envs.render.fused; batch path only, needs --cull pairs and a power-of-two --tile)")
+    ap.add_argument("--num-warps", type=int, default=4, help="--impl fused on a GPU: warps per tile program")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="trace 3 calls with jax.profiler into DIR and summarise the device kernels")
     ap.add_argument("--json", action="store_true")
@@ -126,6 +130,10 @@ def main(argv=None) -> int:
 
     if args.path is None:
         args.path = "both" if args.cull == "pairs" else "per-world"
+    if args.impl == "fused":
+        if args.path == "per-world":
+            raise SystemExit("error: --impl fused has only the batch path (one kernel over the batch)")
+        args.path = "batch"
     if args.cull != "pairs" and args.path != "per-world":
         raise SystemExit(f"error: --path {args.path} needs --cull pairs (render_batch); "
                          "--cull tiles has only per-world")
@@ -151,7 +159,8 @@ def main(argv=None) -> int:
         tile = {} if args.tile is None else {"tile": args.tile}
         rend = Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
                         tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                        cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists)
+                        cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists,
+                        impl=args.impl, num_warps=args.num_warps)
         rend.camera(args.camera)  # validates the name
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
@@ -198,7 +207,8 @@ def main(argv=None) -> int:
             res.update(batch_path_taken=BATCH_PATHS[int(info["path"])],
                        batch_frac={k: rend.batch_frac[k] for k in culled},
                        batch_cap={k: caps[k] for k in culled},
-                       batch_items={k: int(info[k]) for k in culled})   # -1: not counted (per-world path)
+                       batch_items={k: int(np.max(info[k])) for k in culled})   # -1: not counted (per-world
+            # path); fused: the most any world asked for (its lists are per world)
         elif args.cull == "pairs":
             res["items_max"] = {k: int(info[k]) for k in culled}       # per world, over the batch
         if dropped:
@@ -226,7 +236,8 @@ def main(argv=None) -> int:
         "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": rend.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
-        "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, **first,
+        "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, "impl": args.impl,
+        **({"num_warps": args.num_warps} if args.impl == "fused" else {}), **first,
     }
     if len(runs) == 2:
         other = runs[1][1]

@@ -573,7 +573,7 @@ def test_fused_kernel_equals_xla_path(library):
         ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, cam, 64, tile)
         assert (ref[2] > 0).mean() > 0.1, cam   # objects and the arm are in view (15% of the front view)
         _assert_same_pictures(ref, out)
-    ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 64, 16, pair_cap={"box": 8})
+    ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 32, 16, pair_cap={"box": 4})
     assert (out[3] > 0).all()
     _assert_same_pictures(ref, out)
     with pytest.raises(ValueError, match="power-of-two tile"):

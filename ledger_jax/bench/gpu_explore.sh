@@ -8,7 +8,8 @@
 #   batchfit (session 7: batches above 1024, each stopped after BATCH_S s; BATCHES)
 #   solver3 render4 (session 9: MJX's contact-point cap; the renderer's pair-list layout vs --legacy-lists)
 #   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
-#   render6 solver5 (session 10: the fused Pallas render kernel vs XLA; solver4's levers, the run-9 best first)
+#   render6 render6b solver5 (session 10: the fused Pallas render kernel vs XLA, its variants; solver4's
+#   levers, the run-9 best first)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -146,6 +147,9 @@ grp_render6() {  # session 10: the fused Pallas kernel (envs/render/fused.py) vs
   run r6_xla_t16 100 $R --tile 16
   run r6_fused_t16 100 $R --tile 16 --impl fused
   run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k fused -p no:cacheprovider
+}
+grp_render6b() {  # the fused kernel's tile and warp variants, its profile
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch"
   run r6_fused_t8 100 $R --tile 8 --impl fused
   run r6_fused_t32 100 $R --tile 32 --impl fused --num-warps 8
   run r6_fused_t16_w8 100 $R --tile 16 --impl fused --num-warps 8
@@ -159,6 +163,7 @@ grp_solver5() {  # session 10: solver4's levers, most promising first (the profi
   run s5_cap56_i2 90 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 \
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
+  run s5_cap64_i2_prof 120 $Q --iterations 2 --ls-iterations 4 --profile /tmp/prof_s5
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
@@ -243,7 +248,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 solver5 paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

@@ -576,6 +576,12 @@ def test_fused_kernel_equals_xla_path(library):
     ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 32, 16, pair_cap={"box": 4})
     assert (out[3] > 0).all()
     _assert_same_pictures(ref, out)
+    # the single-world API (a batch of one; under vmap Pallas adds a grid axis) draws the same
+    fused = Renderer(scene, 32, 32, tile=16, impl="fused", pair_cap={"box": 4})
+    per_world = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: fused.render_debug(p, q, c, "front")[:4]))(
+        xpos, xquat, rgba))
+    for a, b in zip(per_world, out):
+        np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="power-of-two tile"):
         Renderer(scene, 64, 64, tile=12, impl="fused")
     with pytest.raises(ValueError, match=r"impl='fused'\): needs cull='pairs'"):

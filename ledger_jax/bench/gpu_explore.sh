@@ -144,9 +144,10 @@ grp_solver4() {  # next after run 9: what bounds the capped step (profile), then
 }
 grp_render6() {  # session 10: the fused Pallas kernel (envs/render/fused.py) vs the XLA batch path, 2048 worlds
   local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch"
-  run r6_xla_t16 100 $R --tile 16
   run r6_fused_t16 100 $R --tile 16 --impl fused
-  run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k fused -p no:cacheprovider
+  run r6_xla_t16 100 $R --tile 16
+  run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and VideoUnmask" -p no:cacheprovider
+  run r6_gpu_test2 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and PatternLock" -p no:cacheprovider
 }
 grp_render6b() {  # the fused kernel's tile and warp variants, its profile
   local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch"

@@ -29,7 +29,7 @@ Pallas' interpreter (slow: for tests and small images). The tile side must be a 
 """
 from __future__ import annotations
 
-from typing import Dict, Optional
+from typing import Optional
 
 import jax
 import jax.numpy as jnp
@@ -258,9 +258,16 @@ def render_batch(rend, xpos, xquat, geom_rgba, camera, *, interpret: Optional[bo
 
 
 def check_tile(tile: int) -> None:
+    """``Renderer(impl="fused")``'s checks: a power-of-two tile, and on a GPU Pallas' Triton backend
+    (deprecated in JAX 0.11; a JAX without it gets this error instead of a failed compile)."""
     if tile & (tile - 1):
         raise ValueError(f"Renderer(impl='fused', tile={tile}): the fused kernel needs a power-of-two tile side")
+    if jax.default_backend() == "gpu":
+        try:
+            from jax.experimental.pallas import triton  # noqa: F401
+        except ImportError as e:
+            raise ValueError(f"Renderer(impl='fused'): this JAX ({jax.__version__}) has no Pallas Triton backend "
+                             f"({e}); use impl='xla'") from None
 
 
 __all__ = ["render_batch", "check_tile"]
-_ = Dict  # typing only

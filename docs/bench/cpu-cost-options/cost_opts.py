@@ -1,6 +1,6 @@
 """Flops / bytes (XLA cost analysis, CPU) of one MJX substep, cubes12, cap 64, 2/4 iterations: options."""
 import json, sys
-sys.path.insert(0, "/work/main")
+sys.path.insert(0, ".")  # run from the repo root
 import jax, jax.numpy as jnp, numpy as np, mujoco
 from mujoco import mjx
 from envs.scene import SceneSpec, build_scene

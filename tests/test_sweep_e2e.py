@@ -1,7 +1,11 @@
 """End to end: ``ledger_jax.sweep`` on a real task (CPU physics), resume, interrupt, batch-size invariance.
 
 One demonstration task (VideoUnmask: demo -> transcript -> ledger planner -> scripted pick),
-a few episodes, so the whole file compiles each batch size once.
+a few episodes, so the whole file compiles each batch size once. Compiling a runner costs more than
+its episodes on CI's 2 cores (about 40-65 s against 5 s an episode), so the tests reuse the module
+run's runner (batch 2, one video: ``harness.run_task`` caches runners in-process by task, batch, ...)
+wherever the batch is not what they test: the resume asks for two more episodes (batch 2, not 1), and
+the resume of the killed subprocess's sweep runs at batch 2 (the subprocess itself ran batch 1).
 """
 import json
 import os
@@ -77,15 +81,17 @@ def test_resume_runs_only_missing_episodes(first_run):
     before = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(out / "episodes.jsonl"))}
     lines_before = open(out / "episodes.jsonl").read().count("\n")
     with pytest.raises(C.ConfigError, match="--resume"):
-        sweep.run(_cfg(out, episodes=4), progress=False)
-    sweep.run(_cfg(out, episodes=4, resume=True), progress=False)
+        sweep.run(_cfg(out, episodes=5), progress=False)
+    # Two missing episodes fill the batch of 2: the module run's compiled runner is reused (a single
+    # missing episode would make the runner's batch 1 and compile a new one).
+    sweep.run(_cfg(out, episodes=5, resume=True), progress=False)
     recs = R.read_episodes(str(out / "episodes.jsonl"))
-    assert open(out / "episodes.jsonl").read().count("\n") == lines_before + 1
+    assert open(out / "episodes.jsonl").read().count("\n") == lines_before + 2
     after = {(r["seed"], r["index"]): _key(r) for r in recs}
-    assert set(after) == set(before) | {(7, 3)}
+    assert set(after) == set(before) | {(7, 3), (7, 4)}
     for k, v in before.items():
         assert after[k] == v
-    assert json.load(open(out / "results.json"))["tasks"][TASK]["episodes"] == 4
+    assert json.load(open(out / "results.json"))["tasks"][TASK]["episodes"] == 5
 
 
 def test_results_do_not_depend_on_batch_size(first_run, tmp_path):
@@ -123,7 +129,9 @@ def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
     assert t_now["chunks"] > t_fixed["chunks"]
 
 
-def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):
+def test_kill_keeps_finished_episodes_and_files_whole(tmp_path, first_run):
+    # ``first_run`` is requested only so that the in-process resume below (batch 2, one video: the
+    # module run's settings) reuses its compiled runner instead of compiling one for batch 1.
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     cmd = [sys.executable, "-m", "ledger_jax.sweep", "--tasks", TASK, "--episodes", "4", "--batch", "1",
@@ -149,7 +157,7 @@ def test_kill_keeps_finished_episodes_and_files_whole(tmp_path):
     assert tm["interrupted"] is True and tm["episodes"] == len(recs) and tm["chunks"] > 0
     # Resume finishes the rest without redoing what was kept.
     kept = {(r["seed"], r["index"]) for r in recs}
-    sweep.run(_cfg(out, episodes=4, batch=1, resume=True), progress=False)
+    sweep.run(_cfg(out, episodes=4, resume=True), progress=False)
     recs2 = R.read_episodes(str(ep))
     assert sorted(r["index"] for r in recs2) == [0, 1, 2, 3]
     assert kept <= {(r["seed"], r["index"]) for r in recs2}

@@ -49,21 +49,13 @@ W_LIGHT, W_U, W_V = 0, 3, 6
 NW = 16
 
 
-def _light_basis(light):
-    """(u, v, light) as in ``Renderer._light_overlap``: the axes across the light and the light."""
-    a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-    u = jnp.cross(light, a)
-    u = u / jnp.linalg.norm(u)
-    v = jnp.cross(light, u)
-    return jnp.stack([u, v, light], -1)                                           # [3,3] columns
-
-
 def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
     """One world -> (world params [NW], geom table [G*NF], per culled group (list [cap] of compact
     geom ids, ranges [T*2] (start, end)), dropped int32, items per type)."""
-    f, rgba, vis, crot, c, r, overlap, _ = rend._frame_setup(xpos, xquat, geom_rgba, cam)
+    from envs.render.renderer import _compact, light_basis
+    _, rgba, vis, crot, c, r, overlap, _ = rend._frame_setup(xpos, xquat, geom_rgba, cam)
     light = crot.T @ jnp.asarray(rend.to_light)
-    basis = _light_basis(light)
+    basis = light_basis(light)                       # the shadow culling's frame, as _light_overlap's
     gc = c @ basis
     ext = G.half_extent_along(rend.g_type, rend.g_size, rend.g_half, jnp.einsum("ik,gij->gkj", basis, r)) + 1e-5
     ng = len(rend.geom_ids)
@@ -72,7 +64,6 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
         jnp.asarray(rend.g_entity, jnp.float32)[:, None], gc + ext, gc - ext,
         jnp.zeros((ng, NF - F_BOT - 3), jnp.float32)], -1)
     wp = jnp.concatenate([light, basis[:, 0], basis[:, 1], jnp.zeros(NW - 9, jnp.float32)])
-    from envs.render.renderer import _compact
     lists, dropped, items = [], jnp.int32(0), {}
     for grp in rend.groups:
         if not grp.culled:

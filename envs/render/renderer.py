@@ -498,11 +498,7 @@ class Renderer:
         hit points across the light, against every geom's exact extent across the light (its
         projected half-widths, ``G.half_extent_along``) -> overlap bool [T, G] (a geom also counts
         only if it is not wholly below the lowest point, towards the light)."""
-        a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-        u = jnp.cross(light, a)
-        u = u / jnp.linalg.norm(u)
-        v = jnp.cross(light, u)
-        basis = jnp.stack([u, v, light], -1)                              # [3,3]
+        basis = light_basis(light)                                        # [3,3]
         # [T,P,3]; elementwise, not p @ basis: a batched matmul with K = 3 was a GEMM kernel of its own
         # on the GPU (reading and writing every hit point; TF32 there, too) instead of fusing into the
         # min / max below
@@ -874,6 +870,16 @@ class Renderer:
         a = a.reshape((self.nty, self.ntx, tile, tile) + a.shape[2:])
         a = jnp.swapaxes(a, 1, 2).reshape((self.nty * tile, self.ntx * tile) + a.shape[4:])
         return a[: self.height, : self.width]
+
+
+def light_basis(light):
+    """[3,3] whose columns are two unit axes across the unit ``light`` direction and ``light`` itself
+    (the frame of the shadow-ray culling, ``Renderer._light_overlap``; also ``envs.render.fused``)."""
+    a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
+    u = jnp.cross(light, a)
+    u = u / jnp.linalg.norm(u)
+    v = jnp.cross(light, u)
+    return jnp.stack([u, v, light], -1)
 
 
 def _compact(overlap, cap: int, fill: int):

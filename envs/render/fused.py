@@ -56,12 +56,11 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
     _, rgba, vis, crot, c, r, overlap, _ = rend._frame_setup(xpos, xquat, geom_rgba, cam)
     light = crot.T @ jnp.asarray(rend.to_light)
     basis = light_basis(light)                       # the shadow culling's frame, as _light_overlap's
-    gc = c @ basis
-    ext = G.half_extent_along(rend.g_type, rend.g_size, rend.g_half, jnp.einsum("ik,gij->gkj", basis, r)) + 1e-5
+    top, bot = rend._light_extent(c, r, basis)
     ng = len(rend.geom_ids)
     table = jnp.concatenate([
         c, r.reshape(ng, 9), jnp.asarray(rend.g_size), rgba[rend.geom_ids, :3], vis[:, None].astype(jnp.float32),
-        jnp.asarray(rend.g_entity, jnp.float32)[:, None], gc + ext, gc - ext,
+        jnp.asarray(rend.g_entity, jnp.float32)[:, None], top, bot,
         jnp.zeros((ng, NF - F_BOT - 3), jnp.float32)], -1)
     wp = jnp.concatenate([light, basis[:, 0], basis[:, 1], jnp.zeros(NW - 9, jnp.float32)])
     lists, dropped, items = [], jnp.int32(0), {}

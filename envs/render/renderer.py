@@ -506,14 +506,18 @@ class Renderer:
         big = 1e9
         lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
-        gc = c @ basis                                                    # [G,3]
-        # [G,3]: across (u, v) and along the light; + 10 um for rounding (p @ basis here, the ray hit in
-        # the geom's frame in _item_blocked)
-        ext = G.half_extent_along(self.g_type, self.g_size, self.g_half, jnp.einsum("ik,gij->gkj", basis, r)) + 1e-5
-        top, bot = gc + ext, gc - ext
+        top, bot = self._light_extent(c, r, basis)
         return ((top[None, :, 0] >= lo[:, None, 0]) & (bot[None, :, 0] <= hi[:, None, 0])
                 & (top[None, :, 1] >= lo[:, None, 1]) & (bot[None, :, 1] <= hi[:, None, 1])
                 & (top[None, :, 2] >= lo[:, None, 2]) & vis[None])
+
+    def _light_extent(self, c, r, basis):
+        """Each geom's extent in the light frame ``basis`` (``light_basis``): (top [G,3], bottom [G,3]),
+        across (u, v) and along the light; + 10 um for rounding (points are projected with ``basis``,
+        the ray hit is in the geom's frame in ``_item_blocked``). Also the fused kernel's tables."""
+        gc = c @ basis
+        ext = G.half_extent_along(self.g_type, self.g_size, self.g_half, jnp.einsum("ik,gij->gkj", basis, r)) + 1e-5
+        return gc + ext, gc - ext
 
     def _shadowed(self, p, active, light, c, r, size, vis):
         """1.0 where the ray from p [C,P,3] towards the light hits a culled (small) geom."""

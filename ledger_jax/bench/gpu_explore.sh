@@ -156,15 +156,15 @@ grp_render6b() {  # the fused kernel's tile and warp variants, its profile
   run r6_fused_t16_w8 100 $R --tile 16 --impl fused --num-warps 8
   run r6_fused_t16_prof 100 $R --tile 16 --impl fused --profile /tmp/prof_r6
 }
-grp_solver5() {  # session 10: solver4's levers, most promising first (the profile last)
+grp_solver5() {  # session 10: solver4's levers; the baseline, then its profile (what bounds the capped step), then the levers
   local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --max-contact-points 64 --json"
   run s5_cap64_i2 90 $Q --iterations 2 --ls-iterations 4
+  run s5_cap64_i2_prof 120 $Q --iterations 2 --ls-iterations 4 --profile /tmp/prof_s5
   run s5_cap64_i2_gp8 90 $Q --iterations 2 --ls-iterations 4 --max-geom-pairs 8
   run s5_cap64_cg 90 $Q --solver cg --iterations 4 --ls-iterations 8
   run s5_cap56_i2 90 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 \
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
-  run s5_cap64_i2_prof 120 $Q --iterations 2 --ls-iterations 4 --profile /tmp/prof_s5
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2

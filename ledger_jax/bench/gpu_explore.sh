@@ -9,7 +9,7 @@
 #   solver3 render4 (session 9: MJX's contact-point cap; the renderer's pair-list layout vs --legacy-lists)
 #   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
 #   render6 render6b solver5 (session 10: the fused Pallas render kernel vs XLA, its variants; solver4's
-#   levers, the run-9 best first)
+#   levers, the run-9 best first); s12 (session 12: render6's timings + one batch of 8,192 in one call)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -166,6 +166,14 @@ grp_solver5() {  # session 10: solver4's levers; the baseline, then its profile 
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
 }
+grp_s12() {  # session 12, one call: render6's two timings (fused kernel vs XLA batch path), then one batch of
+  # 8,192 slots (PickXtimes, 8,192 episodes) given the rest of the deadline less 25 s, then the fused GPU test
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch"
+  run r6_fused_t16 100 $R --tile 16 --impl fused
+  run r6_xla_t16 100 $R --tile 16
+  BATCHES=8192 WAVES=1 BATCH_S=$(( DEADLINE - SECONDS - 25 )) grp_batchfit
+  run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and VideoUnmask" -p no:cacheprovider
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -249,7 +257,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

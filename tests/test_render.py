@@ -576,6 +576,17 @@ def test_fused_kernel_equals_xla_path(library):
     ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 32, 16, pair_cap={"box": 4})
     assert (out[3] > 0).all()
     _assert_same_pictures(ref, out)
+    # the render bench's --impl both reports these pictures' differences through diff_stats
+    from ledger_jax.bench.render import diff_stats
+    stats = jax.device_get(diff_stats(ref[:3], out[:3]))
+    assert int(stats["seg_pixels_differ"]) == 0 and int(stats["rgb_max_abs_same_id"]) <= 1
+    assert float(stats["depth_max_abs_same_id"]) <= 2e-5 * float(np.abs(ref[1][np.isfinite(ref[1])]).max()) + 1e-6
+    seg, rgb = out[2].copy(), out[0].copy()
+    seg[0, :2, :3] = -7                                  # 6 pixels of another id
+    rgb[1, 5, 6] = np.where(rgb[1, 5, 6] > 127, 0, 255)   # one pixel's colour far off
+    stats = jax.device_get(diff_stats(ref[:3], (rgb, out[1], seg)))
+    assert int(stats["seg_pixels_differ"]) == 6 and float(stats["seg_frac_differ"]) == 6 / seg.size
+    assert int(stats["rgb_pixels_over_8"]) == 1 and int(stats["rgb_max_abs_same_id"]) >= 128
     # the single-world API (a batch of one; under vmap Pallas adds a grid axis) draws the same
     fused = Renderer(scene, 32, 32, tile=16, impl="fused", pair_cap={"box": 4})
     per_world = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: fused.render_debug(p, q, c, "front")[:4]))(

@@ -9,7 +9,7 @@
 #   solver3 render4 (session 9: MJX's contact-point cap; the renderer's pair-list layout vs --legacy-lists)
 #   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
 #   render6 render6b solver5 (session 10: the fused Pallas render kernel vs XLA, its variants; solver4's
-#   levers, the run-9 best first); s12 (session 12: render6's timings + one batch of 8,192 in one call)
+#   levers, the run-9 best first); s12 (session 12: fused vs XLA render in one process, a batch of 8,192, one call)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -166,13 +166,15 @@ grp_solver5() {  # session 10: solver4's levers; the baseline, then its profile 
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
 }
-grp_s12() {  # session 12, one call: render6's two timings (fused kernel vs XLA batch path), then one batch of
-  # 8,192 slots (PickXtimes, 8,192 episodes) given the rest of the deadline less 25 s, then the fused GPU test
-  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch"
-  run r6_fused_t16 100 $R --tile 16 --impl fused
-  run r6_xla_t16 100 $R --tile 16
-  BATCHES=8192 WAVES=1 BATCH_S=$(( DEADLINE - SECONDS - 25 )) grp_batchfit
-  run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and VideoUnmask" -p no:cacheprovider
+grp_s12() {  # session 12, one short call: the fused kernel and the XLA batch path in one process (--impl both:
+  # both timed, their pictures compared), library scene then a task scene, then one batch of 8,192 slots
+  # (PickXtimes, 8,192 episodes) given the rest of the deadline less 25 s when 150 s or more are left
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --tile 16 --impl both"
+  run r6_both_t16 150 $R
+  run r6_both_t16_video 120 $R --scene VideoUnmask
+  local left=$(( DEADLINE - SECONDS - 25 ))
+  [ "$left" -ge 150 ] && BATCHES=8192 WAVES=1 BATCH_S=$left grp_batchfit
+  return 0
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2

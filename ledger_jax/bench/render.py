@@ -93,6 +93,31 @@ def _batch_frac(text: str):  # host: argparse type of --batch-frac
         raise argparse.ArgumentTypeError(f"{text!r}: expected a fraction F or KEY=F,KEY=F") from None
 
 
+def diff_stats(a, b):
+    """What two batches of pictures ``(rgb, depth, seg)`` differ by, as scalars (jnp; jit-able):
+    pixels whose segmentation differs, and where both see the same id the largest depth and RGB
+    differences and the pixels whose RGB differs by more than 8 levels."""
+    import jax.numpy as jnp
+    (ra, da, sa), (rb, db, sb) = a, b
+    same = sa == sb
+    rgb = jnp.abs(jnp.asarray(ra, jnp.int32) - jnp.asarray(rb, jnp.int32)).max(axis=-1)
+    return {"seg_pixels_differ": jnp.sum(~same), "seg_frac_differ": jnp.mean(~same),
+            "depth_max_abs_same_id": jnp.max(jnp.where(same, jnp.abs(da - db), 0.0)),
+            "rgb_max_abs_same_id": jnp.max(jnp.where(same, rgb, 0)),
+            "rgb_pixels_over_8": jnp.sum(same & (rgb > 8))}
+
+
+def picture_diff(rend_a, rend_b, camera, xpos, xquat, rgba):
+    """``diff_stats`` of two renderers' ``render_batch`` pictures of the same worlds, reduced on the
+    device (only scalars come back)."""
+    import jax
+
+    def diff(p, q, c):
+        return diff_stats(*(r.render_batch(p, q, c, camera)[:3] for r in (rend_a, rend_b)))
+    out = jax.device_get(jax.jit(diff)(xpos, xquat, rgba))
+    return {k: (float(v) if np.asarray(v).dtype.kind == "f" else int(v)) for k, v in out.items()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m ledger_jax.bench render", description=__doc__.split("\n")[0])
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
@@ -119,9 +144,11 @@ def main(argv=None) -> int:
     ap.add_argument("--legacy-lists", action="store_true",
                     help="the pair work lists as before session 9 (unused slots scattered onto tile 0, flat prefix "
                     "count, light-space matmul): same pictures, to time against the current layout")
-    ap.add_argument("--impl", choices=("xla", "fused"), default="xla",
+    ap.add_argument("--impl", choices=("xla", "fused", "both"), default="xla",
                     help="xla: the renderer's XLA program; fused: one Pallas kernel per image tile "
-                    "(envs.render.fused; batch path only, needs --cull pairs and a power-of-two --tile)")
+                    "(envs.render.fused; batch path only, needs --cull pairs and a power-of-two --tile); "
+                    "both: the fused kernel timed first, then the XLA batch path in the same process, and "
+                    "their pictures compared (fused_vs_xla, picture_diff)")
     ap.add_argument("--num-warps", type=int, default=4, help="--impl fused on a GPU: warps per tile program")
     ap.add_argument("--profile", default=None, metavar="DIR",
                     help="trace 3 calls with jax.profiler into DIR and summarise the device kernels")
@@ -130,7 +157,7 @@ def main(argv=None) -> int:
 
     if args.path is None:
         args.path = "both" if args.cull == "pairs" else "per-world"
-    if args.impl == "fused":
+    if args.impl in ("fused", "both"):
         if args.path == "per-world":
             raise SystemExit("error: --impl fused has only the batch path (one kernel over the batch)")
         args.path = "batch"
@@ -157,10 +184,13 @@ def main(argv=None) -> int:
     scene = _scene(args.scene)
     try:
         tile = {} if args.tile is None else {"tile": args.tile}
-        rend = Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
-                        tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                        cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists,
-                        impl=args.impl, num_warps=args.num_warps)
+        def make(impl):
+            return Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
+                            tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
+                            cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists,
+                            impl=impl, num_warps=args.num_warps)
+        rend = make("fused" if args.impl == "both" else args.impl)
+        rend_xla = make("xla") if args.impl == "both" else None
         rend.camera(args.camera)  # validates the name
     except ValueError as e:
         raise SystemExit(f"error: {e}") from None
@@ -175,11 +205,11 @@ def main(argv=None) -> int:
         rgb, seg, dropped, info = jax.vmap(one)(p, q, c)
         return rgb, seg, dropped, jax.tree.map(jnp.max, info)   # per key: the most any world asked for
 
-    def batch(p, q, c):
+    def batch(p, q, c, rend=rend):
         rgb, _, seg, dropped, info = rend.render_batch_debug(p, q, c, args.camera)
         return rgb, seg, dropped, info
 
-    def timed(name, fn):  # host: compile, then args.iters timed calls (inputs live on `device`)
+    def timed(name, fn, rend=rend):  # host: compile, then args.iters timed calls (inputs live on `device`)
         fn = jax.jit(fn)
         t0 = time.perf_counter()
         out = jax.block_until_ready(fn(xpos, xquat, rgba))
@@ -224,6 +254,8 @@ def main(argv=None) -> int:
     runs = []
     if args.path in ("both", "batch"):
         runs.append(timed("batch", batch))
+    if rend_xla is not None:   # --impl both: the XLA batch path on the same inputs, then the pictures compared
+        runs.append(timed("batch", lambda p, q, c: batch(p, q, c, rend_xla), rend_xla))
     if args.path in ("both", "per-world"):
         runs.append(timed("per_world", per_world))
     fn, first = runs[0]
@@ -239,7 +271,12 @@ def main(argv=None) -> int:
         "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, "impl": args.impl,
         **({"num_warps": args.num_warps} if args.impl == "fused" else {}), **first,
     }
-    if len(runs) == 2:
+    if rend_xla is not None:
+        other = runs[1][1]
+        result["xla"] = {k: v for k, v in other.items() if k != "path"}
+        result["fused_vs_xla"] = round(first["frames_per_s"] / other["frames_per_s"], 3)
+        result["picture_diff"] = picture_diff(rend, rend_xla, args.camera, xpos, xquat, rgba)
+    elif len(runs) == 2:
         other = runs[1][1]
         result["per_world"] = {k: v for k, v in other.items() if k != "path"}
         result["batch_vs_per_world"] = round(first["frames_per_s"] / other["frames_per_s"], 3)

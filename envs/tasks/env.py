@@ -85,6 +85,7 @@ class Env:
         self.vis_z = np.array([_VIS_Z[k] for k in scene.obj_kind], np.float32)
         self._free = np.nonzero(scene.obj_qpos_adr >= 0)[0]
         self._fixed = np.nonzero(scene.obj_qpos_adr < 0)[0]
+        self._episodes_fns = {}       # split -> jitted batch sampler (see ``episodes``)
 
     @property
     def name(self):
@@ -95,8 +96,15 @@ class Env:
         return self.task.episode(split, seed, index)
 
     def episodes(self, split: str, seed: int, indices) -> Episode:
-        """Batch of episodes (vmapped over ``indices``)."""
-        return jax.vmap(lambda i: self.task.episode(split, seed, i))(jnp.asarray(indices, jnp.int32))
+        """Batch of episodes (vmapped over ``indices``), in one jitted program per split (seed and
+        indices traced; op by op, a task's sampler compiled ~250 small programs, ~10 s on a CPU)."""
+        fn = self._episodes_fns.get(split)
+        if fn is None:
+            from envs.physics import jit_options
+            fn = self._episodes_fns[split] = jax.jit(jax.vmap(lambda s, i: self.task.episode(split, s, i)),
+                                                     **jit_options())
+        idx = jnp.asarray(indices, jnp.int32)
+        return fn(jnp.full(idx.shape, seed, jnp.int32), idx)
 
     # ---- state
     def reset(self, ep: Episode, demo: bool | None = None) -> EnvState:

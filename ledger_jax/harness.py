@@ -106,9 +106,25 @@ class _AsyncPlanner:
         return asyncio.run_coroutine_threadsafe(self.planner.decide_batch(list(decisions)), self.loop)
 
     def close(self):
-        self.loop.call_soon_threadsafe(self.loop.stop)
+        """Cancel what is still pending, shut the loop's async generators and default executor down
+        (as ``asyncio.run`` does: a thread finishing after ``loop.close`` would call into a closed
+        loop), then stop the loop and its thread."""
+        async def drain():
+            pending = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in pending:
+                t.cancel()
+            await asyncio.gather(*pending, return_exceptions=True)
+            await self.loop.shutdown_asyncgens()
+            await self.loop.shutdown_default_executor()
+        if self.loop.is_running():
+            try:
+                asyncio.run_coroutine_threadsafe(drain(), self.loop).result(timeout=10)
+            except Exception:   # a stuck executor thread: stop anyway (the thread is a daemon)
+                pass
+            self.loop.call_soon_threadsafe(self.loop.stop)
         self.thread.join(timeout=5)
-        self.loop.close()
+        if not self.thread.is_alive():
+            self.loop.close()
 
 
 @dataclasses.dataclass

@@ -80,3 +80,33 @@ def test_cli_bad_arguments(tmp_path, capsys):
     f.write_text("hello")
     assert main(["--prompt-file", str(f)]) == 2
     assert "MEMORY" in capsys.readouterr().err
+
+
+def test_async_planner_loop_closes_cleanly():
+    """The harness's planner loop (host thread): ``close`` cancels a batch still waiting and lets a
+    worker thread of the loop's default executor finish before the loop is closed (a thread
+    finishing after ``loop.close`` would call into a closed loop: 'Event loop is closed')."""
+    import asyncio
+    import concurrent.futures
+    import threading
+    import time
+
+    from ledger_jax.harness import _AsyncPlanner
+    done = threading.Event()
+
+    class Slow:
+        async def decide_batch(self, decisions):
+            if decisions == ["executor"]:   # a blocking call in the default executor, as getaddrinfo runs
+                loop = asyncio.get_running_loop()
+                return await loop.run_in_executor(None, lambda: (time.sleep(0.3), done.set()))
+            await asyncio.sleep(60)
+
+    ap = _AsyncPlanner(Slow())
+    stuck, blocking = ap.submit(["stuck"]), ap.submit(["executor"])
+    time.sleep(0.05)
+    ap.close()
+    assert ap.loop.is_closed() and not ap.thread.is_alive()
+    assert done.is_set()                     # the executor's thread ran to its end before the close
+    with pytest.raises(concurrent.futures.CancelledError):
+        stuck.result(timeout=1)
+    assert blocking.cancelled() or blocking.done()

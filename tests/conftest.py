@@ -36,3 +36,38 @@ def shared_dir():
     if not os.path.isdir(path):
         pytest.skip(f"shared data folder not found at {path}")
     return path
+
+
+# Opt-in (LEDGER_JAX_TEST_COMPILE_REPORT=N): JAX's compile time (trace + lowering + XLA) and program
+# count per test, the N costliest listed at the end; what to look at when the suite gets slow.
+_COMPILE_REPORT = int(os.environ.get("LEDGER_JAX_TEST_COMPILE_REPORT", "0") or 0)
+_compile_by_test: dict = {}
+_current_test = [None]
+
+if _COMPILE_REPORT:
+    def _on_duration(name, secs, **_):
+        if name.startswith("/jax/core/compile/") and _current_test[0] is not None:
+            s = _compile_by_test.setdefault(_current_test[0], [0.0, 0, 0.0])
+            s[0] += secs
+            s[1] += name.endswith("backend_compile_duration")
+            s[2] += secs if name.endswith("backend_compile_duration") else 0.0
+
+    def pytest_configure(config):
+        from jax import monitoring
+        monitoring.register_event_duration_secs_listener(_on_duration)
+
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        _current_test[0] = item.nodeid
+        yield
+        _current_test[0] = None
+
+    def pytest_terminal_summary(terminalreporter):
+        rows = sorted(_compile_by_test.items(), key=lambda kv: -kv[1][0])[:_COMPILE_REPORT]
+        terminalreporter.section("JAX compile time per test (setup + call; subprocesses not counted)")
+        total = sum(v[0] for v in _compile_by_test.values())
+        xla = sum(v[2] for v in _compile_by_test.values())
+        terminalreporter.write_line(f"{total:8.1f}s ({xla:.1f}s of it XLA, the rest tracing and lowering) in "
+                                    f"{sum(v[1] for v in _compile_by_test.values())} programs over all tests")
+        for nodeid, (secs, n, xla) in rows:
+            terminalreporter.write_line(f"{secs:8.1f}s ({xla:6.1f}s XLA) {n:5d} programs  {nodeid}")

@@ -19,6 +19,10 @@ def test_smoke_and_demo_reproduces(name):
     env, task = runner.env, runner.env.task
     # the same episode twice next to a different (hard) one
     eps = env.episodes("test", 0, np.array([3, 3, 45], np.int32))
+    if name == "VideoUnmask":   # the jitted batch sampler draws the floats of the single-episode one, op by op
+        for a, b in zip(jax.tree.leaves(jax.device_get(task.episode("test", 0, 45))),
+                        jax.tree.leaves(jax.device_get(eps))):
+            np.testing.assert_array_equal(a, b[2])
     modes = jnp.zeros((3,), jnp.int32)
     c = runner._init_fn(eps, modes)
     c1, rec1 = runner._chunk_fn(eps, c)

@@ -47,11 +47,9 @@ class Runner:
         self.env = env
         self.ex = executor if executor is not None else Executor(env)
         self.chunk = int(chunk)
-        from envs.physics import jit_options
-        kw = jit_options()
-        self._chunk_fn = jax.jit(jax.vmap(self._chunk), **kw)
-        self._init_fn = jax.jit(jax.vmap(self.init), **kw)
-        self._init_fixed_fn = jax.jit(jax.vmap(self.init), **kw)
+        self._chunk_fn = jax.jit(jax.vmap(self._chunk))
+        self._init_fn = jax.jit(jax.vmap(self.init))
+        self._init_fixed_fn = jax.jit(jax.vmap(self.init))
 
     # ---- single episode (device)
     def init(self, ep, mode, fixed=None) -> Carry:

@@ -46,9 +46,11 @@ def resolve_backend(name: str) -> str:
 
 
 def jit_options() -> dict:
-    """``jax.jit`` keywords for the engine's programs: cheaper XLA code generation on a CPU, where
+    """``jax.jit`` keywords for the harness's programs: cheaper XLA code generation on a CPU, where
     compile time dominates (tens of seconds per task) while the step itself barely changes speed
-    (measured on the PickXtimes chunk: 35% less compile time, same run time); none elsewhere."""
+    (measured on the PickXtimes chunk: 35% less compile time, same run time); none elsewhere. The
+    floats can differ from default-option programs by an ulp (a sampled episode's object positions,
+    for one): ``Env.episodes`` and ``envs.rollout`` keep the default options."""
     if jax.default_backend() == "cpu":
         return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
     return {}

@@ -269,7 +269,7 @@ def main(argv=None) -> int:
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": rend.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
         "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, "impl": args.impl,
-        **({"num_warps": args.num_warps} if args.impl == "fused" else {}), **first,
+        **({"num_warps": args.num_warps} if args.impl in ("fused", "both") else {}), **first,
     }
     if rend_xla is not None:
         other = runs[1][1]

@@ -904,9 +904,12 @@ def _discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:
 
 
 def _jit_kw() -> Dict[str, Any]:
-    """``envs.physics.jit_options``: cheaper XLA code generation on a CPU."""
-    from envs.physics import jit_options
-    return jit_options()
+    """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
+    task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
+    compile time, same run time)."""
+    if jax.default_backend() == "cpu":
+        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
+    return {}
 
 
 def _jit(fn, **kw):

@@ -45,17 +45,6 @@ def resolve_backend(name: str) -> str:
     return name
 
 
-def jit_options() -> dict:
-    """``jax.jit`` keywords for the harness's programs: cheaper XLA code generation on a CPU, where
-    compile time dominates (tens of seconds per task) while the step itself barely changes speed
-    (measured on the PickXtimes chunk: 35% less compile time, same run time); none elsewhere. The
-    floats can differ from default-option programs by an ulp (a sampled episode's object positions,
-    for one): ``Env.episodes`` and ``envs.rollout`` keep the default options."""
-    if jax.default_backend() == "cpu":
-        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
-    return {}
-
-
 def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache (entry points call this; never at import).
 

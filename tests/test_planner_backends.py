@@ -109,4 +109,4 @@ def test_async_planner_loop_closes_cleanly():
     assert done.is_set()                     # the executor's thread ran to its end before the close
     with pytest.raises(concurrent.futures.CancelledError):
         stuck.result(timeout=1)
-    assert blocking.cancelled() or blocking.done()
+    assert blocking.cancelled()               # cancelled while its executor thread was still running

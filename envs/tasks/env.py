@@ -97,7 +97,7 @@ class Env:
 
     def episodes(self, split: str, seed: int, indices) -> Episode:
         """Batch of episodes (vmapped over ``indices``), in one jitted program per split (seed and
-        indices traced; op by op, a task's sampler compiled ~250 small programs, ~10 s on a CPU)."""
+        indices traced; op by op, a task's sampler compiled ~270 small programs, ~10 s on a CPU)."""
         fn = self._episodes_fns.get(split)
         if fn is None:
             # default XLA options (not the harness's CPU _jit_kw): the same floats as ``episode`` op by op

@@ -166,19 +166,19 @@ grp_solver5() {  # session 10: solver4's levers; the baseline, then its profile 
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
 }
-grp_s12() {  # session 12, one short call: the fused kernel and the XLA batch path in one process (--impl both:
-  # both timed, their pictures compared), library scene then a task scene, then one batch of 8,192 slots
+grp_s12a() {  # the fused kernel vs the XLA batch path in one process (--impl both: both timed, their pictures
+  # compared), library scene, 2048 worlds: the first run of s12, alone a call of ~4 minutes
+  run r6_both_t16 150 python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 \
+    --tile 16 --impl both
+}
+grp_s12() {  # session 12, one short call: s12a, the same on a task scene, then one batch of 8,192 slots
   # (PickXtimes, 8,192 episodes) given the rest of the deadline less 25 s when 150 s or more are left
-  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --tile 16 --impl both"
-  run r6_both_t16 150 $R
-  run r6_both_t16_video 120 $R --scene VideoUnmask
+  grp_s12a
+  run r6_both_t16_video 120 python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 \
+    --iters 3 --tile 16 --impl both --scene VideoUnmask
   local left=$(( DEADLINE - SECONDS - 25 ))
   [ "$left" -ge 150 ] && BATCHES=8192 WAVES=1 BATCH_S=$left grp_batchfit
   return 0
-}
-grp_s12a() {  # the first run of s12 alone (a call of ~4 minutes): fused kernel vs XLA batch path, library scene
-  run r6_both_t16 150 python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 \
-    --tile 16 --impl both
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2

@@ -20,8 +20,9 @@ and the argument tree with every leaf's shape and dtype. A changed line of code 
 a stale program. A file that cannot be read (corrupt, from another jax) is reported once, replaced
 by a fresh export, and the run goes on.
 
-Not for programs with host callbacks (``jax.export`` cannot serialise them: the ``cpu`` physics
-backend) or with large closed-over constants (pi0.5 weights); callers use plain ``jax.jit`` there.
+Not for programs with host callbacks (``jax.export`` cannot serialise them) or with large
+closed-over constants (pi0.5 weights); callers use plain ``jax.jit`` there. The ``cpu`` physics
+backend's C MuJoCo step is a named custom call (``CUSTOM_CALLS``), not a callback, so it exports.
 """
 from __future__ import annotations
 
@@ -40,6 +41,9 @@ FORMAT = 1
 LOAD_EVENT = "/jax/core/compile/ledger_export_load_duration"
 _PACKAGES = ("envs", "ledger_jax", "policies")
 _DIR: Optional[str] = None
+# Custom-call targets this project registers in every process that runs its programs (the ``cpu``
+# physics backend's C MuJoCo step, ``envs.physics.cpu``); jax.export refuses unknown ones.
+CUSTOM_CALLS = ("ledger_jax_mujoco_step",)
 STATS = {"loaded": 0, "exported": 0, "replaced": 0, "failed": 0}
 
 
@@ -134,7 +138,8 @@ class ExportedJit:
             out_leaves, box["out_tree"] = jax.tree.flatten(out)
             return out_leaves
 
-        exp = jax.export.export(jax.jit(flat))(*[_struct(l) for l in leaves])
+        checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in CUSTOM_CALLS]
+        exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(*[_struct(l) for l in leaves])
         blob = {"format": FORMAT, "name": self.name, "exported": bytes(exp.serialize()),
                 "out_tree": box["out_tree"]}
         fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), prefix=".tmp-", suffix=".jaxexport")

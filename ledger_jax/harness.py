@@ -201,11 +201,10 @@ class TaskRunner:
 
     def _export_key(self, env):
         """What the runner's device programs close over, for ``ledger_jax.export_cache`` (None: that
-        cache is off for this runner: no directory set, a caller's own env, host-callback physics
-        (``cpu``), several devices, or an ``exportable = False`` subclass)."""
+        cache is off for this runner: no directory set, a caller's own env, several devices, or an
+        ``exportable = False`` subclass)."""
         from ledger_jax import export_cache as EC
-        if (EC.directory() is None or env is not None or not type(self).exportable
-                or self.env.physics.backend != "mjx" or self.n_dev != 1):
+        if EC.directory() is None or env is not None or not type(self).exportable or self.n_dev != 1:
             return None
         c = self.cfg
         return (type(self).__module__, type(self).__qualname__, self.task.name, c.backend, self.B, self.n_dev,
@@ -423,6 +422,7 @@ class TaskRunner:
                 c0, t1 = tm.compile_s, time.time()
                 self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(n_run))
                 n = int(n)                      # waits for the device: this times the chunk
+                self.env.physics.raise_pending_errors()   # C MuJoCo failed inside the chunk (cpu)
                 tm.chunk(n_run, n, time.time() - t1 - (tm.compile_s - c0))
                 tm.plan_wait_slot_steps += n * n_pending
                 self._collect_demo(host, rec)

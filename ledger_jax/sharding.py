@@ -4,10 +4,10 @@ The closed loop's slot pytree is ``[B, ...]`` in every leaf (physics, tracker/le
 detector, policy state). With ``--devices N`` it lives split in N blocks of ``B / N`` episodes,
 one per local device, and the jitted units (chunk, refill, begin, stop) run on all N devices.
 
-Why ``shard_map`` and not plain GSPMD: the ``cpu`` physics backend is a ``jax.pure_callback``
-into C MuJoCo, and XLA's SPMD partitioner does not partition a host callback (it runs once, on
-one device, with the whole batch gathered to it). Inside ``shard_map`` each device runs the
-per-shard program, its own callback included, on its own ``B / N`` episodes. Episodes are
+Why ``shard_map`` and not plain GSPMD: the ``cpu`` physics backend is a custom call into C
+MuJoCo, and XLA's SPMD partitioner does not partition a custom call (it runs once, on one
+device, with the whole batch gathered to it). Inside ``shard_map`` each device runs the
+per-shard program, its own call included, on its own ``B / N`` episodes. Episodes are
 independent, so the body needs no collective: the same single-episode code, vmapped over the
 local block. With N = 1 the mesh has one device and the program is the unsharded one.
 
@@ -109,6 +109,6 @@ def over_episodes(fn: Callable, mesh: Mesh, in_axes: Sequence[Any], out_axes: An
     of that argument (``None``: replicated); ``out_axes`` the same for the outputs (a pytree prefix,
     e.g. ``(0, 1)`` for ``(slots [B, ...], record [K, B, ...])``). ``fn`` sees the local block
     (``B / N`` episodes) and must not mix episodes (there is no collective). Jit the result."""
-    # check_vma off: host callbacks (C MuJoCo physics) carry no varying-axes type information.
+    # check_vma off: custom calls (C MuJoCo physics) carry no varying-axes type information.
     return jax.shard_map(fn, mesh=mesh, in_specs=tuple(_spec(a) for a in in_axes), out_specs=_spec(out_axes),
                          check_vma=False)

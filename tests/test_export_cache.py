@@ -148,9 +148,10 @@ def test_second_process_runs_the_stored_program_without_tracing(tmp_path):
     assert second == ["0", "45.0", "5.0"]
 
 
-def test_runner_uses_it_for_mjx_only(export_dir):
+def test_runner_uses_it_on_both_backends(export_dir):
     """A mjx runner's programs go through the cache (the episode sampler checked value for value
-    against the plain program); a cpu runner's (host-callback physics) never do."""
+    against the plain program); so do a cpu runner's (C MuJoCo is a named custom call, not a host
+    callback); a runner given a caller's own env does not."""
     import dataclasses
 
     from envs.tasks import TASKS
@@ -166,4 +167,7 @@ def test_runner_uses_it_for_mjx_only(export_dir):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
     assert any(f.startswith("episodes-") for f in os.listdir(export_dir))
     rc = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, None)
-    assert rc._export is None and not isinstance(rc._jit_chunk, EC.ExportedJit)
+    assert rc._export is not None and isinstance(rc._jit_chunk, EC.ExportedJit)
+    assert rc._export != r._export                       # backend in the key
+    ro = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, None, env=rc.env)
+    assert ro._export is None and not isinstance(ro._jit_chunk, EC.ExportedJit)

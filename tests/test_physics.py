@@ -94,6 +94,94 @@ def test_diverged_world_flagged_and_frozen(tmp_path, monkeypatch):
     assert np.all(np.isfinite(np.asarray(s2.qpos)))
 
 
+def test_cpu_nested_vmap_and_unbatched_match_one_batch():
+    """The custom call's batching rule folds every vmap level into one axis: a [2, 3] batch, a
+    batch of 6 and six single-world calls give the same worlds."""
+    scene = sim_common.small_scene()
+    ph = sim_common.physics("cpu")
+    q, mp, mq = sim_common.small_initial(scene)
+    st = jax.vmap(ph.reset)(*(jnp.asarray(np.repeat(a[None], 6, 0)) for a in (q, mp, mq)))
+    ctrl = np.asarray(st.ctrl).copy()
+    ctrl[:, :7] += np.random.default_rng(1).normal(0, 0.2, (6, 7)).astype(np.float32)
+    ctrl = jnp.asarray(ctrl)
+    flat = jax.jit(jax.vmap(ph.step))(st, ctrl)
+    nested = jax.jit(jax.vmap(jax.vmap(ph.step)))(jax.tree.map(lambda a: a.reshape((2, 3) + a.shape[1:]), st),
+                                                  ctrl.reshape(2, 3, -1))
+    one = [jax.jit(ph.step)(jax.tree.map(lambda a: a[i], st), ctrl[i]) for i in range(6)]
+    # one world unbatched, the rest batched (in_batched False for ctrl's broadcast): same again
+    bcast = jax.jit(jax.vmap(ph.step, in_axes=(0, None)))(st, ctrl[0])
+    for i in range(6):
+        np.testing.assert_array_equal(np.asarray(nested.qpos).reshape(6, -1)[i], np.asarray(flat.qpos[i]))
+        np.testing.assert_array_equal(np.asarray(one[i].qpos), np.asarray(flat.qpos[i]))
+    np.testing.assert_array_equal(np.asarray(bcast.qpos[0]), np.asarray(flat.qpos[0]))
+    empty = jax.jit(jax.vmap(ph.step))(jax.tree.map(lambda a: a[:0], st), ctrl[:0])   # no worlds
+    assert empty.qpos.shape == (0,) + st.qpos.shape[1:]
+    assert not np.array_equal(np.asarray(flat.qpos[0]), np.asarray(flat.qpos[1]))   # the worlds differ
+
+
+def test_cpu_stepping_error_is_flagged_then_raised(monkeypatch):
+    """C MuJoCo failing inside the jitted program cannot unwind through XLA: the call's worlds are
+    flagged diverged and the error is raised on the host by ``raise_pending_errors``."""
+    scene = sim_common.small_scene()
+    ph = sim_common.physics("cpu")
+    q, mp, mq = sim_common.small_initial(scene)
+    st = jax.vmap(ph.reset)(*(jnp.asarray(np.repeat(a[None], 2, 0)) for a in (q, mp, mq)))
+    ph.raise_pending_errors()                                  # nothing pending
+    stepper = ph.impl.stepper
+
+    def boom(*a):
+        raise mujoco.FatalError("mj_stackAlloc: out of memory (test)")
+    monkeypatch.setattr(stepper, "_run_worlds", boom)
+    s1 = jax.jit(jax.vmap(ph.step))(st, st.ctrl)
+    assert np.asarray(s1.diverged).all()
+    np.testing.assert_array_equal(np.asarray(s1.qpos), np.asarray(st.qpos))   # last good state kept
+    with pytest.raises(RuntimeError, match="out of memory"):
+        ph.raise_pending_errors()
+    ph.raise_pending_errors()                                  # raised once
+
+
+_CACHE_PROBE = r"""
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+from jax import monitoring
+from envs.physics import enable_compilation_cache
+from ledger_jax import export_cache as EC
+import sim_common
+hits, traced = [], [0]
+monitoring.register_event_listener(lambda name, **kw: hits.append(name) if "cache_hits" in name else None)
+enable_compilation_cache(sys.argv[1])
+EC.set_directory(sys.argv[1] + "-traced")
+scene = sim_common.small_scene()
+ph = sim_common.physics("cpu")
+q, mp, mq = sim_common.small_initial(scene)
+st = jax.vmap(ph.reset)(*(jnp.asarray(np.repeat(a[None], 3, 0)) for a in (q, mp, mq)))
+def roll(s):
+    traced[0] += 1
+    return jax.lax.scan(lambda c, _: (ph.step(c, c.ctrl), None), s, length=4)[0]
+hits.clear()
+out = EC.ExportedJit("roll", jax.vmap(roll), ("probe",))(st)
+print(json.dumps({"hits": len(hits), "traced": traced[0], "qpos": np.asarray(out.qpos).tolist()}))
+"""
+
+
+def test_cpu_physics_program_is_cached_across_processes(tmp_path):
+    """The cpu backend's programs hold no host callback, so JAX's persistent cache keeps them and
+    ``jax.export`` stores their trace: a second process loads the rollout instead of tracing and
+    compiling it, with the same worlds (pure_callback: never cached, not exportable)."""
+    import json
+    import subprocess
+    import sys
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([os.path.dirname(os.path.dirname(__file__)),
+                                                       os.path.dirname(__file__)]))
+    runs = [json.loads(subprocess.run([sys.executable, "-c", _CACHE_PROBE, str(tmp_path / "cache")], env=env,
+                                      check=True, capture_output=True, text=True).stdout.splitlines()[-1])
+            for _ in range(2)]
+    assert (runs[0]["traced"], runs[1]["traced"]) == (1, 0)
+    assert runs[0]["hits"] == 0 and runs[1]["hits"] >= 1
+    assert runs[0]["qpos"] == runs[1]["qpos"]
+    assert any(f.startswith("roll-") for f in os.listdir(tmp_path / "cache-traced"))
+
+
 def test_compilation_cache_dir(tmp_path, monkeypatch):
     monkeypatch.setenv("LEDGER_JAX_CACHE_DIR", str(tmp_path / "c"))
     old = jax.config.jax_compilation_cache_dir

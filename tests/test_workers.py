@@ -96,8 +96,8 @@ def test_two_workers_give_the_one_process_records_merged(real):
         assert m["timing"][t]["episodes"] == 1 and m["timing"][t]["chunks"] > 0
     runs = {r["task"]: r for r in m["worker_runs"]}
     assert [runs[t]["status"] for t in TASKS] == ["ok", "ok"] and all(runs[t]["episodes"] == 1 for t in TASKS)
-    # The children's traced-program caches, summed: the cpu backend (host callbacks) exports nothing.
-    assert m["export_cache"]["dir"] and m["export_cache"]["loaded"] == m["export_cache"]["exported"] == 0
+    # The children's traced-program caches, summed: each child traced and stored its task's programs.
+    assert m["export_cache"]["dir"] and m["export_cache"]["exported"] > 0 and m["export_cache"]["failed"] == 0
     # Longest first by measured seconds per episode: StopCube and PickXtimes start at once, SwingXtimes
     # waits for a free worker (StopCube's crash); PickXtimes and SwingXtimes then run at once.
     import envs

@@ -2,7 +2,7 @@
 
 ``Physics.reset`` / ``Physics.step`` are single-world pure functions over ``PhysicsState``;
 batch them with ``jax.vmap`` and ``jax.jit`` at the edge. The same jitted ``lax.scan`` runs
-on both backends: ``cpu`` (C MuJoCo through ``jax.pure_callback``) and ``mjx`` (MJX-JAX).
+on both backends: ``cpu`` (C MuJoCo through an XLA custom call, ``envs.physics.cpu``) and ``mjx`` (MJX-JAX).
 """
 from __future__ import annotations
 
@@ -51,8 +51,8 @@ def enable_compilation_cache(path: str | None = None) -> str:
     Directory: ``path``, else ``$LEDGER_JAX_CACHE_DIR``, else ``~/.cache/ledger_jax/jax``.
     Every program is cached, however quick its compile (``$LEDGER_JAX_CACHE_MIN_S``, default 0: a
     task's runner compiles ~100 programs, most under 0.5 s, which JAX's default would recompile on
-    every run). Programs with host callbacks (the ``cpu`` physics backend's chunk) are never cached
-    by JAX.
+    every run). Programs with host callbacks are never cached by JAX; the ``cpu`` physics backend
+    steps C MuJoCo through a named custom call instead, so its programs are cached too.
     """
     path = path or os.environ.get("LEDGER_JAX_CACHE_DIR") or os.path.join(
         os.path.expanduser("~"), ".cache", "ledger_jax", "jax")
@@ -78,6 +78,13 @@ class Physics:
         if not isinstance(x, jax.core.Tracer) and not bool(np.all(np.isfinite(np.asarray(x)))):
             raise ValueError(f"{name}: contains NaN or inf")
         return x
+
+    def raise_pending_errors(self) -> None:  # host
+        """Raise an error the backend hit inside a jitted program and could only flag there (``cpu``:
+        C MuJoCo failed in its custom call; the worlds of that call were flagged diverged)."""
+        f = getattr(self.impl, "raise_pending_errors", None)
+        if f is not None:
+            f()
 
     def reset(self, qpos, mocap_pos=None, mocap_quat=None, ctrl=None, qvel=None) -> PhysicsState:
         """State at rest at ``qpos`` (kinematics + contacts computed, no time step).

@@ -39,33 +39,6 @@ _VIS_Z = {"cube": 0.0, "container": 0.045, "button": 0.02, "target": 0.0, "bin":
           "box_hole": 0.03, "stick": 0.06}
 
 
-def _run_callbacks_on_big_stack(physics):  # host
-    """Work-around (to be fixed in envs/physics/cpu.py): C MuJoCo stepped from a
-    ``pure_callback`` inside ``lax.scan`` runs on an XLA Eigen thread whose small C stack
-    overflows in ``mj_step`` on the larger task scenes (segfault with 18 free bodies). Each
-    callback is handed to a dedicated 64 MiB-stack thread instead."""
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-    stepper = physics.impl.stepper
-    if getattr(stepper, "_big_stack", False):
-        return
-    old = threading.stack_size()
-    threading.stack_size(64 << 20)
-    try:
-        pool = ThreadPoolExecutor(1, thread_name_prefix="mujoco-main")
-        pool.submit(lambda: None).result()          # start the thread with the big stack
-        if stepper._pool is not None:               # the stepper's worker threads too
-            stepper._pool = ThreadPoolExecutor(stepper.nthread, thread_name_prefix="mujoco")
-            for f in [stepper._pool.submit(lambda: None) for _ in range(stepper.nthread)]:
-                f.result()
-    finally:
-        threading.stack_size(old)
-    call = type(stepper).__call__
-    type(stepper).__call__ = lambda self, nsub, *a: (pool.submit(call, self, nsub, *a).result()
-                                                     if getattr(self, "_big_stack", False) else call(self, nsub, *a))
-    stepper._big_stack = True
-
-
 class Env:
     def __init__(self, task, backend: str = "auto", **physics_opts):
         from envs.physics import make_physics
@@ -73,8 +46,6 @@ class Env:
         self.task = task
         self.scene = scene = task.scene
         self.physics = make_physics(scene, backend, **physics_opts)
-        if self.physics.backend == "cpu":
-            _run_callbacks_on_big_stack(self.physics)
         self.renderer = Renderer(scene)
         m = scene.mj_model
         self.geom_obj = np.full(m.ngeom, -1, np.int32)

@@ -7,6 +7,14 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 # mujoco picks its OpenGL backend when it is first imported: set it before any test imports mujoco
 # (tests/test_render.py compares against mujoco.Renderer through headless EGL).
 os.environ.setdefault("MUJOCO_GL", "egl")
+# One persistent compilation cache for the whole test session and its subprocesses (a fresh folder
+# unless $LEDGER_JAX_CACHE_DIR names one): tests building the same task's programs again (new
+# runners, sweep subprocesses) load them instead of compiling. Removed at the end of the session.
+_OWN_CACHE = None
+if not os.environ.get("LEDGER_JAX_CACHE_DIR"):
+    import tempfile
+    _OWN_CACHE = tempfile.mkdtemp(prefix="ledger_jax_test_cache_")
+    os.environ["LEDGER_JAX_CACHE_DIR"] = _OWN_CACHE
 
 
 def _has_accelerator() -> bool:
@@ -15,6 +23,18 @@ def _has_accelerator() -> bool:
         return any(d.platform != "cpu" for d in jax.devices())
     except Exception:  # pragma: no cover - no jax backend at all
         return False
+
+
+def pytest_sessionstart(session):
+    from envs.physics import enable_compilation_cache
+    enable_compilation_cache()
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if _OWN_CACHE:
+        import shutil
+        for d in (_OWN_CACHE, _OWN_CACHE + "-traced"):
+            shutil.rmtree(d, ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):

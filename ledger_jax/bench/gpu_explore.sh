@@ -9,7 +9,8 @@
 #   solver3 render4 (session 9: MJX's contact-point cap; the renderer's pair-list layout vs --legacy-lists)
 #   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
 #   render6 render6b solver5 (session 10: the fused Pallas render kernel vs XLA, its variants; solver4's
-#   levers, the run-9 best first); s12 (session 12: fused vs XLA render in one process, a batch of 8,192, one call)
+#   levers, the run-9 best first); s12 (session 12: fused vs XLA render in one process, a batch of 8,192, one call);
+#   s13 (s12 without its VideoUnmask render, the batch first, for a call with less time)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -178,6 +179,13 @@ grp_s12() {  # session 12, one short call: s12a, the same on a task scene, then 
     --iters 3 --tile 16 --impl both --scene VideoUnmask
   local left=$(( DEADLINE - SECONDS - 25 ))
   [ "$left" -ge 150 ] && BATCHES=8192 WAVES=1 BATCH_S=$left grp_batchfit
+  return 0
+}
+grp_s13() {  # session 13, a smaller call: one batch of 8,192 slots (PickXtimes, 8,192 episodes) given the
+  # deadline less 175 s, then s12a (its 150 s) with what is left
+  local left=$(( DEADLINE - SECONDS - 175 ))
+  [ "$left" -ge 150 ] && BATCHES=8192 WAVES=1 BATCH_S=$left grp_batchfit
+  grp_s12a
   return 0
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line

@@ -140,6 +140,17 @@ def test_cpu_stepping_error_is_flagged_then_raised(monkeypatch):
     ph.raise_pending_errors()                                  # raised once
 
 
+def test_cpu_call_for_a_model_not_in_this_process_is_raised():
+    """A program naming a model no backend of this process was built for (e.g. a traced program
+    loaded without its Env) cannot step anything: the error surfaces on the host, naming the model."""
+    from envs.physics import cpu
+    ph = sim_common.physics("cpu")
+    args = [jnp.zeros(s, d) for s, d in ph.impl.stepper.in_shapes]
+    jax.block_until_ready(jax.jit(cpu._call("0123456789abcdef01234567.2", 1, None, ph.impl.stepper))(*args))
+    with pytest.raises(RuntimeError, match="no cpu physics backend for model 0123456789abcdef01234567"):
+        ph.raise_pending_errors()
+
+
 _CACHE_PROBE = r"""
 import json, sys
 import jax, jax.numpy as jnp, numpy as np

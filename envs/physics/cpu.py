@@ -27,7 +27,6 @@ raises it on the host.
 from __future__ import annotations
 
 import ctypes
-import functools
 import hashlib
 import os
 import sys
@@ -55,6 +54,9 @@ def default_threads() -> int:
         return max(1, os.cpu_count() or 1)
 
 
+_STACK_LOCK = threading.Lock()
+
+
 def _big_stack_pool(n: int, prefix: str) -> ThreadPoolExecutor:  # host
     """``n`` worker threads with 64 MiB C stacks, started now (the stack size applies at start)."""
     with _STACK_LOCK:
@@ -68,9 +70,6 @@ def _big_stack_pool(n: int, prefix: str) -> ThreadPoolExecutor:  # host
         finally:
             threading.stack_size(old)
     return pool
-
-
-_STACK_LOCK = threading.Lock()
 
 
 def model_key(scene: Scene) -> str:
@@ -107,6 +106,11 @@ class CpuStepper:  # host
         self.in_shapes = [((m.nq,), np.float32), ((m.nv,), np.float32), ((m.nv,), np.float32),
                           ((m.nu,), np.float32), ((m.nbody, 6), np.float32), ((m.nmocap, 3), np.float32),
                           ((m.nmocap, 4), np.float32), ((), np.float32), ((), np.int32)]
+        f = np.float32
+        self._out_shapes = (
+            jax.ShapeDtypeStruct((m.nq,), f), jax.ShapeDtypeStruct((m.nv,), f), jax.ShapeDtypeStruct((m.nv,), f),
+            jax.ShapeDtypeStruct((), f), jax.ShapeDtypeStruct((m.nbody, 3), f), jax.ShapeDtypeStruct((m.nbody, 4), f),
+            jax.ShapeDtypeStruct((scene.nobj, 2), np.int32), jax.ShapeDtypeStruct((), np.int32))
         self.errors: list = []        # exceptions raised while stepping inside a custom call
 
     def _run(self, chunk, lo, hi, nsub, inp, out):
@@ -170,11 +174,8 @@ class CpuStepper:  # host
         return tuple(o.reshape(lead + o.shape[1:]) for o in out)
 
     def out_shapes(self):
-        m, f = self.m, np.float32
-        return (jax.ShapeDtypeStruct((m.nq,), f), jax.ShapeDtypeStruct((m.nv,), f),
-                jax.ShapeDtypeStruct((m.nv,), f), jax.ShapeDtypeStruct((), f),
-                jax.ShapeDtypeStruct((m.nbody, 3), f), jax.ShapeDtypeStruct((m.nbody, 4), f),
-                jax.ShapeDtypeStruct((self.scene.nobj, 2), np.int32), jax.ShapeDtypeStruct((), np.int32))
+        """One world's outputs (built once: the custom call reads them on every step)."""
+        return self._out_shapes
 
     # ---- the custom call (host side)
     def ffi_call(self, nsub, n, ins, outs):

@@ -86,12 +86,19 @@ def test_not_a_checkpoint(tmp_path):
         load_params(tmp_path / "junk", get_config("small"))
 
 
+# orbax's failed restore closes its asyncio loop while tensorstore still has reads in flight; their
+# completion callbacks then call ``loop.call_soon_threadsafe`` on the closed loop from a C++ thread
+# (an unraisable 'Event loop is closed', harmless: nothing is read or lost). The test waits a second
+# so the callbacks land inside it rather than in the tests after it, and ignores just that warning.
+@pytest.mark.filterwarnings("ignore:Exception ignored in:pytest.PytestUnraisableExceptionWarning")
 def test_corrupted_array_data(tmp_path, small_params):
     import shutil
+    import time
     save_params(tmp_path / "p", small_params)
     shutil.rmtree(tmp_path / "p" / "ocdbt.process_0" / "d")  # the array data; metadata stays
     with pytest.raises(CheckpointError, match="could not be read"):
         load_params(tmp_path / "p", get_config("small"))
+    time.sleep(1.0)
 
 
 def _stats():

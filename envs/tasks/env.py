@@ -13,7 +13,6 @@ Every function is single-episode and pure; batch with ``jax.vmap`` at the call s
 """
 from __future__ import annotations
 
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +21,6 @@ from flax import struct
 
 from envs import controller
 from envs.tasks import base
-from envs.tasks import subgoal as sg
 from envs.tasks.base import Episode, Obs, TaskState
 
 

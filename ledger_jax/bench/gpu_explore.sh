@@ -166,6 +166,7 @@ grp_solver5() {  # session 10: solver4's levers; the baseline, then its profile 
   run s5_cap56_i2 90 python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 \
     --max-contact-points 56 --iterations 2 --ls-iterations 4 --json
   run s5_cap64_i2_dense 90 $Q --iterations 2 --ls-iterations 4 --jacobian dense
+  run s5_cap64_i2_elliptic 90 $Q --iterations 2 --ls-iterations 4 --cone elliptic   # 3 rows a contact, not 4
 }
 grp_s12a() {  # the fused kernel vs the XLA batch path in one process (--impl both: both timed, their pictures
   # compared), library scene, 2048 worlds: the first run of s12, alone a call of ~4 minutes

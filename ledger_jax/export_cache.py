@@ -16,7 +16,9 @@ later run execute the same module (and share one persistent-cache entry).
 The hash covers everything the trace can depend on: the source of ``envs``, ``ledger_jax`` and
 ``policies`` (every ``.py`` file), the versions of jax, jaxlib, mujoco and mujoco-mjx, JAX's x64
 flag, the caller's ``key`` (task, backend, batch, chunk, ...; what the runner's closure captured),
-and the argument tree with every leaf's shape and dtype. A changed line of code is a new file, never
+the module constants a process has changed at run time (``patched_constants``: a test or a user
+that sets ``envs.tasks.base.EPISODE_LIMIT = 200`` traces a different program from the same
+source), and the argument tree with every leaf's shape and dtype. A changed line of code is a new file, never
 a stale program. A file that cannot be read (corrupt, from another jax) is reported once, replaced
 by a fresh export, and the run goes on.
 
@@ -26,10 +28,13 @@ backend's C MuJoCo step is a named custom call (``CUSTOM_CALLS``), not a callbac
 """
 from __future__ import annotations
 
+import ast
 import functools
 import hashlib
 import os
 import pickle
+import re
+import sys
 import tempfile
 import time
 import warnings
@@ -94,6 +99,69 @@ def code_fingerprint() -> str:
     return h.hexdigest()
 
 
+_CONSTANT = re.compile(r"_?[A-Z][A-Z0-9_]*$")
+
+
+def _immutable(v) -> bool:
+    if isinstance(v, (bool, int, float, complex, str, bytes, type(None))):
+        return True
+    return isinstance(v, (tuple, frozenset)) and all(_immutable(x) for x in v)
+
+
+@functools.lru_cache(maxsize=None)
+def _source_literals(path: str) -> Dict[str, Any]:
+    """``{NAME: value}`` of a module's top-level ``NAME = <literal>`` constants (immutable literals:
+    numbers, strings, tuples of them), read from its source. Names a function rebinds with
+    ``global`` are module state, not constants, and are left out; so is a name whose last top-level
+    assignment is not a literal."""
+    try:
+        with open(path, "rb") as f:
+            tree = ast.parse(f.read(), filename=path)
+    except (OSError, SyntaxError, ValueError):
+        return {}
+    state = {n for node in ast.walk(tree) if isinstance(node, ast.Global) for n in node.names}
+    out: Dict[str, Any] = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and len(node.targets) == 1 and isinstance(node.targets[0], ast.Name):
+            name, value = node.targets[0].id, node.value
+        elif isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name) and node.value is not None:
+            name, value = node.target.id, node.value
+        else:
+            continue
+        if not _CONSTANT.match(name) or name in state:
+            continue
+        try:
+            v = ast.literal_eval(value)
+        except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
+            out.pop(name, None)
+            continue
+        if _immutable(v):
+            out[name] = v
+        else:
+            out.pop(name, None)
+    return out
+
+
+def patched_constants() -> Tuple[Tuple[str, str, str], ...]:
+    """``(module, NAME, repr(value))`` for every loaded project module constant whose value differs
+    from its literal in the source: what a trace can read that ``code_fingerprint`` cannot see.
+    Empty in a process that changed nothing, whichever project modules it has imported, so
+    unpatched processes share their files. Not covered: constants computed in the source (not
+    literals), and mutable containers changed in place."""
+    out = []
+    for name, mod in sorted(sys.modules.items()):
+        if mod is None or name.split(".")[0] not in _PACKAGES:
+            continue
+        path = getattr(mod, "__file__", None) or ""
+        if not path.endswith(".py"):
+            continue
+        for k, lit in _source_literals(path).items():
+            cur = getattr(mod, k, lit)
+            if type(cur) is not type(lit) or cur != lit:
+                out.append((name, k, repr(cur)))
+    return tuple(out)
+
+
 def _struct(x) -> jax.ShapeDtypeStruct:
     return jax.ShapeDtypeStruct(x.shape, x.dtype, weak_type=bool(getattr(x, "weak_type", False)))
 
@@ -117,7 +185,8 @@ class ExportedJit:
 
     def path_for(self, sig) -> str:
         tree, avals = sig
-        h = hashlib.sha256(repr((code_fingerprint(), self.name, self.key, str(tree), avals)).encode()).hexdigest()[:32]
+        h = hashlib.sha256(repr((code_fingerprint(), patched_constants(), self.name, self.key, str(tree),
+                                 avals)).encode()).hexdigest()[:32]
         return os.path.join(_DIR, f"{self.name}-{h}.jaxexport")
 
     def _load(self, path, n_in):

@@ -209,8 +209,8 @@ class TaskRunner:
         c = self.cfg
         return (type(self).__module__, type(self).__qualname__, self.task.name, c.backend, self.B, self.n_dev,
                 self.K, c.split, c.decision_loop, c.planner, c.policy, c.checkpoint, self.record_video,
-                self.exec_fallback, self.early_exit, jax.default_backend(),
-                TB.EPISODE_LIMIT)     # read at trace time; tests patch it (the source hash does not see that)
+                self.exec_fallback, self.early_exit, jax.default_backend())
+        # (module constants patched at run time, e.g. a test's EPISODE_LIMIT: EC.patched_constants)
 
     def _program(self, name, fn, donate=()):
         """# host: ``fn`` jitted: through the traced-program cache when this runner may use it."""

@@ -77,6 +77,53 @@ def test_key_and_code_change_give_new_files(export_dir, monkeypatch):
     assert CALLS[0] == 1 and len(os.listdir(export_dir)) == 3
 
 
+def test_a_constant_patched_at_run_time_gives_a_new_file(export_dir, monkeypatch):
+    """The source hash cannot see ``EPISODE_LIMIT = 200`` set by a test or a user at run time, but
+    a trace reads the patched value: the key must change, and change back with the patch undone."""
+    from envs.tasks import base as TB
+    a = EC.ExportedJit("step", step, ("k",))
+    sig = a._signature(_args())[2]
+    before = a.path_for(sig)
+    monkeypatch.setattr(TB, "EPISODE_LIMIT", 200)
+    assert EC.patched_constants() == (("envs.tasks.base", "EPISODE_LIMIT", "200"),)
+    assert a.path_for(sig) != before
+    monkeypatch.undo()
+    assert EC.patched_constants() == () and a.path_for(sig) == before
+
+
+def test_source_literals_leave_out_module_state_and_computed_values(tmp_path):
+    m = tmp_path / "consts.py"
+    m.write_text(textwrap.dedent("""
+        LIMIT = 1300
+        PAIR: tuple = (0.05, "cube")
+        _PRIVATE = -2.5
+        TABLE = {"a": 1}          # a mutable container: state, not a constant
+        COMPUTED = LIMIT * 2      # not a literal
+        _DIR = None               # rebound with 'global' below: module state
+        lower = 3                 # not UPPER_CASE
+        REBOUND = 1
+        REBOUND = max(1, 2)       # last top-level assignment not a literal
+        def set_dir(p):
+            global _DIR
+            _DIR = p
+    """))
+    assert EC._source_literals(str(m)) == {"LIMIT": 1300, "PAIR": (0.05, "cube"), "_PRIVATE": -2.5}
+
+
+def test_no_constant_reads_as_patched_in_a_fresh_process():
+    """In a process that changed nothing, every loaded project module's literal constants equal
+    their source (else unpatched processes would miss each other's files)."""
+    code = ("import envs, envs.tasks, ledger_jax.sweep, ledger_jax.harness, policies.scripted, ledger_jax.bench\n"
+            "from envs.tasks import TASKS\n"
+            "[TASKS[t] for t in TASKS]\n"
+            "from ledger_jax import export_cache as EC\n"
+            "print(repr(EC.patched_constants()))")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip().splitlines()[-1] == "()"
+
+
 def test_fingerprint_covers_the_sources():
     fp = EC.code_fingerprint()
     assert len(fp) == 64 and fp == EC.code_fingerprint()

@@ -13,7 +13,6 @@ Every function is single-episode and pure; batch with ``jax.vmap`` at the call s
 """
 from __future__ import annotations
 
-
 import jax
 import jax.numpy as jnp
 import numpy as np

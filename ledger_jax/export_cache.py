@@ -105,7 +105,7 @@ _CONSTANT = re.compile(r"_?[A-Z][A-Z0-9_]*$")
 def _immutable(v) -> bool:
     if isinstance(v, (bool, int, float, complex, str, bytes, type(None))):
         return True
-    return isinstance(v, (tuple, frozenset)) and all(_immutable(x) for x in v)
+    return isinstance(v, tuple) and all(_immutable(x) for x in v)
 
 
 @functools.lru_cache(maxsize=None)
@@ -132,10 +132,10 @@ def _source_literals(path: str) -> Dict[str, Any]:
             continue
         try:
             v = ast.literal_eval(value)
+            constant = _immutable(v)
         except (ValueError, TypeError, SyntaxError, MemoryError, RecursionError):
-            out.pop(name, None)
-            continue
-        if _immutable(v):
+            constant = False                          # not a literal
+        if constant:
             out[name] = v
         else:
             out.pop(name, None)

@@ -202,7 +202,8 @@ class TaskRunner:
     def _export_key(self, env):
         """What the runner's device programs close over, for ``ledger_jax.export_cache`` (None: that
         cache is off for this runner: no directory set, a caller's own env, several devices, or an
-        ``exportable = False`` subclass)."""
+        ``exportable = False`` subclass). Module constants patched at run time (a test's
+        ``EPISODE_LIMIT``) are in every export key already (``EC.patched_constants``)."""
         from ledger_jax import export_cache as EC
         if EC.directory() is None or env is not None or not type(self).exportable or self.n_dev != 1:
             return None
@@ -210,7 +211,6 @@ class TaskRunner:
         return (type(self).__module__, type(self).__qualname__, self.task.name, c.backend, self.B, self.n_dev,
                 self.K, c.split, c.decision_loop, c.planner, c.policy, c.checkpoint, self.record_video,
                 self.exec_fallback, self.early_exit, jax.default_backend())
-        # (module constants patched at run time, e.g. a test's EPISODE_LIMIT: EC.patched_constants)
 
     def _program(self, name, fn, donate=()):
         """# host: ``fn`` jitted: through the traced-program cache when this runner may use it."""

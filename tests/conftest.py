@@ -31,6 +31,15 @@ def pytest_sessionstart(session):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # An xdist worker's tests are over here and its reports about to go. The controller then
+        # closes the worker's channel, and execnet sends SIGINT to a worker still busy 5 s later
+        # (its os._exit comes 10 s after that): a worker's last clean-up can take that long on a
+        # slow machine, and the interrupt printed a KeyboardInterrupt raised inside a gc callback.
+        import signal
+        import threading
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     if _OWN_CACHE:
         import shutil
         for d in (_OWN_CACHE, _OWN_CACHE + "-traced"):

@@ -65,6 +65,26 @@ def test_physics_bench_applies_jacobian_override():
         run("cpu", worlds=1, steps=1, scene_name="cubes6", repeats=1, jacobian="banded")
 
 
+def test_physics_bench_cpu_backend_runs_on_the_cpu_device_anywhere(monkeypatch):
+    """A process whose default device is an accelerator (faked) still runs ``--backend cpu`` (its
+    programs are pinned to the CPU device, where the custom call exists) and says where it ran."""
+    import jax
+    from ledger_jax.bench.physics import run
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    res = run("cpu", worlds=2, steps=1, scene_name="cubes6", repeats=1)
+    assert (res["backend"], res["platform"], res["diverged_worlds"]) == ("cpu", "cpu", 0)
+
+
+@pytest.mark.gpu
+def test_physics_bench_mjx_on_the_accelerator():
+    """The GPU bench's initial state comes from the cpu backend's reset (session 24's first solver
+    call failed here with XLA's NOT_FOUND for the custom call on CUDA)."""
+    from ledger_jax.bench.physics import run
+    res = run("mjx", worlds=4, steps=2, scene_name="cubes6", repeats=1, max_contact_points=64)
+    assert res["platform"] != "cpu" and res["diverged_worlds"] == 0 and res["active_contacts_dropped"] == 0
+    assert run("cpu", worlds=2, steps=1, scene_name="cubes6", repeats=1)["platform"] == "cpu"
+
+
 def test_episodes_bench_compile_only_runs_no_episode(capsys):
     from ledger_jax.bench.episodes import main
     assert main(["--tasks", "PickXtimes", "--episodes", "2", "--backend", "cpu", "--compile-only"]) == 0

@@ -151,6 +151,25 @@ def test_cpu_call_for_a_model_not_in_this_process_is_raised():
         ph.raise_pending_errors()
 
 
+def test_cpu_backend_off_the_cpu_platform_is_a_named_error(monkeypatch):
+    """The custom call is registered for the CPU platform only: on a process whose default device is
+    an accelerator, building the cpu backend names the fix at once (the GPU machine's bench hit XLA's
+    bare NOT_FOUND at run time); under ``jax.default_device(cpu)`` it builds and steps."""
+    from envs.physics import cpu
+    scene = sim_common.small_scene()
+    q, mp, mq = sim_common.small_initial(scene)
+    ref = jax.device_get(sim_common.physics("cpu").reset(q, mp, mq))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert cpu.default_platform() == "gpu"
+    with pytest.raises(RuntimeError, match=r"backend 'cpu'.*default device here is 'gpu'.*JAX_PLATFORMS=cpu"):
+        make_physics(scene, "cpu")
+    with jax.default_device(jax.devices("cpu")[0]):
+        assert cpu.default_platform() == "cpu"
+        st = jax.device_get(make_physics(scene, "cpu").reset(q, mp, mq))
+    for a, b in zip(jax.tree.leaves(st), jax.tree.leaves(ref)):
+        np.testing.assert_array_equal(a, b)
+
+
 _CACHE_PROBE = r"""
 import json, sys
 import jax, jax.numpy as jnp, numpy as np

@@ -268,11 +268,27 @@ def _call(key, nsub, n, stepper):
     return f
 
 
+def default_platform() -> str:
+    """The platform new JAX programs run on here: ``jax.default_device``'s if one is set (context
+    manager or ``jax_default_device``), else the default backend's."""
+    d = jax.config.jax_default_device
+    if d is None:
+        return jax.default_backend()
+    return d if isinstance(d, str) else d.platform
+
+
 class CpuBackend:
     """``advance`` for the ``cpu`` backend (single world, vmappable, jittable)."""
     name = "cpu"
 
     def __init__(self, scene: Scene, nthread: int | None = None):
+        plat = default_platform()
+        if plat != "cpu":   # the custom call exists for the CPU platform only (XLA: NOT_FOUND at run time)
+            raise RuntimeError(
+                f"backend 'cpu': C MuJoCo runs as a CPU custom call, but JAX's default device here is "
+                f"{plat!r}; use backend 'mjx' (or 'auto') on an accelerator, or run the process with "
+                f"JAX_PLATFORMS=cpu, or build and run its programs under "
+                f"`with jax.default_device(jax.devices('cpu')[0]):`")
         _register_target()
         nthread = nthread or default_threads()
         model = model_key(scene)

@@ -90,6 +90,22 @@ JACOBIANS = {"dense": "mjJAC_DENSE", "sparse": "mjJAC_SPARSE", "auto": "mjJAC_AU
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
         max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None, cone=None,
         max_contact_points=None):
+    """One timed rollout -> the JSON row. The ``cpu`` backend's programs run on the CPU device
+    wherever the process's default device is (its custom call exists for the CPU platform only)."""
+    import contextlib
+
+    import jax
+
+    from envs.physics import resolve_backend
+    name = resolve_backend(backend)
+    pin = jax.default_device(jax.devices("cpu")[0]) if name == "cpu" else contextlib.nullcontext()
+    with pin:
+        return _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
+                    ls_iterations, profile, jacobian, cone, max_contact_points)
+
+
+def _run(backend, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
+         ls_iterations, profile, jacobian, cone, max_contact_points):
     import jax
     import jax.numpy as jnp
 
@@ -122,8 +138,10 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     opts = {"nthread": nthread} if (name == "cpu" and nthread) else {}
     ph = make_physics(scene, name, substeps=substeps, **opts)
     # Initial state from the cpu backend's reset (identical pytree; avoids compiling an MJX
-    # collision pass just for the reset), broadcast to every world.
-    st1 = make_physics(scene, "cpu").reset(q, mp, mq)
+    # collision pass just for the reset), broadcast to every world. The cpu backend's custom call
+    # exists for the CPU platform only, so the reset runs there and comes back as host arrays.
+    with jax.default_device(jax.devices("cpu")[0]):
+        st1 = jax.device_get(make_physics(scene, "cpu").reset(q, mp, mq))
     st0 = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x), (worlds,) + x.shape), st1)
     phase = jnp.linspace(0.0, 2 * jnp.pi, worlds, endpoint=False)
 
@@ -161,9 +179,10 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
         from envs.physics.mjx_backend import active_contacts
         kept, every = jax.jit(jax.vmap(lambda s: active_contacts(scene, s.qpos, s.mocap_pos, s.mocap_quat)))(out)
         kept_act, every_act = np.asarray(kept), np.asarray(every)
+    dev = jax.devices("cpu")[0] if name == "cpu" else jax.devices()[0]   # where the rollout ran
     res = {
-        "bench": "physics", "backend": name, "device": str(jax.devices()[0].device_kind),
-        "platform": jax.devices()[0].platform, "scene": scene_name, "nobj": scene.nobj,
+        "bench": "physics", "backend": name, "device": str(dev.device_kind),
+        "platform": dev.platform, "scene": scene_name, "nobj": scene.nobj,
         "worlds": worlds, "control_steps": steps, "substeps": substeps,
         "timestep": float(scene.mj_model.opt.timestep),
         "solver_iterations": int(scene.mj_model.opt.iterations),

@@ -10,7 +10,8 @@
 #   solver4 (after run 9: a profile of the capped step, then pair budget 8, dense, CG, cap 56)
 #   render6 render6b solver5 (session 10: the fused Pallas render kernel vs XLA, its variants; solver4's
 #   levers, the run-9 best first); s12 (session 12: fused vs XLA render in one process, a batch of 8,192, one call);
-#   s13 (s12 without its VideoUnmask render, the batch first, for a call with less time)
+#   s13 (s12 without its VideoUnmask render, the batch first, for a call with less time);
+#   s25r s25p (after run 10: VideoUnmask's render profiled on both paths + the fused GPU test; the CG rows)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -189,6 +190,22 @@ grp_s13() {  # session 13, a smaller call: one batch of 8,192 slots (PickXtimes,
   grp_s12a
   return 0
 }
+grp_s25r() {  # after run 10 (session 24): what bounds VideoUnmask (fused 59k vs XLA 56k frames/s), both
+  # paths profiled, then the GPU-marked fused-kernel test on the task scenes (~6 minutes)
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --path batch --tile 16 --scene VideoUnmask"
+  run r7_video_fused_prof 120 $R --impl fused --profile /tmp/prof_r7_fused
+  run r7_video_xla_prof 120 $R --profile /tmp/prof_r7_xla
+  run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and VideoUnmask" -p no:cacheprovider
+}
+grp_s25p() {  # after run 10: the CG rows that ran past their slots, CG at 16,384 worlds, the bench's GPU
+  # test; the baseline first (the best Newton setting, cap 64 with 2 / 4), ~7 minutes
+  local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --max-contact-points 64 --json"
+  run s6_ref 120 $Q --iterations 2 --ls-iterations 4
+  run s6_cg 120 $Q --solver cg --iterations 4 --ls-iterations 8
+  run s6_cg_i2 120 $Q --solver cg --iterations 2 --ls-iterations 4
+  run s6_cg_gp8 120 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8
+  run s6_gpu_test 120 python3 -m pytest -q -m gpu tests/test_bench_tools.py -k physics -p no:cacheprovider
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -272,7 +289,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a s13 s25r s25p paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

@@ -154,7 +154,7 @@ def test_cpu_call_for_a_model_not_in_this_process_is_raised():
 def test_cpu_backend_off_the_cpu_platform_is_a_named_error(monkeypatch):
     """The custom call is registered for the CPU platform only: on a process whose default device is
     an accelerator, building the cpu backend names the fix at once (the GPU machine's bench hit XLA's
-    bare NOT_FOUND at run time); under ``jax.default_device(cpu)`` it builds and steps."""
+    bare NOT_FOUND at run time); under ``jax.default_device(cpu)`` it builds and resets."""
     from envs.physics import cpu
     scene = sim_common.small_scene()
     q, mp, mq = sim_common.small_initial(scene)

@@ -197,7 +197,7 @@ grp_s25r() {  # after run 10 (session 24): what bounds VideoUnmask (fused 59k vs
   run r7_video_xla_prof 120 $R --profile /tmp/prof_r7_xla
   run r6_gpu_test 150 python3 -m pytest -q -m gpu tests/test_render.py -k "fused and VideoUnmask" -p no:cacheprovider
 }
-grp_s25p() {  # after run 10: the CG rows that ran past their slots, CG at 16,384 worlds, the bench's GPU
+grp_s25p() {  # after run 10: the CG rows that ran past their slots, then the physics bench's GPU
   # test; the baseline first (the best Newton setting, cap 64 with 2 / 4), ~7 minutes
   local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --max-contact-points 64 --json"
   run s6_ref 120 $Q --iterations 2 --ls-iterations 4

@@ -104,12 +104,12 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
                     ls_iterations, profile, jacobian, cone, max_contact_points)
 
 
-def _run(backend, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
+def _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
          ls_iterations, profile, jacobian, cone, max_contact_points):
     import jax
     import jax.numpy as jnp
 
-    from envs.physics import enable_compilation_cache, make_physics, resolve_backend
+    from envs.physics import enable_compilation_cache, make_physics
     from envs.scene import SceneSpec, build_scene
 
     enable_compilation_cache()
@@ -126,15 +126,14 @@ def _run(backend, worlds, steps, substeps, scene_name, nthread, repeats, max_geo
             if v.lower() not in table:
                 raise ValueError(f"--{field}: expected one of {sorted(table)}, got {v!r}")
             setattr(opt, field, getattr(enum, table[v.lower()]))
-    for name, v in (("iterations", iterations), ("ls_iterations", ls_iterations)):
+    for field, v in (("iterations", iterations), ("ls_iterations", ls_iterations)):
         if v is not None:
             if v < 1:
-                raise ValueError(f"--{name.replace('_', '-')}: must be >= 1, got {v}")
-            setattr(opt, name, v)
+                raise ValueError(f"--{field.replace('_', '-')}: must be >= 1, got {v}")
+            setattr(opt, field, v)
     q, mp, mq = _layout(scene)
     c_rate, ncon = c_single_thread(scene, q, mp, mq)
 
-    name = resolve_backend(backend)
     opts = {"nthread": nthread} if (name == "cpu" and nthread) else {}
     ph = make_physics(scene, name, substeps=substeps, **opts)
     # Initial state from the cpu backend's reset (identical pytree; avoids compiling an MJX

@@ -256,6 +256,40 @@ def test_cpu_and_mjx_agree():
     assert np.linalg.norm(np.asarray(b.tcp_pos) - target) < 5e-3
 
 
+def test_mjx_implicit_block_solve_equals_the_full_solve():
+    """The mjx step's implicitfast solve per kinematic-tree block (the default) against one dense
+    nv x nv Cholesky of M - dt qDeriv (``implicit="full"``, the step before session 25): one substep
+    of the small scene from a state with random velocities and controls, the mass matrix in MJX's
+    sparse layout (the one the 12-cube scene gets). And the block's layout: the arm and gripper's
+    tree only (9 dofs) on the 12-cube scene, plus the button's tree (damped cap) on binfill."""
+    from mujoco import mjx
+
+    from envs.physics import mjx_backend as mb
+    arm = list(range(9))
+    cubes = build_scene(SceneSpec(cube=12, max_geom_pairs=16)).mj_model
+    assert mb.implicit_block(cubes)[0].tolist() == arm and cubes.nv == 81
+    binfill = build_scene(SceneSpec(cube=10, bin=1, button=1)).mj_model
+    dofs = mb.implicit_block(binfill)[0].tolist()
+    assert dofs[:9] == arm and len(dofs) > 9 and set(binfill.dof_treeid[dofs[9:]]) == {binfill.dof_treeid[-1]}
+    with pytest.raises(ValueError, match="implicit: expected one of blocks, full, got 'dense'"):
+        mb.MjxBackend(sim_common.small_scene(), implicit="dense")
+
+    mm = sim_common.small_scene().mj_model.__copy__()
+    mm.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
+    m = mjx.put_model(mm, impl="jax")
+    d0 = mujoco.MjData(mm)
+    rng = np.random.default_rng(0)
+    d0.qvel[:] = rng.normal(0.0, 0.3, mm.nv)
+    d0.ctrl[:] = rng.uniform(mm.actuator_ctrlrange[:, 0], mm.actuator_ctrlrange[:, 1])
+    d = mjx.put_data(mm, d0, impl="jax")
+    step = jax.jit(lambda d, full: jax.lax.cond(full, lambda x: mb._step(m, x), lambda x: mb._step(
+        m, x, mb.implicit_block(mm)), d))
+    full, block = step(d, True), step(d, False)
+    assert float(jnp.abs(full.qvel - d.qvel).max()) > 1e-2          # the step moved
+    np.testing.assert_allclose(np.asarray(block.qvel), np.asarray(full.qvel), atol=1e-6)
+    np.testing.assert_allclose(np.asarray(block.qpos), np.asarray(full.qpos), atol=1e-8)
+
+
 def _mjx_active_contacts(scene, qpos):
     """(geom pairs, dist) of MJX's contacts with dist < 0 after one collision pass (sorted)."""
     from mujoco import mjx

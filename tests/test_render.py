@@ -1,5 +1,6 @@
 """Ray caster vs MuJoCo's own renderer and ray caster (mujoco.Renderer via EGL, mujoco.mj_ray)."""
 import functools
+import json
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -547,14 +548,24 @@ def _fused_vs_xla(scene, xpos, xquat, rgba, cam, res, tile, **kw):
     return ref, out
 
 
-def _assert_same_pictures(ref, out, max_seg_diff=0):
+def _assert_same_pictures(ref, out, max_seg_diff=0, lit=None, max_shadow_flips=0):
+    """``lit``: the XLA path's picture without shadows, for ``max_shadow_flips`` pixels where the
+    two paths' shadow rays disagree (rays that graze a shadow's edge: the XLA path starts them from
+    its packed-key depth, the kernel from the full-precision one)."""
     (r0, d0, s0, o0), (r1, d1, s1, o1) = ref, out
     assert r1.shape == r0.shape and r1.dtype == np.uint8 and d1.dtype == np.float32 and s1.dtype == np.int32
     assert (s1 != s0).sum() <= max_seg_diff, (s1 != s0).sum()
     same = s1 == s0
     # colours: the XLA path rounds half to even, the kernel half up; depth: the XLA path keeps the
     # nearest hit as a packed key (depth to 32 - geom bits bits, relative error < 2**-17 here)
-    assert np.abs(r1.astype(int) - r0)[same].max() <= 1
+    diff = np.abs(r1.astype(int) - r0).max(-1)
+    flips = same & (diff > 1)
+    assert flips.sum() <= max_shadow_flips, (int(flips.sum()), np.argwhere(flips)[:5].tolist())
+    if flips.any():   # each one a shadow flip: one path lit (as the shadowless picture), the other darker
+        bright = np.where((r1.astype(int).sum(-1) > r0.astype(int).sum(-1))[..., None], r1, r0)[flips]
+        dark = np.where((r1.astype(int).sum(-1) > r0.astype(int).sum(-1))[..., None], r0, r1)[flips]
+        assert np.abs(bright.astype(int) - lit[flips]).max() <= 1
+        assert (dark.astype(int) < bright).all()
     np.testing.assert_allclose(d1[same], d0[same], rtol=2e-5, atol=1e-6)
     np.testing.assert_array_equal(o1, o0)
 
@@ -610,4 +621,46 @@ def test_fused_kernel_on_gpu_equals_xla_path(task):
     scene, xpos, xquat, rgba = _task_worlds(task, [38, 1, 2])
     for cam in CAMERAS:
         ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, cam, 256, 16)
-        _assert_same_pictures(ref, out, max_seg_diff=int(0.001 * ref[2].size))
+        _assert_same_pictures(ref, out, max_seg_diff=int(0.001 * ref[2].size), lit=_shadowless(scene, xpos, xquat, rgba, cam),
+                              max_shadow_flips=int(0.001 * ref[2].size))
+
+
+def _shadowless(scene, xpos, xquat, rgba, cam, res=256, tile=16):
+    """The XLA path's RGB without shadow rays [B, res, res, 3]."""
+    rend = Renderer(scene, res, res, tile=tile, shadows=False)
+    return jax.device_get(jax.jit(jax.vmap(lambda p, q, c: rend.render(p, q, c, cam)[0]))(xpos, xquat, rgba))
+
+
+def test_fused_kernel_equals_xla_path_on_a_task_scene_at_256():
+    """The kernel (interpreted) on VideoUnmask's front camera at the policy's 256 x 256 (episode 38:
+    15 containers, 109 culled geoms): segmentation identical; RGB within 1 except where the two
+    paths' shadow rays graze a shadow's edge differently (1 pixel of 65,536 here, lit on one path and
+    in shadow on the other: ``_assert_same_pictures`` checks it is that)."""
+    scene, xpos, xquat, rgba = _task_worlds("VideoUnmask", [38])
+    ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 256, 16)
+    lit = _shadowless(scene, xpos, xquat, rgba, "front")
+    assert (ref[0].astype(int).sum(-1) < lit.astype(int).sum(-1) - 3).mean() > 0.02   # shadows are drawn
+    with pytest.raises(AssertionError):
+        _assert_same_pictures(ref, out)
+    _assert_same_pictures(ref, out, lit=lit, max_shadow_flips=4)
+
+
+def test_render_bench_runs_several_scenes_in_one_process(capsys, monkeypatch):
+    """``bench render --scene A,B``: one JSON row per scene, in order, from one process (each scene's
+    bench, ``_one_scene``, replaced by a recorder here: compiling two renderers on a CPU costs ~1
+    minute); a bad name anywhere in the list stops it before the first scene is benched, naming the
+    closest valid one."""
+    from ledger_jax.bench import render as bench
+    seen = []
+
+    def one(args, name, device):
+        seen.append((name, args.worlds, device.platform))
+        return {"scene": name, "frames_per_s": 1.0}
+    monkeypatch.setattr(bench, "_one_scene", one)
+    with pytest.raises(SystemExit, match=r"--scene 'VideoUnmsk' unknown \(valid: VideoUnmask"):
+        bench.main(["--backend", "cpu", "--scene", "library,VideoUnmsk", "--json"])
+    assert seen == [] and capsys.readouterr().out == ""
+    assert bench.main(["--backend", "cpu", "--worlds", "3", "--scene", "demo,PatternLock,library", "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [r["scene"] for r in rows] == ["demo", "PatternLock", "library"]
+    assert seen == [("demo", 3, "cpu"), ("PatternLock", 3, "cpu"), ("library", 3, "cpu")]

@@ -6,6 +6,13 @@ by ``forcerange`` (its force no longer depends on velocity); MJX-JAX 3.17 keeps 
 over-damps every saturated joint (the Panda's kp saturates at ~20 mrad of error), so a
 saturated arm moved at half the speed of the cpu backend. ``_step`` is ``mjx.forward``
 followed by MJX's own implicit integration with C's derivative.
+
+The implicit solve, (M - dt qDeriv) qacc = qfrc_smooth + qfrc_constraint (C's ``mj_implicit``),
+is done per block: M couples no two kinematic trees, and qDeriv is non-zero only on the trees
+of damped dofs and of actuated joints and fixed tendons (the arm and gripper here), so only that
+block (9 x 9 for the Panda) needs a new factorisation; every other tree (each free object) takes
+M^-1 f from the factor ``mjx.forward`` already made. Same maths as one dense nv x nv Cholesky
+(81 x 81 with 12 cubes), which stays available as ``MjxBackend(implicit="full")``.
 """
 from __future__ import annotations
 
@@ -15,14 +22,16 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src import forward as mjx_forward
+from mujoco.mjx._src import smooth as mjx_smooth
 from mujoco.mjx._src import support as mjx_support
 
 from envs.physics.state import finger_contact_jnp, geom_tables
 from envs.scene import Scene
 
 
-def _qderiv(m, d):
-    """d qfrc / d qvel as in C ``mjd_smooth_vel`` for affine actuators (clamped ones skipped)."""
+def _qderiv(m, d, dofs=None):
+    """d qfrc / d qvel as in C ``mjd_smooth_vel`` for affine actuators (clamped ones skipped);
+    ``dofs`` (static index array): only those rows and columns."""
     bias_vel = m.actuator_biasprm[:, 2] * (m.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
     gain_vel = m.actuator_gainprm[:, 2] * (m.actuator_gaintype == mujoco.mjtGain.mjGAIN_AFFINE)
     vel = bias_vel + gain_vel * d.ctrl
@@ -30,28 +39,94 @@ def _qderiv(m, d):
     clamped = jnp.asarray(m.actuator_forcelimited) & (
         (force <= m.actuator_forcerange[:, 0]) | (force >= m.actuator_forcerange[:, 1]))
     vel = jnp.where(clamped, 0.0, vel)
-    moment = d._impl.actuator_moment
-    qderiv = moment.T @ (moment * vel[:, None]) - jnp.diag(m.dof_damping)
+    sel = slice(None) if dofs is None else dofs
+    moment = d._impl.actuator_moment[:, sel]
+    qderiv = moment.T @ (moment * vel[:, None]) - jnp.diag(m.dof_damping[sel])
     if m.ntendon:
-        ten_j = d._impl.ten_J
+        ten_j = d._impl.ten_J[:, sel]
         qderiv -= ten_j.T @ (m.tendon_damping[:, None] * ten_j)
     return qderiv
 
 
-def _step(m, d):
-    """``mjx.step`` for implicitfast with C MuJoCo's actuator-derivative rule."""
+def implicit_block(mm: mujoco.MjModel):
+    """Static layout of the block solve: (dofs, (rows, cols, adr)) where ``dofs`` are the dofs of
+    every kinematic tree on which qDeriv can be non-zero (damped dofs, joint and fixed-tendon
+    actuators, damped fixed tendons) and (rows, cols, adr) place the sparse M entries of that
+    block in a dense [n, n] lower triangle. None when the block is every dof, or when an actuator
+    or damped tendon acts through something whose dofs are not known before stepping (a spatial
+    tendon, a site or body transmission): then the full solve."""
+    trees = set(mm.dof_treeid[mm.dof_damping > 0].tolist())
+    ndof = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
+
+    def joint_trees(j):
+        adr = int(mm.jnt_dofadr[j])
+        return set(mm.dof_treeid[adr:adr + ndof.get(int(mm.jnt_type[j]), 1)].tolist())
+
+    def tendon_trees(t):
+        adr, num = int(mm.tendon_adr[t]), int(mm.tendon_num[t])
+        if np.any(mm.wrap_type[adr:adr + num] != mujoco.mjtWrap.mjWRAP_JOINT):
+            return None
+        out = set()
+        for j in mm.wrap_objid[adr:adr + num]:
+            out |= joint_trees(int(j))
+        return out
+
+    for t in np.nonzero(mm.tendon_damping > 0)[0]:
+        tt = tendon_trees(int(t))
+        if tt is None:
+            return None
+        trees |= tt
+    for a in range(mm.nu):
+        trn, obj = int(mm.actuator_trntype[a]), int(mm.actuator_trnid[a, 0])
+        if trn in (mujoco.mjtTrn.mjTRN_JOINT, mujoco.mjtTrn.mjTRN_JOINTINPARENT):
+            trees |= joint_trees(obj)
+        elif trn == mujoco.mjtTrn.mjTRN_TENDON and tendon_trees(obj) is not None:
+            trees |= tendon_trees(obj)
+        else:
+            return None
+    dofs = np.nonzero(np.isin(mm.dof_treeid, sorted(trees)))[0].astype(np.int32)
+    if len(dofs) == mm.nv:
+        return None
+    local = np.full(mm.nv, -1)
+    local[dofs] = np.arange(len(dofs))
+    rows = np.repeat(np.arange(mm.nv), mm.M_rownnz)
+    cols = np.asarray(mm.M_colind)
+    keep = (local[rows] >= 0) & (local[cols] >= 0)
+    return dofs, (local[rows[keep]], local[cols[keep]], np.nonzero(keep)[0])
+
+
+def _step(m, d, block=None):
+    """``mjx.step`` for implicitfast with C MuJoCo's actuator-derivative rule; ``block``:
+    ``implicit_block``'s layout (None: one dense nv x nv solve)."""
     d = mjx.forward(m, d)
-    qm = mjx_support.full_m(m, d) if mjx_support.is_sparse(m) else d._impl.M
-    qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * _qderiv(m, d))
-    qacc = jax.scipy.linalg.cho_solve((qh, False), d.qfrc_smooth + d.qfrc_constraint)
+    f = d.qfrc_smooth + d.qfrc_constraint
+    if block is None:
+        qm = mjx_support.full_m(m, d) if mjx_support.is_sparse(m) else d._impl.M
+        qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * _qderiv(m, d))
+        qacc = jax.scipy.linalg.cho_solve((qh, False), f)
+        return mjx_forward._advance(m, d, d.act_dot, qacc)
+    dofs, (rows, cols, adr) = block
+    if mjx_support.is_sparse(m):
+        low = jnp.zeros((len(dofs), len(dofs)), d._impl.M.dtype).at[rows, cols].set(d._impl.M[adr])
+        qm = low + jnp.tril(low, -1).T
+    else:
+        qm = d._impl.M[np.ix_(dofs, dofs)]
+    qacc = mjx_smooth.solve_m(m, d, f)   # M^-1 f from forward's factor; the block's rows replaced below
+    qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * _qderiv(m, d, dofs))
+    qacc = qacc.at[dofs].set(jax.scipy.linalg.cho_solve((qh, False), f[dofs]))
     return mjx_forward._advance(m, d, d.act_dot, qacc)
+
+
+IMPLICIT = ("blocks", "full")   # the implicit solve per kinematic-tree block, or one dense nv x nv
 
 
 class MjxBackend:
     """``advance`` for the ``mjx`` backend (single world; vmap/jit outside)."""
     name = "mjx"
 
-    def __init__(self, scene: Scene):
+    def __init__(self, scene: Scene, implicit: str = "blocks"):
+        if implicit not in IMPLICIT:
+            raise ValueError(f"implicit: expected one of {', '.join(IMPLICIT)}, got {implicit!r}")
         self.scene = scene
         mm = scene.mj_model
         if mm.opt.integrator != mujoco.mjtIntegrator.mjINT_IMPLICITFAST or np.any(
@@ -61,6 +136,8 @@ class MjxBackend:
         self.model = mjx.put_model(mm, impl="jax")
         self._template = mjx.make_data(self.model)
         self.geom_obj, self.geom_side = geom_tables(scene)
+        self.implicit = implicit
+        self.block = implicit_block(mm) if implicit == "blocks" else None
 
     def advance(self, nsub, qpos, qvel, warm, ctrl, xfrc, mocap_pos, mocap_quat, time, skip):
         m = self.model
@@ -71,7 +148,7 @@ class MjxBackend:
             mocap_pos=jnp.asarray(mocap_pos, f), mocap_quat=jnp.asarray(mocap_quat, f),
             time=jnp.asarray(time, f))
         if nsub:
-            stepped = jax.lax.fori_loop(0, nsub, lambda _, dd: _step(m, dd), d)
+            stepped = jax.lax.fori_loop(0, nsub, lambda _, dd: _step(m, dd, self.block), d)
             keep = lambda a, b: jnp.where(skip, a, b)  # noqa: E731  (frozen diverged world)
             d = stepped.replace(qpos=keep(d.qpos, stepped.qpos), qvel=keep(d.qvel, stepped.qvel),
                                 qacc_warmstart=keep(d.qacc_warmstart, stepped.qacc_warmstart),

@@ -17,8 +17,12 @@ Same scene, cameras and culling as the XLA path, so the pictures agree with it (
 - Per tile (the kernel): unculled geoms (the table) at every pixel, then the tile's range of
   each culled type's list, keeping the nearest hit. Shadow rays test each culled geom whose
   extent across the light overlaps the bounds of the tile's lit points in light space (the
-  test of ``Renderer._light_overlap``, here on scalars per geom), so shadow work needs no list and
-  drops nothing.
+  test of ``Renderer._light_overlap``), so shadow work needs no list and drops nothing. The test
+  runs on vectors: per culled type, the light-space extents of all its geoms (one row each of
+  ``_light_rows``, padded to a power of two) give one overlap mask per tile, and a loop visits only
+  its set entries (the next one is a min-reduction over the mask). Before session 25 the kernel
+  looped over every culled geom with a scalar test each (on VideoUnmask's 109 culled geoms, ~2 of
+  them overlap a tile's lit points on average).
 - Differences from the XLA path: the XLA path keeps the nearest hit as a packed (depth, geom) key
   (depth to ``32 - geom bits`` bits) and rounds colours half to even; here depth keeps all its bits,
   ties go to the geom tested first, and colours round half up. So a few pixels on exact ties or
@@ -40,18 +44,29 @@ from jax.experimental import pallas as pl
 from envs.render import geometry as G
 
 # Fields of one geom in the per-world table (float32): centre c (camera frame), rotation r
-# (row-major, local -> camera), size, colour, visible, entity, and its extent across the light:
-# top / bottom in the light basis (u, v, towards the light).
-F_C, F_R, F_S, F_RGB, F_VIS, F_ENT, F_TOP, F_BOT = 0, 3, 12, 15, 18, 19, 20, 23
-NF = 32
+# (row-major, local -> camera), size, colour, visible, entity.
+F_C, F_R, F_S, F_RGB, F_VIS, F_ENT = 0, 3, 12, 15, 18, 19
+NF = 20
+# Rows of the per-world light-space extents of one culled type (``_light_rows``): top / bottom across
+# the light (u, v) and the top towards it; an invisible geom or a padding slot never overlaps.
+L_TOP_U, L_BOT_U, L_TOP_V, L_BOT_V, L_TOP_L = range(5)
+NL = 5
+FAR_OFF = 1e30
+
+
+def _pad(n: int) -> int:
+    """Vector length of a culled type's extents in the kernel: a power of two >= n (Triton's
+    blocks), at least 16."""
+    return max(16, 1 << max(0, int(n - 1).bit_length()))
 # Per-world parameters: the light direction and the two axes across it, camera frame.
 W_LIGHT, W_U, W_V = 0, 3, 6
 NW = 16
 
 
 def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
-    """One world -> (world params [NW], geom table [G*NF], per culled group (list [cap] of compact
-    geom ids, ranges [T*2] (start, end)), dropped int32, items per type)."""
+    """One world -> (world params [NW], geom table [G*NF], light-space rows [sum of NL * _pad(Gg)],
+    per culled group (list [cap] of compact geom ids, ranges [T*2] (start, end)), dropped int32,
+    items per type)."""
     from envs.render.renderer import _compact, light_basis
     _, rgba, vis, crot, c, r, overlap, _ = rend._frame_setup(xpos, xquat, geom_rgba, cam)
     light = crot.T @ jnp.asarray(rend.to_light)
@@ -60,8 +75,8 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
     ng = len(rend.geom_ids)
     table = jnp.concatenate([
         c, r.reshape(ng, 9), jnp.asarray(rend.g_size), rgba[rend.geom_ids, :3], vis[:, None].astype(jnp.float32),
-        jnp.asarray(rend.g_entity, jnp.float32)[:, None], top, bot,
-        jnp.zeros((ng, NF - F_BOT - 3), jnp.float32)], -1)
+        jnp.asarray(rend.g_entity, jnp.float32)[:, None]], -1)
+    assert table.shape[-1] == NF
     wp = jnp.concatenate([light, basis[:, 0], basis[:, 1], jnp.zeros(NW - 9, jnp.float32)])
     lists, dropped, items = [], jnp.int32(0), {}
     for grp in rend.groups:
@@ -77,7 +92,22 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
         lists.append((jnp.asarray(grp.gids)[item % ngg], rng.reshape(-1)))
         items[k] = n
         dropped = dropped + jnp.maximum(n - caps[k], 0)
-    return wp, table.reshape(-1), lists, dropped, items
+    return wp, table.reshape(-1), _light_rows(rend, top, bot, vis), lists, dropped, items
+
+
+def _light_rows(rend, top, bot, vis):
+    """Per culled group, its geoms' light-space extents as NL rows of ``_pad(Gg)`` (invisible geoms
+    and padding slots: a top below anything and a bottom above), concatenated -> [sum NL * pad]."""
+    rows = []
+    for grp in rend.groups:
+        if not grp.culled:
+            continue
+        n, pad = len(grp.gids), _pad(len(grp.gids))
+        gt, gb, gv = top[grp.gids], bot[grp.gids], vis[grp.gids]
+        up = lambda x, fill: jnp.pad(jnp.where(gv, x, fill), (0, pad - n), constant_values=fill)  # noqa: E731
+        rows += [up(gt[:, 0], -FAR_OFF), up(gb[:, 0], FAR_OFF), up(gt[:, 1], -FAR_OFF), up(gb[:, 1], FAR_OFF),
+                 up(gt[:, 2], -FAR_OFF)]
+    return jnp.concatenate(rows)
 
 
 def _normal(gtype, p, s):
@@ -115,11 +145,14 @@ def _kernel_fn(rend, cam, caps):
     dense = [grp for grp in rend.groups if not grp.culled]
     cap = [caps[G.TYPE_NAMES[grp.gtype]] for grp in culled]
     offs = np.cumsum([0] + [len(grp.gids) for grp in culled]).tolist()
+    pads = [_pad(len(grp.gids)) for grp in culled]
+    loffs = np.cumsum([0] + [NL * p for p in pads]).tolist()   # group k's rows in a world's light rows
+    nlrow = loffs[-1]
     bg = [float(x) for x in rend.background]
     amb, dif, head_k, far = rend.ambient, rend.diffuse, rend.headlight, rend.far
     shadows = rend.shadows
 
-    def kernel(wp_ref, tab_ref, cgid_ref, *refs):
+    def kernel(wp_ref, tab_ref, cgid_ref, lrow_ref, *refs):
         nl = len(culled)
         lists, ranges = refs[:nl], refs[nl:2 * nl]
         r_ref, g_ref, b_ref, depth_ref, seg_ref = refs[2 * nl:]
@@ -184,23 +217,25 @@ def _kernel_fn(rend, cam, caps):
             hi = [jnp.max(jnp.where(active, x, -big)) for x in proj]
             shadow = jnp.zeros(dx.shape, jnp.int32)
             for k, grp in enumerate(culled):
-                def body(j, sh, grp=grp, k=k):
-                    g = cgid_ref[offs[k] + j]
-                    c, rot, s, val = load(g)
-                    ov = ((val(F_TOP) >= lo[0]) & (val(F_BOT) <= hi[0]) & (val(F_TOP + 1) >= lo[1])
-                          & (val(F_BOT + 1) <= hi[1]) & (val(F_TOP + 2) >= lo[2]) & (val(F_VIS) > 0.5))
+                pad = pads[k]
+                row = lambda i, k=k, pad=pad: lrow_ref[pl.ds(b * nlrow + loffs[k] + i * pad, pad)]  # noqa: E731
+                ov = ((row(L_TOP_U) >= lo[0]) & (row(L_BOT_U) <= hi[0]) & (row(L_TOP_V) >= lo[1])
+                      & (row(L_BOT_V) <= hi[1]) & (row(L_TOP_L) >= lo[2]))
+                slot = lax.broadcasted_iota(jnp.int32, (pad,), 0)
+                after = lambda j, ov=ov, slot=slot, pad=pad: jnp.min(  # noqa: E731
+                    jnp.where(ov & (slot > j), slot, pad))          # the next overlapping slot after j
 
-                    def blocked(sh):
-                        ol = tuple(rot[0][i] * (q[0] - c[0]) + rot[1][i] * (q[1] - c[1]) + rot[2][i] * (q[2] - c[2])
-                                   for i in range(3))
-                        dl = tuple(rot[0][i] * light[0] + rot[1][i] * light[1] + rot[2][i] * light[2]
-                                   for i in range(3))
-                        t = G._INTERSECT[grp.gtype](ol, dl, s)
-                        return jnp.maximum(sh, (t < jnp.inf).astype(jnp.int32))
+                def body(state, grp=grp, k=k, after=after):
+                    j, sh = state
+                    c, rot, s, _ = load(cgid_ref[offs[k] + j])
+                    ol = tuple(rot[0][i] * (q[0] - c[0]) + rot[1][i] * (q[1] - c[1]) + rot[2][i] * (q[2] - c[2])
+                               for i in range(3))
+                    dl = tuple(rot[0][i] * light[0] + rot[1][i] * light[1] + rot[2][i] * light[2]
+                               for i in range(3))
+                    t = G._INTERSECT[grp.gtype](ol, dl, s)
+                    return after(j), jnp.maximum(sh, (t < jnp.inf).astype(jnp.int32))
 
-                    return lax.cond(ov, blocked, lambda sh: sh, sh)
-
-                shadow = lax.fori_loop(0, len(grp.gids), body, shadow)
+                _, shadow = lax.while_loop(lambda state, pad=pad: state[0] < pad, body, (after(-1), shadow))
             lam = lam * jnp.where(active & (shadow > 0), 0.0, 1.0)
         head = -(nx * dx + ny * dy + nz * dz) * lax.rsqrt(dx * dx + dy * dy + dz * dz)
         shade = amb + dif * lam + head_k * head
@@ -222,11 +257,11 @@ def render_batch(rend, xpos, xquat, geom_rgba, camera, *, interpret: Optional[bo
     caps = rend.pair_caps(cam)
     xpos, xquat, geom_rgba = (jnp.asarray(a, jnp.float32) for a in (xpos, xquat, geom_rgba))
     nb = xpos.shape[0]
-    wp, tab, lists, dropped, items = jax.vmap(lambda p, q, g: _world_tables(rend, cam, caps, p, q, g))(
+    wp, tab, lrow, lists, dropped, items = jax.vmap(lambda p, q, g: _world_tables(rend, cam, caps, p, q, g))(
         xpos, xquat, geom_rgba)
     kernel, culled = _kernel_fn(rend, cam, caps)
     cgid = np.concatenate([grp.gids for grp in culled] + [np.zeros(1, np.int32)]).astype(np.int32)
-    flat = [wp.reshape(-1), tab.reshape(-1), jnp.asarray(cgid)]
+    flat = [wp.reshape(-1), tab.reshape(-1), jnp.asarray(cgid), lrow.reshape(-1)]
     flat += [lst.reshape(-1) for lst, _ in lists] + [rng.reshape(-1) for _, rng in lists]
     tile, hp, wpx = rend.tile, rend.nty * rend.tile, rend.ntx * rend.tile
     if interpret is None:

@@ -12,6 +12,8 @@
 #   levers, the run-9 best first); s12 (session 12: fused vs XLA render in one process, a batch of 8,192, one call);
 #   s13 (s12 without its VideoUnmask render, the batch first, for a call with less time);
 #   s25r s25p (after run 10: VideoUnmask's render profiled on both paths + the fused GPU test; the CG rows)
+#   s25g s25t (session 25: the fused kernel's vector shadow search vs XLA on 3 scenes + its GPU test, the
+#   block implicit solve vs the full one; then every task scene's front camera, fused vs XLA)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -206,6 +208,25 @@ grp_s25p() {  # after run 10: the CG rows that ran past their slots, then the ph
   run s6_cg_gp8 120 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8
   run s6_gpu_test 120 python3 -m pytest -q -m gpu tests/test_bench_tools.py -k physics -p no:cacheprovider
 }
+grp_s25g() {  # session 25 (~7 min): the fused kernel with its vector shadow search against the XLA batch
+  # path (same process, --impl both) on the library and two task scenes, its GPU-marked test; then the
+  # physics step's implicit solve per tree block against the full nv x nv one (baseline first), on
+  # the two best settings of run 10 / call 1 of run 11
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --tile 16 --impl both"
+  run g_render3 150 $R --scene library,VideoUnmask,PatternLock
+  run g_fused_test 120 python3 -m pytest -q -m gpu tests/test_render.py -k fused -p no:cacheprovider
+  local Q="python3 -m ledger_jax.bench physics --backend mjx --worlds 8192 --steps 10 --repeats 1 --max-contact-points 64 --json"
+  run g_newton_full 100 $Q --iterations 2 --ls-iterations 4 --implicit full
+  run g_newton_blocks 100 $Q --iterations 2 --ls-iterations 4
+  run g_cg_gp8_full 100 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8 --implicit full
+  run g_cg_gp8_blocks 100 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8
+}
+grp_s25t() {  # session 25 (~6 min): every task scene's front camera, fused vs XLA in one process (a JSON
+  # line per scene in the log as each finishes)
+  local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --tile 16 --impl both"
+  local T=$(python3 -c "from envs import TASKS; print(','.join(TASKS))")
+  run t_render_tasks 540 $R --scene "$T"
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -289,7 +310,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a s13 s25r s25p paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a s13 s25r s25p s25g s25t paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

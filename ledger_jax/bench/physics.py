@@ -89,7 +89,7 @@ JACOBIANS = {"dense": "mjJAC_DENSE", "sparse": "mjJAC_SPARSE", "auto": "mjJAC_AU
 
 def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", nthread=None, repeats=3,
         max_geom_pairs=None, solver=None, iterations=None, ls_iterations=None, profile=None, jacobian=None, cone=None,
-        max_contact_points=None):
+        max_contact_points=None, implicit="blocks"):
     """One timed rollout -> the JSON row. The ``cpu`` backend's programs run on the CPU device
     wherever the process's default device is (its custom call exists for the CPU platform only)."""
     import contextlib
@@ -101,11 +101,11 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
     pin = jax.default_device(jax.devices("cpu")[0]) if name == "cpu" else contextlib.nullcontext()
     with pin:
         return _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
-                    ls_iterations, profile, jacobian, cone, max_contact_points)
+                    ls_iterations, profile, jacobian, cone, max_contact_points, implicit)
 
 
 def _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,
-         ls_iterations, profile, jacobian, cone, max_contact_points):
+         ls_iterations, profile, jacobian, cone, max_contact_points, implicit):
     import jax
     import jax.numpy as jnp
 
@@ -135,6 +135,8 @@ def _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_p
     c_rate, ncon = c_single_thread(scene, q, mp, mq)
 
     opts = {"nthread": nthread} if (name == "cpu" and nthread) else {}
+    if name == "mjx":
+        opts["implicit"] = implicit
     ph = make_physics(scene, name, substeps=substeps, **opts)
     # Initial state from the cpu backend's reset (identical pytree; avoids compiling an MJX
     # collision pass just for the reset), broadcast to every world. The cpu backend's custom call
@@ -189,6 +191,8 @@ def _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_p
         "solver": mujoco.mjtSolver(scene.mj_model.opt.solver).name,
         "jacobian": mujoco.mjtJacobian(scene.mj_model.opt.jacobian).name, "nv": int(scene.mj_model.nv),
         "cone": mujoco.mjtCone(scene.mj_model.opt.cone).name,
+        "implicit": getattr(ph.impl, "implicit", None),
+        "implicit_block_dofs": (None if getattr(ph.impl, "block", None) is None else len(ph.impl.block[0])),
         "steps_per_s": phys, "control_steps_per_s": worlds * steps / best,
         "c_single_thread_steps_per_s": c_rate, "speedup_vs_c_single_thread": phys / c_rate,
         "compile_s": compile_s, "run_s": best, "nthread": getattr(getattr(ph.impl, "stepper", None), "nthread", None),
@@ -222,6 +226,9 @@ def main(argv=None) -> int:
     p.add_argument("--jacobian", default=None, help="override the Jacobian/mass-matrix layout: dense, sparse or auto")
     p.add_argument("--iterations", type=int, default=None, help="override the solver's iterations")
     p.add_argument("--ls-iterations", type=int, default=None, help="override the line-search iterations")
+    p.add_argument("--implicit", default="blocks", choices=("blocks", "full"),
+                   help="mjx: the implicitfast solve per kinematic-tree block (default) or one dense nv x nv "
+                        "Cholesky (before session 25)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="trace one timed rollout with jax.profiler into DIR and summarise the device kernels")
     p.add_argument("--json", action="store_true", help="print only the JSON line")
@@ -231,7 +238,7 @@ def main(argv=None) -> int:
     try:
         res = run(a.backend, a.worlds, a.steps, a.substeps, a.scene, a.nthread, a.repeats, a.max_geom_pairs,
                   a.solver, a.iterations, a.ls_iterations, a.profile, a.jacobian, a.cone,
-                  a.max_contact_points)
+                  a.max_contact_points, a.implicit)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

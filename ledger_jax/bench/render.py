@@ -28,8 +28,17 @@ import numpy as np
 LIBRARY = dict(cube=6, container=3, button=1, target=2, bin=1, peg=1, box_hole=1)
 
 
+def _check_scene_name(name: str) -> None:  # host
+    from envs import TASKS
+    valid = ["library", "demo", *TASKS]
+    if name not in valid:
+        close = difflib.get_close_matches(name, valid, n=len(valid), cutoff=0.0)
+        raise SystemExit(f"error: --scene {name!r} unknown (valid: {', '.join(close)})")
+
+
 def _scene(name: str):  # host
     """(scene, qpos-poser) for ``library`` (envs.scene), ``demo`` (renderer's own MJCF) or a task."""
+    _check_scene_name(name)
     if name == "demo":
         from envs.render.demo_scene import demo_scene
         return demo_scene()
@@ -37,10 +46,6 @@ def _scene(name: str):  # host
     if name == "library":
         return build_scene(SceneSpec(**LIBRARY))
     from envs import TASKS
-    if name not in TASKS:
-        valid = ["library", "demo", *TASKS]
-        close = difflib.get_close_matches(name, valid, n=len(valid), cutoff=0.0)
-        raise SystemExit(f"error: --scene {name!r} unknown (valid: {', '.join(close)})")
     return TASKS[name].scene
 
 
@@ -123,7 +128,8 @@ def main(argv=None) -> int:
     ap.add_argument("--backend", choices=("cpu", "mjx"), default="cpu")
     ap.add_argument("--worlds", type=int, default=8)
     ap.add_argument("--res", type=int, default=256)
-    ap.add_argument("--scene", default="library", help="library | demo | a task name from envs.TASKS")
+    ap.add_argument("--scene", default="library", help="library | demo | a task name from envs.TASKS; several, "
+                    "comma-separated, are benched one after another in this process (a JSON line each)")
     ap.add_argument("--camera", default="front")
     ap.add_argument("--iters", type=int, default=5)
     ap.add_argument("--tile", type=int, default=None, help="pixel tile side (default: the renderer's, 8)")
@@ -166,10 +172,7 @@ def main(argv=None) -> int:
                          "--cull tiles has only per-world")
 
     import jax
-    import jax.numpy as jnp
     from envs.physics import enable_compilation_cache
-    from envs.render import Renderer
-    from envs.render.renderer import BATCH_PATHS
 
     enable_compilation_cache()
 
@@ -181,7 +184,25 @@ def main(argv=None) -> int:
             raise SystemExit("error: --backend mjx needs an accelerator; jax sees only "
                              f"{[str(dev) for dev in jax.devices()]}")
         device = accel[0]
-    scene = _scene(args.scene)
+    names = [n for n in args.scene.split(",") if n]
+    if not names:
+        raise SystemExit("error: --scene: no scene named")
+    for name in names:   # every name checked before the first is benched
+        _check_scene_name(name)
+    for scene_name in names:   # one process, scene after scene (each its own compile and timing)
+        result = _one_scene(args, scene_name, device)
+        if args.json:
+            print(json.dumps(result))
+    return 0
+
+
+def _one_scene(args, scene_name, device):  # host: build, time and compare one scene -> the JSON row
+    import jax
+    import jax.numpy as jnp
+    from envs.render import Renderer
+    from envs.render.renderer import BATCH_PATHS
+
+    scene = _scene(scene_name)
     try:
         tile = {} if args.tile is None else {"tile": args.tile}
         def make(impl):
@@ -245,7 +266,7 @@ def main(argv=None) -> int:
             print(f"warning: render {name}: work lists dropped up to {dropped} items per world "
                   f"(pair_cap {res.get('pair_cap')}, items {res.get('items_max', res.get('batch_items'))})",
                   file=sys.stderr)
-        print(f"render[{args.backend}:{getattr(device, 'device_kind', device.platform)}] {name} {args.scene}/"
+        print(f"render[{args.backend}:{getattr(device, 'device_kind', device.platform)}] {name} {scene_name}/"
               f"{args.camera} {args.worlds} worlds {args.res}x{args.res}: {fps:,.0f} frames/s, "
               f"{fps * args.res ** 2 / 1e9:.3f} Gpx/s (first call {compile_s:.1f}s, best step {best * 1e3:.2f} ms)"
               + (f", lists: {res['batch_path_taken']}" if name == "batch" else ""))
@@ -265,7 +286,7 @@ def main(argv=None) -> int:
         profile = profile_calls(lambda: fn(xpos, xquat, rgba), args.profile, calls=3)
     result = {
         "bench": "render", "backend": args.backend, "device": str(device),
-        "device_kind": getattr(device, "device_kind", device.platform), "scene": args.scene,
+        "device_kind": getattr(device, "device_kind", device.platform), "scene": scene_name,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": rend.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
         "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, "impl": args.impl,
@@ -282,6 +303,5 @@ def main(argv=None) -> int:
         result["batch_vs_per_world"] = round(first["frames_per_s"] / other["frames_per_s"], 3)
     if profile is not None:
         result["profile"] = profile
-    if args.json:
-        print(json.dumps(result))
-    return 0
+    return result
+

@@ -548,24 +548,28 @@ def _fused_vs_xla(scene, xpos, xquat, rgba, cam, res, tile, **kw):
     return ref, out
 
 
-def _assert_same_pictures(ref, out, max_seg_diff=0, lit=None, max_shadow_flips=0):
-    """``lit``: the XLA path's picture without shadows, for ``max_shadow_flips`` pixels where the
-    two paths' shadow rays disagree (rays that graze a shadow's edge: the XLA path starts them from
-    its packed-key depth, the kernel from the full-precision one)."""
+def _assert_same_pictures(ref, out, max_seg_diff=0, max_edge_flips=0):
+    """``max_edge_flips``: pixels (same id on both paths) whose colours may differ by more than
+    rounding, each where the hit point sits on an edge of the shading: a shadow's edge (the shadow
+    ray grazes an occluder) or a cylinder's rim (cap or side normal; PatternLock's 1 mm discs). The
+    XLA path starts from its packed-key depth (relative error ~1e-5 here), the kernel from the
+    full-precision one, so the two can fall on either side. Each such pixel must be an edge
+    displaced by less than a pixel: the kernel's colour there appears (within 1) among the XLA
+    path's 3 x 3 neighbours of it. (Not the converse: on a rim the XLA path can show the side's
+    shade, seen nowhere else.) A colour the kernel gets wrong inside a face fails this."""
     (r0, d0, s0, o0), (r1, d1, s1, o1) = ref, out
     assert r1.shape == r0.shape and r1.dtype == np.uint8 and d1.dtype == np.float32 and s1.dtype == np.int32
     assert (s1 != s0).sum() <= max_seg_diff, (s1 != s0).sum()
     same = s1 == s0
     # colours: the XLA path rounds half to even, the kernel half up; depth: the XLA path keeps the
     # nearest hit as a packed key (depth to 32 - geom bits bits, relative error < 2**-17 here)
-    diff = np.abs(r1.astype(int) - r0).max(-1)
-    flips = same & (diff > 1)
-    assert flips.sum() <= max_shadow_flips, (int(flips.sum()), np.argwhere(flips)[:5].tolist())
-    if flips.any():   # each one a shadow flip: one path lit (as the shadowless picture), the other darker
-        bright = np.where((r1.astype(int).sum(-1) > r0.astype(int).sum(-1))[..., None], r1, r0)[flips]
-        dark = np.where((r1.astype(int).sum(-1) > r0.astype(int).sum(-1))[..., None], r0, r1)[flips]
-        assert np.abs(bright.astype(int) - lit[flips]).max() <= 1
-        assert (dark.astype(int) < bright).all()
+    a, b = r0.astype(int), r1.astype(int)
+    flips = same & (np.abs(b - a).max(-1) > 1)
+    assert flips.sum() <= max_edge_flips, (int(flips.sum()), np.argwhere(flips)[:5].tolist())
+    for w, y, x in np.argwhere(flips):
+        win = (w, slice(max(y - 1, 0), y + 2), slice(max(x - 1, 0), x + 2))
+        seen = np.abs(a[win] - b[w, y, x]).max(-1).min() <= 1    # the kernel's colour next to it on the XLA path
+        assert seen, (int(w), int(y), int(x), a[w, y, x].tolist(), b[w, y, x].tolist())
     np.testing.assert_allclose(d1[same], d0[same], rtol=2e-5, atol=1e-6)
     np.testing.assert_array_equal(o1, o0)
 
@@ -621,28 +625,25 @@ def test_fused_kernel_on_gpu_equals_xla_path(task):
     scene, xpos, xquat, rgba = _task_worlds(task, [38, 1, 2])
     for cam in CAMERAS:
         ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, cam, 256, 16)
-        _assert_same_pictures(ref, out, max_seg_diff=int(0.001 * ref[2].size), lit=_shadowless(scene, xpos, xquat, rgba, cam),
-                              max_shadow_flips=int(0.001 * ref[2].size))
-
-
-def _shadowless(scene, xpos, xquat, rgba, cam, res=256, tile=16):
-    """The XLA path's RGB without shadow rays [B, res, res, 3]."""
-    rend = Renderer(scene, res, res, tile=tile, shadows=False)
-    return jax.device_get(jax.jit(jax.vmap(lambda p, q, c: rend.render(p, q, c, cam)[0]))(xpos, xquat, rgba))
+        _assert_same_pictures(ref, out, max_seg_diff=int(0.001 * ref[2].size), max_edge_flips=int(0.001 * ref[2].size))
 
 
 def test_fused_kernel_equals_xla_path_on_a_task_scene_at_256():
     """The kernel (interpreted) on VideoUnmask's front camera at the policy's 256 x 256 (episode 38:
     15 containers, 109 culled geoms): segmentation identical; RGB within 1 except where the two
     paths' shadow rays graze a shadow's edge differently (1 pixel of 65,536 here, lit on one path and
-    in shadow on the other: ``_assert_same_pictures`` checks it is that)."""
+    in shadow on the other, its neighbours on both sides of the edge: ``_assert_same_pictures``
+    checks the edge). A colour changed inside a face, away from any edge, fails that check."""
     scene, xpos, xquat, rgba = _task_worlds("VideoUnmask", [38])
     ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 256, 16)
-    lit = _shadowless(scene, xpos, xquat, rgba, "front")
-    assert (ref[0].astype(int).sum(-1) < lit.astype(int).sum(-1) - 3).mean() > 0.02   # shadows are drawn
     with pytest.raises(AssertionError):
         _assert_same_pictures(ref, out)
-    _assert_same_pictures(ref, out, lit=lit, max_shadow_flips=4)
+    _assert_same_pictures(ref, out, max_edge_flips=4)
+    rgb = out[0].copy()
+    y, x = np.argwhere((ref[2][0] == ref[2][0, 128, 128]) & (ref[0][0].astype(int).sum(-1) > 150))[0]
+    rgb[0, y, x] = rgb[0, y, x] // 3              # one pixel darkened inside a lit face
+    with pytest.raises(AssertionError):
+        _assert_same_pictures(ref, (rgb, *out[1:]), max_edge_flips=4)
 
 
 def test_render_bench_runs_several_scenes_in_one_process(capsys, monkeypatch):

@@ -221,10 +221,10 @@ grp_s25g() {  # session 25 (~7 min): the fused kernel with its vector shadow sea
   run g_cg_gp8_full 100 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8 --implicit full
   run g_cg_gp8_blocks 100 $Q --solver cg --iterations 4 --ls-iterations 8 --max-geom-pairs 8
 }
-grp_s25t() {  # session 25 (~6 min): every task scene's front camera, fused vs XLA in one process (a JSON
-  # line per scene in the log as each finishes)
+grp_s25t() {  # session 25 (~40 s a scene): every task scene's front camera (or those in $TASKS_RENDER,
+  # comma-separated), fused vs XLA in one process (a JSON line per scene in the log as each finishes)
   local R="python3 -m ledger_jax.bench render --backend mjx --res 256 --json --worlds 2048 --iters 3 --tile 16 --impl both"
-  local T=$(python3 -c "from envs import TASKS; print(','.join(TASKS))")
+  local T=${TASKS_RENDER:-$(python3 -c "from envs import TASKS; print(','.join(TASKS))")}
   run t_render_tasks 540 $R --scene "$T"
 }
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line

@@ -73,6 +73,9 @@ def test_physics_bench_cpu_backend_runs_on_the_cpu_device_anywhere(monkeypatch):
     monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
     res = run("cpu", worlds=2, steps=1, scene_name="cubes6", repeats=1)
     assert (res["backend"], res["platform"], res["diverged_worlds"]) == ("cpu", "cpu", 0)
+    assert res["implicit"] is None     # the mjx step's choice, not the cpu backend's
+    with pytest.raises(ValueError, match="--implicit full: only the mjx backend has this choice"):
+        run("cpu", worlds=2, steps=1, scene_name="cubes6", repeats=1, implicit="full")
 
 
 @pytest.mark.gpu
@@ -82,6 +85,7 @@ def test_physics_bench_mjx_on_the_accelerator():
     from ledger_jax.bench.physics import run
     res = run("mjx", worlds=4, steps=2, scene_name="cubes6", repeats=1, max_contact_points=64)
     assert res["platform"] != "cpu" and res["diverged_worlds"] == 0 and res["active_contacts_dropped"] == 0
+    assert (res["implicit"], res["implicit_block_dofs"]) == ("blocks", 9)
     assert run("cpu", worlds=2, steps=1, scene_name="cubes6", repeats=1)["platform"] == "cpu"
 
 

@@ -136,7 +136,7 @@ class Physics:
 
 
 def make_physics(scene: Scene, backend: str = "auto", substeps: int = DEFAULT_SUBSTEPS, **opts) -> Physics:
-    """``opts`` go to the backend (``cpu``: ``nthread``)."""
+    """``opts`` go to the backend (``cpu``: ``nthread``; ``mjx``: ``implicit``, "blocks" or "full")."""
     if not isinstance(scene, Scene):
         raise TypeError(f"scene: expected envs.scene.Scene, got {type(scene).__name__}")
     if not isinstance(substeps, (int, np.integer)) or substeps < 1:

@@ -79,11 +79,12 @@ def implicit_block(mm: mujoco.MjModel):
     for a in range(mm.nu):
         trn, obj = int(mm.actuator_trntype[a]), int(mm.actuator_trnid[a, 0])
         if trn in (mujoco.mjtTrn.mjTRN_JOINT, mujoco.mjtTrn.mjTRN_JOINTINPARENT):
-            trees |= joint_trees(obj)
-        elif trn == mujoco.mjtTrn.mjTRN_TENDON and tendon_trees(obj) is not None:
-            trees |= tendon_trees(obj)
+            tt = joint_trees(obj)
         else:
+            tt = tendon_trees(obj) if trn == mujoco.mjtTrn.mjTRN_TENDON else None
+        if tt is None:
             return None
+        trees |= tt
     dofs = np.nonzero(np.isin(mm.dof_treeid, sorted(trees)))[0].astype(np.int32)
     if len(dofs) == mm.nv:
         return None

@@ -53,14 +53,15 @@ L_TOP_U, L_BOT_U, L_TOP_V, L_BOT_V, L_TOP_L = range(5)
 NL = 5
 FAR_OFF = 1e30
 
+# Per-world parameters: the light direction and the two axes across it, camera frame.
+W_LIGHT, W_U, W_V = 0, 3, 6
+NW = 16
+
 
 def _pad(n: int) -> int:
     """Vector length of a culled type's extents in the kernel: a power of two >= n (Triton's
     blocks), at least 16."""
     return max(16, 1 << max(0, int(n - 1).bit_length()))
-# Per-world parameters: the light direction and the two axes across it, camera frame.
-W_LIGHT, W_U, W_V = 0, 3, 6
-NW = 16
 
 
 def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):

@@ -98,6 +98,8 @@ def run(backend="auto", worlds=64, steps=20, substeps=10, scene_name="cubes12", 
 
     from envs.physics import resolve_backend
     name = resolve_backend(backend)
+    if implicit != "blocks" and name != "mjx":
+        raise ValueError(f"--implicit {implicit}: only the mjx backend has this choice (backend {name})")
     pin = jax.default_device(jax.devices("cpu")[0]) if name == "cpu" else contextlib.nullcontext()
     with pin:
         return _run(name, worlds, steps, substeps, scene_name, nthread, repeats, max_geom_pairs, solver, iterations,

@@ -14,6 +14,7 @@
 #   s25r s25p (after run 10: VideoUnmask's render profiled on both paths + the fused GPU test; the CG rows)
 #   s25g s25t (session 25: the fused kernel's vector shadow search vs XLA on 3 scenes + its GPU test, the
 #   block implicit solve vs the full one; then every task scene's front camera, fused vs XLA)
+#   s26a s26b (after run 11: the 8 task scenes not timed yet; the 6 timed only on an H200, for an H100)
 # Same set-up as gpu_suite.sh (carried wheels, logs + JSON lines under $OUT).
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
@@ -227,6 +228,12 @@ grp_s25t() {  # session 25 (~40 s a scene): every task scene's front camera (or 
   local T=${TASKS_RENDER:-$(python3 -c "from envs import TASKS; print(','.join(TASKS))")}
   run t_render_tasks 540 $R --scene "$T"
 }
+grp_s26a() {  # after run 11 (~7 min): the task scenes call 5 of run 11 did not reach (fewest geoms)
+  TASKS_RENDER=RouteStick,InsertPeg,VideoPlaceOrder,VideoPlaceButton,SwingXtimes,PickXtimes,StopCube,MoveCube grp_s25t
+}
+grp_s26b() {  # after run 11 (~6 min): the task scenes run 11 timed on an H200 only (run on an H100)
+  TASKS_RENDER=ButtonUnmask,ButtonUnmaskSwap,VideoUnmaskSwap,BinFill,VideoRepick,PickHighlight grp_s25t
+}
 conc() {  # name, n, command...: n copies at once; each prints its own JSON line
   local name=$1 n=$2; shift 2
   local left=$(( DEADLINE - SECONDS )) lim=200
@@ -310,7 +317,7 @@ grp_render4() {  # session 9 (~5 min): the pair lists' new layout (unused slots 
 grp_objmem1() { run episodes_a 560 $E --tasks VideoUnmask,ButtonUnmask,VideoUnmaskSwap; }
 grp_objmem2() { run episodes_b 560 $E --tasks ButtonUnmaskSwap,PickHighlight,VideoRepick; }
 grp_objmem3() { run episodes_c 400 $E --tasks VideoPlaceButton,VideoPlaceOrder; }
-ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a s13 s25r s25p s25g s25t paper repro"
+ALL="physics render policy solver render2 policy2 loop batch batchfit mps latency solver2 solver3 solver4 mpsphys objwarm objmem objmem1 objmem2 objmem3 render3 render4 render6 render6b solver5 s12 s12a s13 s25r s25p s25g s25t s26a s26b paper repro"
 [ ${#g[@]} -eq 0 ] && g=($ALL)
 for n in "${g[@]}"; do   # in the order named on the command line
   if declare -F "grp_$n" >/dev/null; then "grp_$n"; pack_dirs; else echo "=== unknown group $n (valid: $ALL)" | tee -a "$OUT/summary.txt"; fi

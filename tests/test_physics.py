@@ -258,10 +258,12 @@ def test_cpu_and_mjx_agree():
 
 def test_mjx_implicit_block_solve_equals_the_full_solve():
     """The mjx step's implicitfast solve per kinematic-tree block (the default) against one dense
-    nv x nv Cholesky of M - dt qDeriv (``implicit="full"``, the step before session 25): one substep
-    of the small scene from a state with random velocities and controls, the mass matrix in MJX's
-    sparse layout (the one the 12-cube scene gets). And the block's layout: the arm and gripper's
-    tree only (9 dofs) on the 12-cube scene, plus the button's tree (damped cap) on binfill."""
+    nv x nv Cholesky of M - dt qDeriv (``implicit="full"``, the step before session 25) and against
+    C MuJoCo's own implicitfast step: the small scene from a state with random velocities and
+    controls (some actuators at their force limits), forwarded by C MuJoCo (``mjx.put_data``), M in
+    MJX's sparse layout (the one the 12-cube scene gets) and dense. And the block's layout: the arm
+    and gripper's tree only (9 dofs) on the 12-cube scene, plus the button's tree (damped cap) on
+    binfill."""
     from mujoco import mjx
 
     from envs.physics import mjx_backend as mb
@@ -274,20 +276,27 @@ def test_mjx_implicit_block_solve_equals_the_full_solve():
     with pytest.raises(ValueError, match="implicit: expected one of blocks, full, got 'dense'"):
         mb.MjxBackend(sim_common.small_scene(), implicit="dense")
 
-    mm = sim_common.small_scene().mj_model.__copy__()
-    mm.opt.jacobian = mujoco.mjtJacobian.mjJAC_SPARSE
-    m = mjx.put_model(mm, impl="jax")
-    d0 = mujoco.MjData(mm)
-    rng = np.random.default_rng(0)
-    d0.qvel[:] = rng.normal(0.0, 0.3, mm.nv)
-    d0.ctrl[:] = rng.uniform(mm.actuator_ctrlrange[:, 0], mm.actuator_ctrlrange[:, 1])
-    d = mjx.put_data(mm, d0, impl="jax")
-    step = jax.jit(lambda d, full: jax.lax.cond(full, lambda x: mb._step(m, x), lambda x: mb._step(
-        m, x, mb.implicit_block(mm)), d))
-    full, block = step(d, True), step(d, False)
-    assert float(jnp.abs(full.qvel - d.qvel).max()) > 1e-2          # the step moved
-    np.testing.assert_allclose(np.asarray(block.qvel), np.asarray(full.qvel), atol=1e-6)
-    np.testing.assert_allclose(np.asarray(block.qpos), np.asarray(full.qpos), atol=1e-8)
+    for jac in (mujoco.mjtJacobian.mjJAC_SPARSE, mujoco.mjtJacobian.mjJAC_DENSE):
+        mm = sim_common.small_scene().mj_model.__copy__()
+        mm.opt.jacobian = jac
+        m = mjx.put_model(mm, impl="jax")
+        d0 = mujoco.MjData(mm)
+        rng = np.random.default_rng(0)
+        d0.qvel[:] = rng.normal(0.0, 0.3, mm.nv)
+        d0.ctrl[:] = rng.uniform(mm.actuator_ctrlrange[:, 0], mm.actuator_ctrlrange[:, 1])
+        mujoco.mj_forward(mm, d0)
+        assert np.any(np.abs(d0.actuator_force) >= mm.actuator_forcerange[:, 1] - 1e-6)
+        d = mjx.put_data(mm, d0, impl="jax")
+        blocks = jax.jit(lambda d: mb._implicit_qacc(m, d, mb.implicit_block(mm)))(d)
+        full = jax.jit(lambda d: mb._implicit_qacc(m, d))(d)
+        c = mujoco.MjData(mm)
+        c.qpos[:], c.qvel[:], c.ctrl[:] = d0.qpos, d0.qvel, d0.ctrl
+        mujoco.mj_step(mm, c)                          # C: forward + implicitfast from the same state
+        qacc_c = (c.qvel - d0.qvel) / mm.opt.timestep
+        scale = np.abs(qacc_c).max()
+        assert scale > 10.0                             # the step accelerates the arm
+        np.testing.assert_allclose(np.asarray(blocks), np.asarray(full), atol=1e-5 * scale)
+        np.testing.assert_allclose(np.asarray(blocks), qacc_c, atol=1e-4 * scale)
 
 
 def _mjx_active_contacts(scene, qpos):

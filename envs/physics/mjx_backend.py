@@ -5,7 +5,10 @@ One deliberate deviation from ``mjx.step``: the implicitfast velocity derivative
 by ``forcerange`` (its force no longer depends on velocity); MJX-JAX 3.17 keeps it, which
 over-damps every saturated joint (the Panda's kp saturates at ~20 mrad of error), so a
 saturated arm moved at half the speed of the cpu backend. ``_step`` is ``mjx.forward``
-followed by MJX's own implicit integration with C's derivative.
+followed by MJX's own implicit integration with C's derivative, kept, as C keeps it, in M's
+sparsity (before session 25 the fingers' coupling through the gripper tendon was kept too, which
+C drops: at the test state of test_mjx_implicit_block_solve_equals_the_full_solve a finger's
+acceleration was 20 against C's 47).
 
 The implicit solve, (M - dt qDeriv) qacc = qfrc_smooth + qfrc_constraint (C's ``mj_implicit``),
 is done per block: M couples no two kinematic trees, and qDeriv is non-zero only on the trees
@@ -96,16 +99,25 @@ def implicit_block(mm: mujoco.MjModel):
     return dofs, (local[rows[keep]], local[cols[keep]], np.nonzero(keep)[0])
 
 
-def _step(m, d, block=None):
-    """``mjx.step`` for implicitfast with C MuJoCo's actuator-derivative rule; ``block``:
-    ``implicit_block``'s layout (None: one dense nv x nv solve)."""
-    d = mjx.forward(m, d)
+def _m_pattern(m) -> np.ndarray:
+    """M's structural non-zeros, bool [nv, nv] (static): C's implicitfast keeps qDeriv only there
+    (it factorises M - dt qDeriv in M's sparsity), so e.g. the two fingers' coupling through the
+    gripper tendon (siblings: M has no entry between them) is dropped, as C drops it."""
+    pat = np.zeros((m.nv, m.nv), bool)
+    pat[np.repeat(np.arange(m.nv), m.M_rownnz), np.asarray(m.M_colind)] = True
+    return pat | pat.T
+
+
+def _implicit_qacc(m, d, block=None):
+    """The implicitfast acceleration of a forwarded ``d``: (M - dt qDeriv)^-1 (qfrc_smooth +
+    qfrc_constraint), with C MuJoCo's actuator-derivative rule and qDeriv in M's sparsity
+    (``_m_pattern``); ``block``: ``implicit_block``'s layout (None: one dense nv x nv solve)."""
     f = d.qfrc_smooth + d.qfrc_constraint
+    pat = _m_pattern(m)
     if block is None:
         qm = mjx_support.full_m(m, d) if mjx_support.is_sparse(m) else d._impl.M
-        qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * _qderiv(m, d))
-        qacc = jax.scipy.linalg.cho_solve((qh, False), f)
-        return mjx_forward._advance(m, d, d.act_dot, qacc)
+        qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * jnp.where(pat, _qderiv(m, d), 0.0))
+        return jax.scipy.linalg.cho_solve((qh, False), f)
     dofs, (rows, cols, adr) = block
     if mjx_support.is_sparse(m):
         low = jnp.zeros((len(dofs), len(dofs)), d._impl.M.dtype).at[rows, cols].set(d._impl.M[adr])
@@ -113,9 +125,15 @@ def _step(m, d, block=None):
     else:
         qm = d._impl.M[np.ix_(dofs, dofs)]
     qacc = mjx_smooth.solve_m(m, d, f)   # M^-1 f from forward's factor; the block's rows replaced below
-    qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * _qderiv(m, d, dofs))
-    qacc = qacc.at[dofs].set(jax.scipy.linalg.cho_solve((qh, False), f[dofs]))
-    return mjx_forward._advance(m, d, d.act_dot, qacc)
+    qd = jnp.where(pat[np.ix_(dofs, dofs)], _qderiv(m, d, dofs), 0.0)
+    qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * qd)
+    return qacc.at[dofs].set(jax.scipy.linalg.cho_solve((qh, False), f[dofs]))
+
+
+def _step(m, d, block=None):
+    """``mjx.step`` for implicitfast with C MuJoCo's actuator-derivative rule (``_implicit_qacc``)."""
+    d = mjx.forward(m, d)
+    return mjx_forward._advance(m, d, d.act_dot, _implicit_qacc(m, d, block))
 
 
 IMPLICIT = ("blocks", "full")   # the implicit solve per kinematic-tree block, or one dense nv x nv

@@ -59,11 +59,9 @@ def implicit_block(mm: mujoco.MjModel):
     or damped tendon acts through something whose dofs are not known before stepping (a spatial
     tendon, a site or body transmission): then the full solve."""
     trees = set(mm.dof_treeid[mm.dof_damping > 0].tolist())
-    ndof = {int(mujoco.mjtJoint.mjJNT_FREE): 6, int(mujoco.mjtJoint.mjJNT_BALL): 3}
 
     def joint_trees(j):
-        adr = int(mm.jnt_dofadr[j])
-        return set(mm.dof_treeid[adr:adr + ndof.get(int(mm.jnt_type[j]), 1)].tolist())
+        return set(mm.dof_treeid[mm.dof_jntid == j].tolist())
 
     def tendon_trees(t):
         adr, num = int(mm.tendon_adr[t]), int(mm.tendon_num[t])

@@ -91,10 +91,15 @@ def implicit_block(mm: mujoco.MjModel):
         return None
     local = np.full(mm.nv, -1)
     local[dofs] = np.arange(len(dofs))
-    rows = np.repeat(np.arange(mm.nv), mm.M_rownnz)
-    cols = np.asarray(mm.M_colind)
+    rows, cols = _m_entries(mm)
     keep = (local[rows] >= 0) & (local[cols] >= 0)
     return dofs, (local[rows[keep]], local[cols[keep]], np.nonzero(keep)[0])
+
+
+def _m_entries(m):
+    """(row, column) of each entry of M's sparse lower triangle, in its storage order (as
+    ``mjx_support.full_m`` places them)."""
+    return np.repeat(np.arange(m.nv), m.M_rownnz), np.asarray(m.M_colind)
 
 
 def _m_pattern(m) -> np.ndarray:
@@ -102,7 +107,7 @@ def _m_pattern(m) -> np.ndarray:
     (it factorises M - dt qDeriv in M's sparsity), so e.g. the two fingers' coupling through the
     gripper tendon (siblings: M has no entry between them) is dropped, as C drops it."""
     pat = np.zeros((m.nv, m.nv), bool)
-    pat[np.repeat(np.arange(m.nv), m.M_rownnz), np.asarray(m.M_colind)] = True
+    pat[_m_entries(m)] = True
     return pat | pat.T
 
 
@@ -113,7 +118,7 @@ def _implicit_qacc(m, d, block=None):
     f = d.qfrc_smooth + d.qfrc_constraint
     pat = _m_pattern(m)
     if block is None:
-        qm = mjx_support.full_m(m, d) if mjx_support.is_sparse(m) else d._impl.M
+        qm = mjx_support.full_m(m, d)   # dense M (M itself when MJX keeps it dense)
         qh, _ = jax.scipy.linalg.cho_factor(qm - m.opt.timestep * jnp.where(pat, _qderiv(m, d), 0.0))
         return jax.scipy.linalg.cho_solve((qh, False), f)
     dofs, (rows, cols, adr) = block

@@ -37,8 +37,8 @@ def _check_scene_name(name: str) -> None:  # host
 
 
 def _scene(name: str):  # host
-    """(scene, qpos-poser) for ``library`` (envs.scene), ``demo`` (renderer's own MJCF) or a task."""
-    _check_scene_name(name)
+    """(scene, qpos-poser) for ``library`` (envs.scene), ``demo`` (renderer's own MJCF) or a task
+    (``main`` has checked the name with ``_check_scene_name``)."""
     if name == "demo":
         from envs.render.demo_scene import demo_scene
         return demo_scene()

@@ -54,10 +54,15 @@ def library_pairs(library):
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
-def mujoco_seg_depth(scene, data, cam, size=256):
-    """MuJoCo's segmentation (mapped to entities) and depth; skips the test without an OpenGL context."""
+def mujoco_seg_depth(scene, data, cam, size=256, rgba=None):
+    """MuJoCo's segmentation (mapped to entities) and depth; skips the test without an OpenGL context.
+    ``rgba``: per-geom colours to draw with (an episode's; alpha 0 hides a geom), else the model's."""
+    model = scene.mj_model
+    if rgba is not None:
+        model = model.__copy__()
+        model.geom_rgba[:] = rgba
     try:
-        mr = mujoco.Renderer(scene.mj_model, size, size)
+        mr = mujoco.Renderer(model, size, size)
     except Exception as e:  # pragma: no cover - depends on the machine's GL libraries
         pytest.skip(f"mujoco.Renderer unavailable (MUJOCO_GL={os.environ.get('MUJOCO_GL')}): {e}")
     opt = mujoco.MjvOption()
@@ -77,6 +82,31 @@ def mujoco_seg_depth(scene, data, cam, size=256):
     return seg, md, is_geom
 
 
+def assert_matches_mujoco_renderer(scene, data, cam, depth, seg, min_entities, rgba=None, ties=()):
+    """The issue's check against ``mujoco.Renderer``: every entity of >= 50 pixels in MuJoCo's picture
+    (at least ``min_entities``) has segmentation IoU >= 0.97, and depth is within 2 mm on 99.9% of
+    the pixels where both name the same geom entity (> 99% of MuJoCo's geom pixels). ``ties``:
+    entities exempt from the IoU bound because they are coplanar with another (the z-buffer picks
+    either: the caller shows that separately) -> MuJoCo's geom pixels beyond znear (bool [H, W])."""
+    mseg, mdepth, is_geom = mujoco_seg_depth(scene, data, cam, rgba=rgba)
+    # MuJoCo clips geometry nearer than znear (e.g. the fingertips in the wrist view); the ray
+    # caster does not, so those pixels are left out of the comparison.
+    znear = scene.mj_model.vis.map.znear * scene.mj_model.stat.extent
+    keep = depth > znear + 1e-3
+    seg, mseg, is_geom = np.where(keep, seg, -1), np.where(keep, mseg, -1), is_geom & keep
+    ents = [e for e in np.unique(mseg) if e > 0 and (mseg == e).sum() >= 50]
+    assert len(ents) >= min_entities, ents
+    for e in ents:
+        a, b = seg == e, mseg == e
+        iou = (a & b).sum() / (a | b).sum()
+        assert iou >= 0.97 or e in ties, (cam, scene.entity_names[e], iou)
+    agree = is_geom & (seg == mseg)
+    err = np.abs(depth - mdepth)[agree]
+    assert agree.sum() > 0.99 * is_geom.sum()
+    assert (err <= 0.002).mean() >= 0.999, np.percentile(err, [50, 99, 99.9])
+    return is_geom
+
+
 @pytest.mark.parametrize("which,cam", [("library", "front"), ("library", "wrist"), ("demo", "front"),
                                        ("library_pairs", "front"), ("library_pairs", "wrist")])
 def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
@@ -86,22 +116,7 @@ def test_segmentation_and_depth_match_mujoco_renderer(request, which, cam):
     # the scene has more geoms of some type than the per-tile capacity, so top_k culling is exercised
     assert rend.cull == "pairs" or any(g.culled and len(g.gids) > rend.k_cull[G.TYPE_NAMES[g.gtype]]
                                        for g in rend.groups)
-    mseg, mdepth, is_geom = mujoco_seg_depth(scene, data, cam)
-    # MuJoCo clips geometry nearer than znear (e.g. the fingertips in the wrist view); the ray
-    # caster does not, so those pixels are left out of the comparison.
-    znear = scene.mj_model.vis.map.znear * scene.mj_model.stat.extent
-    keep = depth > znear + 1e-3
-    seg, mseg, is_geom = np.where(keep, seg, -1), np.where(keep, mseg, -1), is_geom & keep
-    ents = [e for e in np.unique(mseg) if e > 0 and (mseg == e).sum() >= 50]
-    assert len(ents) >= 7, ents
-    for e in ents:
-        a, b = seg == e, mseg == e
-        iou = (a & b).sum() / (a | b).sum()
-        assert iou >= 0.97, (cam, scene.entity_names[e], iou)
-    agree = is_geom & (seg == mseg)
-    err = np.abs(depth - mdepth)[agree]
-    assert agree.sum() > 0.99 * is_geom.sum()
-    assert (err <= 0.002).mean() >= 0.999, np.percentile(err, [50, 99, 99.9])
+    is_geom = assert_matches_mujoco_renderer(scene, data, cam, depth, seg, min_entities=7)
     assert rgb.dtype == np.uint8 and rgb.shape == (256, 256, 3) and seg.dtype == np.int32
     # shading: lit table brighter than shadowed table, both darker than the base colour
     table = (seg == 0) & is_geom & (rgb.max(-1) > 0)

@@ -104,8 +104,11 @@ def test_non_retryable_error_fails_at_once(backend, server):
 
 
 def test_timeout_is_retried(backend, server):
-    server.reset(Behaviour(delay=1.0))
-    (r,) = backend(timeout_s=0.2, max_retries=1).decide_batch_sync([decision()])
+    # the first request outlives the client's timeout 3 times over; the retry is answered at once and
+    # has a whole second (a loopback reply takes milliseconds, but a 0.2 s timeout failed in CI while
+    # the other test worker loaded both cores)
+    server.reset(Behaviour(delay=3.0))
+    (r,) = backend(timeout_s=1.0, max_retries=1).decide_batch_sync([decision()])
     assert r.status == "ok" and plan_of(r) == GOOD and r.calls == 2 and len(server.requests) == 2
 
 

@@ -2,7 +2,7 @@
 
 Shared by the planners (strict reply validation), the harness (filling ``<>``
 slots with live ``<y, x>`` pixels) and the scripted executor (turning a sentence
-into a structured, jittable subgoal). Source: ../shared/robomme/TASKS.md.
+into a structured, jittable subgoal). Source: docs/ROBOMME_TASKS.md.
 
 Conventions
 - Sentences are lower case. A coordinate slot is written ``<>`` by a planner
@@ -10,7 +10,7 @@ Conventions
 - Every template has an ``action`` (the executor's step kind) and the
   proprioceptive ``event`` that terminates the step (see ledger boundaries).
 
-Extension (documented): TASKS.md lists ``put down the container`` only; the
+Extension (documented): docs/ROBOMME_TASKS.md lists ``put down the container`` only; the
 cube tasks that put a cube down between picks (PickHighlight, VideoRepick,
 SwingXtimes) use ``put down the cube``, added here with the same semantics.
 The single-button press that is not "to stop" (ButtonUnmask, PickHighlight) uses

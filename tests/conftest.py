@@ -31,6 +31,8 @@ def pytest_sessionstart(session):
 
 
 def pytest_sessionfinish(session, exitstatus):
+    if _skipped_outside_gpu and not os.environ.get("PYTEST_XDIST_WORKER") and session.exitstatus == 0:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
     if os.environ.get("PYTEST_XDIST_WORKER"):
         # An xdist worker's tests are over here and its reports about to go. The controller then
         # closes the worker's channel, and execnet sends SIGINT to a worker still busy 5 s later
@@ -55,16 +57,22 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
-SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared")
+# CI fails when a test outside the ``gpu`` marker skips: a skip would hide a check that never ran
+# (missing data, no OpenGL context, a missing package). The controller sees every worker's reports.
+_skipped_outside_gpu: list = []
 
 
-@pytest.fixture(scope="session")
-def shared_dir():
-    """../shared beside the checkout (golden data, paper, task facts)."""
-    path = os.path.abspath(os.environ.get("LEDGER_JAX_SHARED", SHARED))
-    if not os.path.isdir(path):
-        pytest.skip(f"shared data folder not found at {path}")
-    return path
+def pytest_runtest_logreport(report):
+    if report.skipped and "gpu" not in report.keywords and not hasattr(report, "wasxfail"):
+        _skipped_outside_gpu.append(report.nodeid)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_terminal_summary(terminalreporter):
+    if _skipped_outside_gpu:
+        terminalreporter.section("skipped outside the gpu marker (a failure)")
+        for nodeid in _skipped_outside_gpu:
+            terminalreporter.write_line(nodeid)
 
 
 # Opt-in (LEDGER_JAX_TEST_COMPILE_REPORT=N): JAX's compile time (trace + lowering + XLA) and program

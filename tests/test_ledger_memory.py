@@ -1,6 +1,5 @@
 """The MEMORY JSON reproduces the paper appendix's ledger from arrays."""
 import json
-import os
 import re
 
 import numpy as np
@@ -8,8 +7,8 @@ import pytest
 
 from ledger_jax.ledger import stationary_intervals
 from ledger_jax.ledger.memory import memory_dict, memory_text
+from datafiles import data_file
 
-PAPER = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "paper", "ledger-paper.tex")
 
 DEMO = ("The robot arm lifts the red cube (A) and places it on top of the green cube (B), then lifts both cubes "
         "together and sets them down next to the blue cube (C). Finally, the robot arm presses down on the stacked "
@@ -38,9 +37,7 @@ def appendix_arrays():
 
 
 def paper_memory_lines():
-    if not os.path.exists(PAPER):
-        pytest.skip("paper not found beside the checkout")
-    tex = open(PAPER).read()
+    tex = open(data_file("ledger-paper-appendix.tex")).read()
     block = tex[tex.index("MEMORY:\n") + len("MEMORY:\n"):tex.index("\nCOMPLETED THIS EPISODE:")]
     return block.strip().split("\n")
 

@@ -3,7 +3,6 @@ container swaps in the VideoUnmaskSwap demonstration (observations recorded with
 renderer by tests/data/make_swap_scenario.py). The ledger must show each covered cube's
 position at its cover and the rests exchanged by every swap."""
 import json
-import os
 
 import jax
 import jax.numpy as jnp
@@ -13,8 +12,8 @@ import pytest
 from ledger_jax.ledger import colocated
 from ledger_jax.ledger.memory import memory_text
 from ledger_jax.ledger.tracker import SimTracker, TrackerConfig, TrackObs, enumerate_tracks
+from datafiles import data_file
 
-DATA = os.path.join(os.path.dirname(__file__), "data", "swap_scenario.npz")
 CFG = TrackerConfig()
 
 
@@ -28,9 +27,7 @@ def _run(d, e, tr):
 
 @pytest.fixture(scope="module")
 def scenario():
-    if not os.path.exists(DATA):
-        pytest.skip("run tests/data/make_swap_scenario.py to record the fixture")
-    d = np.load(DATA)
+    d = np.load(data_file("swap_scenario.npz"))  # recorded by tests/data/make_swap_scenario.py
     tr = SimTracker(CFG, d["entity_obj"], d["entity_is_arm"], n_tracks=4)
     return d, tr, {int(e): _run(d, int(e), tr) for e in d["episodes"]}
 

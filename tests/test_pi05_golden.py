@@ -1,4 +1,4 @@
-"""The pi0.5 port against openpi's own outputs (../shared/golden/pi05_tiny.npz, openpi 15a9616).
+"""The pi0.5 port against openpi's own outputs (tests/data/golden/pi05_tiny.npz, openpi 15a9616).
 
 float32 with highest matmul precision: every intermediate within 1e-4 relative error (max abs
 difference over max abs reference), on valid prefix positions where the golden README says so.
@@ -6,7 +6,6 @@ bfloat16 compute: within 2e-2 of openpi's bf16 outputs (openpi's own bf16 vs f32
 One jitted function per dtype computes every stage, shared through module-scoped fixtures.
 """
 import json
-import os
 
 import jax
 import jax.numpy as jnp
@@ -16,17 +15,15 @@ import pytest
 from policies.pi05 import config as C
 from policies.pi05 import model as M
 from policies.pi05 import params as P
+from datafiles import data_file
 
 F32_TOL = 1e-4
 BF16_TOL = 2e-2
 
 
 @pytest.fixture(scope="module")
-def golden(shared_dir):
-    path = os.path.join(shared_dir, "golden", "pi05_tiny.npz")
-    if not os.path.exists(path):
-        pytest.skip(f"golden data not found at {path}")
-    z = np.load(path)
+def golden():
+    z = np.load(data_file("golden", "pi05_tiny.npz"))
     return {k: z[k] for k in z.files}
 
 
@@ -104,8 +101,8 @@ def test_param_paths_and_shapes_match_golden(golden, cfg):
         assert list(v.shape) == spec[k][0], k
 
 
-def test_full_size_shapes_equal_openpi(shared_dir):
-    with open(os.path.join(shared_dir, "golden", "pi05_param_shapes.json")) as f:
+def test_full_size_shapes_equal_openpi():
+    with open(data_file("golden", "pi05_param_shapes.json")) as f:
         want = json.load(f)
     got = P.shapes_json(C.get_config("pi05"))
     assert got == want["flat"]
@@ -167,12 +164,12 @@ def test_check_can_fail(port_f32, golden):
     assert rel_err(port_f32["sample_actions_1"], golden["outputs/sample_actions_10"]) > 100 * F32_TOL
 
 
-def test_shapes_cli_prints_openpi_tree(shared_dir, capsys):
+def test_shapes_cli_prints_openpi_tree(capsys):
     from policies.pi05.__main__ import main
     assert main(["shapes", "--config", "pi05"]) == 0
     out = capsys.readouterr().out
     assert out.count("\n") == 1
-    with open(os.path.join(shared_dir, "golden", "pi05_param_shapes.json")) as f:
+    with open(data_file("golden", "pi05_param_shapes.json")) as f:
         assert json.loads(out) == json.load(f)["flat"]
     assert main(["shapes", "--config", "pi0"]) == 2
     assert "valid: pi05" in capsys.readouterr().err

@@ -1,5 +1,4 @@
 """The planner's prompt: the paper appendix's layout, exactly, and its inverse parser."""
-import os
 import re
 
 import pytest
@@ -8,6 +7,7 @@ from envs import vocab
 from ledger_jax.planner import (Completed, Step, build_prompt, fill_step, format_memory, make_planner, parse_prompt,
                                 system_message, tracker_view, Decision)
 from ledger_jax.planner.prompt import PromptError
+from datafiles import data_file
 
 # Appendix "The ledger as the planner reads it", copied from the paper with the line-wrapped
 # demonstration string joined (test_appendix_copy_matches_paper checks the copy).
@@ -43,8 +43,8 @@ Resolve the referents from the memory and output the remaining steps."""
 SECOND_DECISION_COMPLETED = ("  1. pick up the container at <> that hides the green cube (obj B), confirmed at t=257")
 
 
-def test_appendix_copy_matches_paper(shared_dir):
-    tex = open(os.path.join(shared_dir, "paper", "ledger-paper.tex")).read()
+def test_appendix_copy_matches_paper():
+    tex = open(data_file("ledger-paper-appendix.tex")).read()
     i = tex.index("\\begin{verbatim}\nMEMORY:")
     block = tex[i + len("\\begin{verbatim}\n"):tex.index("\\end{verbatim}", i)].rstrip("\n")
     a = block.index('"demonstration": "')

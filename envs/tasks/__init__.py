@@ -13,7 +13,7 @@ from collections.abc import Mapping
 
 from envs.tasks.base import Task, closest_first
 
-# name -> module (suite order of TASKS.md).
+# name -> module (suite order of docs/ROBOMME_TASKS.md).
 MODULES = {
     "BinFill": "bin_fill", "PickXtimes": "pick_xtimes", "SwingXtimes": "swing_xtimes",
     "StopCube": "stop_cube",

@@ -40,7 +40,7 @@ SUITES = ("Counting", "Permanence", "Reference", "Imitation")
 DIFFICULTIES = ("easy", "medium", "hard")
 SPLITS = {"train": 100, "val": 50, "test": 50}
 SPLIT_ID = {"train": 0, "val": 1, "test": 2}
-EPISODE_LIMIT = 1300                 # non-demonstration control steps (TASKS.md)
+EPISODE_LIMIT = 1300                 # non-demonstration control steps (docs/ROBOMME_TASKS.md)
 DT = 0.05                            # s per control step (20 Hz)
 
 RUNNING, SUCCESS, FAIL, TIMEOUT, ERROR = 0, 1, 2, 3, 4
@@ -48,7 +48,7 @@ STATUS_NAMES = ("running", "success", "fail", "timeout", "error")
 BASE_REASONS = ("none", "success", "timeout", "diverged")
 R_NONE, R_SUCCESS, R_TIMEOUT, R_DIVERGED = range(4)
 
-# TASKS.md thresholds.
+# docs/ROBOMME_TASKS.md thresholds.
 PICK_Z = 0.05                        # pick: object z > 0.05 m and grasped
 PLACE_XY = 0.05                      # place onto: within 5 cm horizontally, released
 LIFT_Z = 0.15                        # container lifted: z > 0.15 m

@@ -1,6 +1,6 @@
 """Small pure-jnp geometry used by tasks and the executor: quaternions, the front camera.
 
-The front camera (TASKS.md): 256x256, vertical fov 90 degrees, eye (0.3, 0, 0.4) looking at
+The front camera (docs/ROBOMME_TASKS.md): 256x256, vertical fov 90 degrees, eye (0.3, 0, 0.4) looking at
 (0, 0, -0.2), MuJoCo pinhole convention (x right, y down in the image). ``project`` gives
 continuous [x, y] pixels (pixel i covers [i, i+1)); ``pixel_ray`` inverts it for a
 ``<y, x>`` subgoal pixel. The same numbers as ``envs.render`` (one camera, one model).

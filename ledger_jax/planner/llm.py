@@ -8,7 +8,8 @@ batch, a ``timeout_s`` cap, retries with exponential backoff on 429 / 5xx / time
 errors (the SDKs' own retries are off so every request is counted), and an on-disk cache keyed by
 provider + model + the full conversation + image hash, so a sweep replays at zero cost.
 
-Keys come from the environment (``OPENAI_API_KEY`` / ``ANTHROPIC_API_KEY``, or ``api_key_env``);
+The SDKs are the ``llm`` extra (``pip install 'ledger_jax[llm]'``); ``check()`` names it when the
+planner's SDK is not installed. Keys come from the environment (``OPENAI_API_KEY`` / ``ANTHROPIC_API_KEY``, or ``api_key_env``);
 ``check()`` raises before a sweep starts when it is missing. Local servers without auth accept any
 key, e.g. ``OPENAI_API_KEY=EMPTY``.
 """
@@ -19,6 +20,7 @@ import base64
 import dataclasses
 import difflib
 import hashlib
+import importlib
 import json
 import os
 import tempfile
@@ -111,6 +113,7 @@ class DiskCache:
 
 class LLMPlanner(Planner):
     provider = "llm"
+    sdk = ""            # the official SDK's module (the ``llm`` extra)
     key_env = "API_KEY"
     default_model = ""
     model_env = ""
@@ -149,6 +152,11 @@ class LLMPlanner(Planner):
 
     def check(self) -> None:
         self.cfg.check()
+        try:
+            importlib.import_module(self.sdk)
+        except ImportError as e:
+            raise PlannerConfigError(f"planner {self.name!r} needs the {self.sdk!r} SDK, which is not installed: "
+                                     "pip install 'ledger_jax[llm]'") from e
         if not self.api_key():
             env = self.cfg.api_key_env or self.key_env
             raise PlannerConfigError(f"planner {self.name!r} needs an API key: set the environment variable {env} "
@@ -256,6 +264,7 @@ class OpenAIPlanner(LLMPlanner):
     """``openai``: any OpenAI-compatible chat-completions server; set ``base_url`` for vLLM/SGLang/Ollama."""
     name = "openai"
     provider = "openai"
+    sdk = "openai"
     key_env = "OPENAI_API_KEY"
     model_env = "LEDGER_OPENAI_MODEL"
     default_model = "gpt-4o"
@@ -290,6 +299,7 @@ class AnthropicPlanner(LLMPlanner):
     """``anthropic``: the Messages API (``base_url`` for a proxy or a compatible server)."""
     name = "anthropic"
     provider = "anthropic"
+    sdk = "anthropic"
     key_env = "ANTHROPIC_API_KEY"
     model_env = "LEDGER_ANTHROPIC_MODEL"
     default_model = "claude-sonnet-4-5"

@@ -1,7 +1,7 @@
 """Configurations of the pi0.5 port (openpi ``Pi0Config(pi05=True)`` and smaller test sizes).
 
 Sizes follow openpi at commit 15a9616 (``gemma.get_config`` variants and the SigLIP So400m/14
-preset); ``tiny`` is the golden data's model (../shared/golden/pi05_tiny.json) and ``small`` is a
+preset); ``tiny`` is the golden data's model (tests/data/golden/pi05_tiny.json) and ``small`` is a
 CPU-test model that is faster still (fewer image tokens come from a 56x56 input).
 """
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """pi0.5 forward functions over openpi's parameter tree (single batch; pure functions, no state).
 
-Numerics follow openpi 15a9616 (../shared/golden/pi05_config.json ``numerics_notes``): tanh gelu,
+Numerics follow openpi 15a9616 (tests/data/golden/pi05_config.json ``numerics_notes``): tanh gelu,
 RMSNorm in float32 with ``(1 + scale)``, adaRMS ``(scale, shift, gate)`` in the action expert,
 half-split RoPE with q scaled after RoPE, float32 attention logits with the finite fill value
 -2.3819763e38, sincos time embedding, Euler sampling from t=1 to t=0 over a prefix KV cache.

@@ -1,7 +1,7 @@
 """The parameter tree of the port: openpi's tree path for path, plus the modulator's own subtree.
 
 Paths and shapes follow ``Pi0Config(pi05=True).create`` at openpi 15a9616
-(../shared/golden/pi05_param_shapes.json): ``PaliGemma/img`` (SigLIP, scanned blocks stacked on a
+(tests/data/golden/pi05_param_shapes.json): ``PaliGemma/img`` (SigLIP, scanned blocks stacked on a
 leading depth axis), ``PaliGemma/llm`` (both Gemma experts; the action expert's names carry the
 ``_1`` suffix), ``action_in_proj``, ``time_mlp_in``, ``time_mlp_out``, ``action_out_proj``.
 The frame-sampling modulator lives under ``memory_modulator`` so openpi checkpoints load unchanged.

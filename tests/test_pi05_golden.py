@@ -2,9 +2,10 @@
 
 float32 with highest matmul precision: every intermediate within 1e-4 relative error (max abs
 difference over max abs reference), on valid prefix positions where the golden README says so.
-bfloat16 compute: within 2e-2 of openpi's bf16 outputs (openpi's own bf16 vs f32 gap is ~1e-2).
-One jitted function per dtype computes every stage, shared through module-scoped fixtures.
-"""
+bfloat16 compute: within 2e-2 of openpi's bf16 outputs (loose), and, tighter, an RMS error below
+BF16_GAP_FRAC of openpi's own float32-vs-bfloat16 gap on every output where the two differ (so the
+float32 path where bfloat16 is asked fails it). One jitted function per dtype computes every stage,
+shared through module-scoped fixtures."""
 import json
 
 import jax
@@ -19,6 +20,13 @@ from datafiles import data_file
 
 F32_TOL = 1e-4
 BF16_TOL = 2e-2
+# The port's bf16 outputs must sit closer to openpi's bf16 outputs than openpi's own f32 outputs do.
+# Measured here (RMS, relative; CPU): the port's bf16 path is at 0.55-0.86 of the gap (prefix_tokens
+# 0.55, v_t 0.74, sample_actions_1 0.66, sample_actions_10 0.68, loss 0.86); float32 is at 1.00. The
+# floor is not 0: openpi's golden bf16 data ran eagerly (every op rounded) and the port is jitted
+# (openpi's own bf16 loss moves by 8.2e-3 between eager and jit, pi05_tiny.json self_checks).
+BF16_GAP_FRAC = 0.9
+BF16_GAPPED = ["prefix_tokens", "v_t", "loss", "sample_actions_1", "sample_actions_10"]
 
 
 @pytest.fixture(scope="module")
@@ -47,12 +55,11 @@ def _obs(g):
 
 def _all_stages(cfg, dtype):
     def run(params, obs, actions, loss_noise, loss_time, sample_noise):
-        t = loss_time[:, None, None]
-        x_t = t * loss_noise + (1 - t) * actions
+        x_t, u_t = M.flow_targets(actions, loss_noise, loss_time)
         out = M.joint_forward(params, obs, x_t, loss_time, cfg, dtype)
         out["siglip_tokens"] = M.embed_images(params, obs, cfg, dtype)
         out["text_embeddings"] = M.embed_text(params, obs.tokens, dtype)
-        out["x_t"] = x_t
+        out["x_t"], out["u_t"] = x_t, u_t
         out["loss"] = M.compute_loss(params, obs, actions, loss_noise, loss_time, cfg, dtype)
         po, kv, pm = M.fill_kv_cache(params, obs, cfg, dtype)
         out["prefix_only_out"], out["kv_cache_k"], out["kv_cache_v"] = po, kv[0], kv[1]
@@ -82,6 +89,12 @@ def port_f32(golden, params, cfg):
 @pytest.fixture(scope="module")
 def port_bf16(golden, params, cfg):
     return _run(golden, params, cfg, jnp.bfloat16)
+
+
+def rms_rel(got, want):
+    got, want = np.asarray(got, np.float64), np.asarray(want, np.float64)
+    assert got.shape == want.shape, (got.shape, want.shape)
+    return float(np.sqrt(np.mean((got - want) ** 2) / max(np.mean(want ** 2), 1e-60)))
 
 
 def rel_err(got, want, valid=None):
@@ -126,7 +139,7 @@ def test_masks_and_positions_exact(port_f32, golden, name):
     np.testing.assert_array_equal(port_f32[name], golden[f"outputs/{name}"])
 
 
-@pytest.mark.parametrize("name", ["x_t", "adarms_cond", "suffix_tokens", "suffix_out", "v_t", "loss",
+@pytest.mark.parametrize("name", ["x_t", "u_t", "adarms_cond", "suffix_tokens", "suffix_out", "v_t", "loss",
                                   "v_t_cached", "sample_actions_1", "sample_actions_10"])
 def test_suffix_side_outputs(port_f32, golden, name):
     assert rel_err(port_f32[name], golden[f"outputs/{name}"]) <= F32_TOL
@@ -148,6 +161,49 @@ def test_suffix_positions_cached(golden):
                                   "sample_actions_1", "sample_actions_10"])
 def test_bf16_outputs_loose(port_bf16, golden, name):
     assert rel_err(port_bf16[name], golden[f"outputs_bf16compute/{name}"]) <= BF16_TOL
+
+
+@pytest.mark.parametrize("name", BF16_GAPPED + ["sample_actions_10_fused", "sample_actions_1_fused"])
+def test_bf16_closer_to_openpi_bf16_than_openpi_f32(port_bf16, golden, name):
+    ref = name.replace("_fused", "")
+    want = golden[f"outputs_bf16compute/{ref}"]
+    gap = rms_rel(golden[f"outputs/{ref}"], want)
+    assert gap > 1e-3                                   # the two openpi runs differ: the check can tell them apart
+    assert rms_rel(port_bf16[name], want) <= BF16_GAP_FRAC * gap
+
+
+@pytest.mark.parametrize("name", BF16_GAPPED)
+def test_f32_path_fails_the_bf16_check(port_f32, golden, name):
+    """A port that ignores the compute dtype (float32 where bfloat16 is asked) is caught."""
+    want = golden[f"outputs_bf16compute/{name}"]
+    assert rms_rel(port_f32[name], want) > BF16_GAP_FRAC * rms_rel(golden[f"outputs/{name}"], want)
+    assert rel_err(port_f32[name], want) <= BF16_TOL    # ... which the loose bound alone lets through
+
+
+@pytest.mark.parametrize("name", ["suffix_tokens", "adarms_cond"])
+def test_bf16_float32_heads_as_openpi(port_bf16, golden, name):
+    """openpi computes the action-in projection and the time conditioning in float32 in its bf16 model
+    too (its two runs agree exactly): so must the port."""
+    np.testing.assert_array_equal(golden[f"outputs/{name}"], golden[f"outputs_bf16compute/{name}"])
+    assert rel_err(port_bf16[name], golden[f"outputs_bf16compute/{name}"]) <= F32_TOL
+
+
+def test_param_dtypes_match_golden_tree(golden, cfg, params, tmp_path):
+    """Every parameter's dtype: openpi's tree (float32 for the tiny and the full model), the port's spec,
+    the tree the port computes with, and the tree it loads back from an openpi-layout checkpoint."""
+    from policies.pi05 import load_params, save_params
+    with open(data_file("golden", "pi05_tiny.json")) as f:
+        listed = {a["name"][len("params/"):]: a["dtype"] for a in json.load(f)["arrays"] if a["name"].startswith("params/")}
+    want = {k[len("params/"):]: str(v.dtype) for k, v in golden.items() if k.startswith("params/")}
+    assert listed == want
+    assert {k: d for k, (_, d) in P.shapes_json(cfg).items()} == want
+    assert {k: str(v.dtype) for k, v in P.flatten(params).items()} == want
+    save_params(tmp_path / "params", params)
+    assert {k: str(v.dtype) for k, v in P.flatten(load_params(tmp_path / "params", cfg)).items()} == want
+    with open(data_file("golden", "pi05_param_shapes.json")) as f:
+        full = json.load(f)["flat"]
+    assert {d for _, d in full.values()} == {"float32"}
+    assert {k: d for k, (_, d) in P.shapes_json(C.get_config("pi05")).items()} == {k: d for k, (_, d) in full.items()}
 
 
 @pytest.mark.parametrize("port, steps, tol, prefix", [("port_f32", 10, F32_TOL, "outputs"),

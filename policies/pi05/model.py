@@ -74,7 +74,7 @@ def siglip(p, image, cfg: Pi05Config, dtype):
                    for n_ in ("query", "key", "value"))
         q = q / jnp.sqrt(hd).astype(dtype)
         logits = jnp.einsum("bqhd,bkhd->bhqk", q, k)
-        probs = jax.nn.softmax(logits.astype(F32), axis=-1).astype(dtype)
+        probs = jax.nn.softmax(logits, axis=-1).astype(dtype)   # flax MHA: softmax in the compute dtype
         o = jnp.einsum("bhqk,bkhd->bqhd", probs, v)
         o = jnp.einsum("bqhd,hdD->bqD", o, a["out"]["kernel"].astype(dtype)) + a["out"]["bias"].astype(dtype)
         x = x + o
@@ -301,11 +301,16 @@ def joint_forward(params, obs: Observation, x_t, time, cfg: Pi05Config, dtype, m
                 prefix_out=po, suffix_out=so, v_t=v_t)
 
 
+def flow_targets(actions, noise, time):
+    """openpi's flow-matching pair: the noised actions ``x_t = t noise + (1 - t) actions`` and the
+    velocity target ``u_t = noise - actions`` (float32 [B, H, A]; ``time`` [B])."""
+    t = time[:, None, None]
+    return t * noise + (1 - t) * actions, noise - actions
+
+
 def compute_loss(params, obs, actions, noise, time, cfg: Pi05Config, dtype, mod=None):
     """Per-(sample, step) flow-matching loss for given noise and time (openpi draws them from a key)."""
-    t = time[:, None, None]
-    x_t = t * noise + (1 - t) * actions
-    u_t = noise - actions
+    x_t, u_t = flow_targets(actions, noise, time)
     v_t = joint_forward(params, obs, x_t, time, cfg, dtype, mod)["v_t"]
     return jnp.mean(jnp.square(v_t - u_t), axis=-1)
 

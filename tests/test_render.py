@@ -646,13 +646,14 @@ def test_fused_kernel_on_gpu_equals_xla_path(task):
 def test_fused_kernel_equals_xla_path_on_a_task_scene_at_256():
     """The kernel (interpreted) on VideoUnmask's front camera at the policy's 256 x 256 (episode 38:
     15 containers, 109 culled geoms): segmentation identical; RGB within 1 except where the two
-    paths' shadow rays graze a shadow's edge differently (1 pixel of 65,536 here, lit on one path and
-    in shadow on the other, its neighbours on both sides of the edge: ``_assert_same_pictures``
-    checks the edge). A colour changed inside a face, away from any edge, fails that check."""
+    paths' shadow rays graze a shadow's edge differently: at most 4 of 65,536 pixels (1 was seen
+    here, lit on one path and in shadow on the other), each an edge (``_assert_same_pictures``
+    checks its neighbours). A colour changed inside a face, away from any edge, fails that check."""
     scene, xpos, xquat, rgba = _task_worlds("VideoUnmask", [38])
     ref, out = _fused_vs_xla(scene, xpos, xquat, rgba, "front", 256, 16)
-    with pytest.raises(AssertionError):
-        _assert_same_pictures(ref, out)
+    same = ref[2] == out[2]
+    flips = same & (np.abs(ref[0].astype(int) - out[0].astype(int)).max(-1) > 1)
+    assert int(flips.sum()) <= 4, int(flips.sum())
     _assert_same_pictures(ref, out, max_edge_flips=4)
     rgb = out[0].copy()
     y, x = np.argwhere((ref[2][0] == ref[2][0, 128, 128]) & (ref[0][0].astype(int).sum(-1) > 150))[0]

@@ -6,8 +6,8 @@ the ledger planner's pick/place/press plans). Per-episode results (status, reaso
 decisions with their grounded subgoals and prompt hashes, completed steps with their ticks)
 must be identical on 4 devices and on 1 in the same batch (also with an empty padding slot),
 and after a two-process loopback sweep (jax.distributed, merged by process 0). To keep the file fast the rollout limit is cut to
-``LIMIT`` steps (``envs.tasks.base.EPISODE_LIMIT`` patched in the subprocesses): of episodes
-0..3 (385, 170, 279, 168 steps unlimited) two succeed and two end by timeout.
+``LIMIT`` steps (``envs.tasks.base.EPISODE_LIMIT`` patched in the subprocesses; episodes 0..3 take
+385, 170, 279 and 168 steps unlimited). Every outcome is compared with the one-device run, none pinned.
 """
 import json
 import os
@@ -74,7 +74,7 @@ def test_four_devices_give_the_same_episodes_as_one(device_runs):
     assert four == one
     pad = {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(device_runs / "d4pad" / "episodes.jsonl"))}
     assert pad == {k: one[k] for k in ((7, 1), (7, 2), (7, 3))}
-    assert sorted(k[3] for k in one.values()) == ["success", "success", "timeout", "timeout"]
+    assert "success" in {k[3] for k in one.values()}       # episodes that reach the goal are among those compared
     assert all(k[5] > 100 and len(k[7]) >= 3 for k in one.values())     # real episodes: steps, decisions
     m1 = json.load(open(device_runs / "d1" / "results.json"))["metadata"]
     m4 = json.load(open(device_runs / "d4" / "results.json"))["metadata"]

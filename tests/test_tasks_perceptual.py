@@ -273,10 +273,17 @@ def test_movecube_wrong_manner():
         grasp = _lift(s.obs, cube, 0.03)
         hook = s.obs.replace(grasped=s.obs.grasped.at[peg].set(True),
                              obj_pos=s.obs.obj_pos.at[peg, :2].set(s.obs.obj_pos[cube, :2] + 0.02))
-        ev = [hook, None, grasp]
-        for other in (0, 2):
-            adv, fail, reason, _ = _check(env, ep, s.task, ev[other])
+        # push: nothing held, fingers closed, the TCP beside the cube and the cube sliding at 5 cm/s
+        c = s.obs.obj_pos[cube]
+        push = s.obs.replace(grip=jnp.float32(0.005), tcp_pos=c + jnp.array([0.03, 0.0, 0.02]),
+                             obj_vel=s.obs.obj_vel.at[cube, :2].set(jnp.array([0.05, 0.0])))
+        ev = [hook, push, grasp]
+        for other in range(3):
+            assert np.asarray(task.evidence(ep, ev[other])).tolist() == [k == other for k in range(3)]
+            adv, fail, reason, pr = _check(env, ep, s.task, ev[other])
             assert fail == (other != manner) and (not fail or reason == "wrong_manner")
+            assert bool(pr.m["used"][other])
+        assert not _check(env, ep, s.task, s.obs)[1]          # no manner at all is no failure yet
 
 
 def test_insertpeg_failures():

@@ -53,7 +53,14 @@ def scenario():
 
 
 def ref_track(obs, track_obj, cfg=CFG):
-    """NumPy reference of the tracker rules (faults off): position, valid, covered_since per step."""
+    """NumPy reference of the tracker rules (faults off): position, valid, covered_since per step.
+
+    Hysteresis: a followed object is lost below ``lost_below``; a lost or covered one is found again
+    at ``found_above``. A track lost because another object (not the arm) hides it is covered from
+    then on and follows the object over it (``cover`` when that is an object, else the occluder).
+    Re-check: a covered track follows whichever object is over it now, never the arm, keeping its
+    covered_since (tests/test_tracker_cover.py)."""
+    over_all = obs.occluder if getattr(obs, "cover", None) is None else obs.cover
     N = len(track_obj)
     follow = -np.ones(N, int)
     cov = -np.ones(N, int)
@@ -66,12 +73,17 @@ def ref_track(obs, track_obj, cfg=CFG):
             if o < 0:
                 continue
             th = cfg.found_above if (lost[i] or follow[i] >= 0) else cfg.lost_below
+            e_over = over_all[t, o]
+            over = ENTITY_OBJ[e_over] if e_over >= 0 else -1
+            over_ok = over >= 0 and over != o
             if obs.frac[t, o] >= th:
                 follow[i], cov[i] = -1, -1
             elif follow[i] < 0:
                 e = obs.occluder[t, o]
                 if e >= 0 and not IS_ARM[e] and ENTITY_OBJ[e] >= 0:
-                    follow[i], cov[i] = ENTITY_OBJ[e], t
+                    follow[i], cov[i] = (over if over_ok else ENTITY_OBJ[e]), t
+            elif over_ok and over != follow[i]:
+                follow[i] = over
             valid[i] = obs.frac[t, o] >= th or follow[i] >= 0
             lost[i] = not valid[i]
             if valid[i]:
@@ -151,18 +163,74 @@ def test_memory_while_covered():
     assert b["covered_since"] == 21 and b["position"] == [200.0, 60.0] and b["visible"] is True
 
 
-def test_batched_episodes_match_single():
+def _neighbour_scenario():
+    """Another episode for the batch: cube 0 covered by container 4 at 30-60, cube 2 dipping into
+    the hysteresis band (0.25) and below it (0.1, the arm in front) and back."""
     obs = scenario()
+    obs.xy[:, 4] = [45.0, 95.0]
+    obs.frac[:, 4] = 1.0
+    obs.frac[30:60, 0], obs.occluder[30:60, 0] = 0.0, ENT(4)
+    obs.frac[40:45, 2] = 0.25
+    obs.frac[45:50, 2], obs.occluder[45:50, 2] = 0.1, ARM[0]
+    obs.frac[50:55, 2] = 0.25
+    return obs
+
+
+def test_batched_episodes_match_single():
+    """Episodes of one batch (different scenes, different tracks) match, step by step, the same
+    episodes tracked alone and the NumPy reference."""
+    obs = [scenario(), _neighbour_scenario()]
     tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
     track_obj = np.array([[0, 1, 2, -1], [2, 0, -1, -1]])
     states = jax.vmap(tr.init)(jnp.asarray(track_obj), jax.random.split(jax.random.PRNGKey(0), 2))
-    xs = jax.tree_util.tree_map(lambda a: jnp.stack([jnp.asarray(a)] * 2, 1), obs)
-    final, _ = jax.lax.scan(lambda s, o: (jax.vmap(tr.step)(s, o), None), states, xs)
+    xs = jax.tree_util.tree_map(lambda *a: jnp.stack([jnp.asarray(x) for x in a], 1), *obs)
+
+    def body(s, o):
+        s = jax.vmap(tr.step)(s, o)
+        return s, (s.position, s.visible, s.covered_since)
+    final, (BP, BV, BC) = jax.lax.scan(body, states, xs)
     for b in range(2):
-        _, (P, V, C) = run(tr, obs, track_obj[b])
+        _, (P, V, C) = run(tr, obs[b], track_obj[b])
         np.testing.assert_allclose(np.asarray(final.position[b]), np.asarray(P[-1]))
-        rP, rV, rC = ref_track(obs, track_obj[b])
+        np.testing.assert_array_equal(np.asarray(BP)[:, b], np.asarray(P))          # every step
+        np.testing.assert_array_equal(np.asarray(BV)[:, b], np.asarray(V))
+        np.testing.assert_array_equal(np.asarray(BC)[:, b], np.asarray(C))
+        rP, rV, rC = ref_track(obs[b], track_obj[b])
         np.testing.assert_array_equal(np.asarray(V), rV)
+        np.testing.assert_array_equal(np.asarray(C), rC)
+        np.testing.assert_allclose(np.asarray(P), rP)
+    assert (np.asarray(BC)[30:60, 1, 1] == 30).all()          # the neighbour's cover is its own
+
+
+def test_hysteresis_band_between_lost_and_found():
+    """lost_below 0.15 / found_above 0.35. A followed cube dipping to 0.25 stays tracked; at 0.1
+    (the arm in front) it is lost; back at 0.25, inside the band, it stays lost; at 0.4 it is found.
+    A covered cube showing 0.25 of itself stays covered (follows its cover) until 0.4."""
+    obs = scenario()
+    obs.frac[:, 0] = 1.0
+    obs.occluder[:, 0] = -1
+    band = {20: 0.25, 21: 0.25, 22: 0.1, 23: 0.1, 24: 0.25, 25: 0.25, 26: 0.34, 27: 0.4, 28: 0.25, 29: 0.16}
+    for t, f in band.items():
+        obs.frac[t, 0] = f
+    obs.occluder[22:27, 0] = ARM[0]
+    obs.frac[60:62, 1] = 0.25                  # cube 1, covered since 20: a quarter of it shows
+    obs.frac[62:64, 1] = 0.4                   # more than found_above: seen again, the cover is released
+    obs.frac[64:70, 1] = 0.0                   # (container 3 still the occluder)
+    tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
+    _, (P, V, C) = run(tr, obs, np.array([0, 1, 2, -1]))
+    P, V, C = np.asarray(P), np.asarray(V), np.asarray(C)
+    rP, rV, rC = ref_track(obs, np.array([0, 1, 2, -1]))
+    np.testing.assert_array_equal(V, rV)
+    np.testing.assert_array_equal(C, rC)
+    np.testing.assert_allclose(P, rP)
+    assert V[20:22, 0].all()                   # in the band while followed: kept
+    assert not V[22:27, 0].any()               # lost at 0.1; 0.25 and 0.34 do not find it again
+    assert V[27:30, 0].all()                   # found at 0.4; 0.25 and 0.16 keep it
+    assert (C[60:62, 1] == 20).all() and V[60:62, 1].all()
+    np.testing.assert_allclose(P[61, 1], obs.xy[61, 3])          # still where its cover is
+    assert (C[62:64, 1] == -1).all()
+    np.testing.assert_allclose(P[63, 1], obs.xy[63, 1])          # its own position once found
+    assert (C[64:70, 1] == 64).all() and V[64:70, 1].all()       # hidden by container 3 again: a new cover
 
 
 def test_faults():

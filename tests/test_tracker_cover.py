@@ -2,7 +2,7 @@
 import numpy as np
 
 from ledger_jax.ledger.tracker import SimTracker, TrackObs
-from test_tracker import CFG, ENT, ENTITY_OBJ, IS_ARM, NOBJ, ARM, run
+from test_tracker import CFG, ENT, ENTITY_OBJ, IS_ARM, NOBJ, ARM, ref_track, run
 
 T = 60
 
@@ -23,6 +23,14 @@ def _covered_cube_scene():
     return xy, frac, np.full((T, NOBJ), -1, np.int32)
 
 
+def _same_as_reference(obs, P, V, C):
+    """The NumPy reference (tests/test_tracker.py ``ref_track``, which states the re-check rule) agrees."""
+    rP, rV, rC = ref_track(obs, np.array([0, 1, 2, -1]))
+    np.testing.assert_array_equal(V, rV)
+    np.testing.assert_array_equal(C, rC)
+    np.testing.assert_allclose(P, rP)
+
+
 def test_cover_is_rechecked_front_neighbour_then_own_container():
     """Containers come down together: container 4 (in front, seen from the camera) hides cube 1
     first, then cube 1's own container 3 settles over it and is what the rays hit. The arm passes
@@ -36,6 +44,7 @@ def test_cover_is_rechecked_front_neighbour_then_own_container():
     tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
     _, (P, V, C) = run(tr, obs, np.array([0, 1, 2, -1]))
     P, V, C = np.asarray(P), np.asarray(V), np.asarray(C)
+    _same_as_reference(obs, P, V, C)
     np.testing.assert_allclose(P[12, 1], [125.0, 110.0])     # follows the first occluder at first
     np.testing.assert_allclose(P[20, 1], [120.0, 88.0])      # re-checked: its own container
     np.testing.assert_allclose(P[27, 1], [120.0, 88.0])      # the arm does not take the cover
@@ -55,11 +64,13 @@ def test_cover_is_the_object_over_it_not_the_taller_neighbour_in_front():
     tr = SimTracker(CFG, ENTITY_OBJ, IS_ARM, n_tracks=4)
     base = dict(xy=xy, frac=frac, occluder=occ, appear=np.zeros((T, NOBJ, 2), bool))
     _, (P, V, C) = run(tr, TrackObs(**base, cover=cover), np.array([0, 1, 2, -1]))
+    _same_as_reference(TrackObs(**base, cover=cover), *map(np.asarray, (P, V, C)))
     P, C = np.asarray(P), np.asarray(C)
     np.testing.assert_allclose(P[10, 1], [125.0, 110.0])     # nothing over it yet: the occluder
     np.testing.assert_allclose(P[20, 1], [120.0, 88.0])
     np.testing.assert_allclose(P[31, 1], [120.0, 88.0])
     np.testing.assert_allclose(P[-1, 1], [60.0, 70.0])
     assert (C[10:, 1] == 10).all()
-    _, (P0, _, _) = run(tr, TrackObs(**base), np.array([0, 1, 2, -1]))
+    _, (P0, V0, C0) = run(tr, TrackObs(**base), np.array([0, 1, 2, -1]))
+    _same_as_reference(TrackObs(**base), *map(np.asarray, (P0, V0, C0)))
     np.testing.assert_allclose(np.asarray(P0)[-1, 1], [125.0, 110.0])

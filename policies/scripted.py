@@ -279,7 +279,7 @@ class Executor:
         return self._start(est, cur, state)
 
     def _expert(self, ep, state):
-        sub, _ = self.env.oracle(ep, state)
+        sub, _ = self.env.expert(ep, state)
         return sub
 
     def _start(self, est, cur, state):

@@ -151,6 +151,8 @@ def test_smoke(name):
     assert np.isfinite(np.asarray(s.obs.obj_pos)).all() and not bool(s.phys.diverged)
     assert int(s.task.status) == base.RUNNING
     sub = jax.tree.map(np.asarray, env.task.oracle(ep, s.task, s.obs))
+    if int(sub.tid) == sg.EMPTY:          # the oracle defers: the expert it defers to says what runs
+        sub = jax.tree.map(np.asarray, env.task.expert(ep, s.task, s.obs))
     text = sg.sentence(sub, with_coords=False)
     assert vocab.parse(text, filled=False).template.tid == int(sub.tid)
     assert env.task.instruction(jax.tree.map(np.asarray, ep))
@@ -256,9 +258,13 @@ def test_stopcube_checks():
     from envs.tasks.stop_cube import arrival_tick
     t_c = float(arrival_tick(ep.p["k"], ep.p["s_t"], ep.p["pass_ticks"], ep.p["direction"]))
     assert 0 < t_press < t_c
-    assert task.oracle(ep, s.task, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
+    assert task.expert(ep, s.task, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
     late_ts = s.task.replace(t=jnp.int32(int(t_press) + 1))
-    assert task.oracle(ep, late_ts, s.obs).tid == vocab.TEMPLATE_BY_TEXT["press the button at <> to stop"].tid
+    assert task.expert(ep, late_ts, s.obs).tid == vocab.TEMPLATE_BY_TEXT["press the button at <> to stop"].tid
+    # the planner-facing oracle defers to that timing until the press is made, then says remain static
+    assert int(task.oracle(ep, s.task, s.obs).tid) == sg.EMPTY == int(task.oracle(ep, late_ts, s.obs).tid)
+    pressed = late_ts.replace(m=dict(late_ts.m, press_t=jnp.int32(int(t_press) + 1)))
+    assert task.oracle(ep, pressed, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
 
 
 def test_movecube_wrong_manner():

@@ -391,6 +391,13 @@ class Task:
     def oracle(self, ep: Episode, ts: TaskState, obs: Obs):
         raise NotImplementedError(f"{type(self).__name__}.oracle")
 
+    def expert(self, ep: Episode, ts: TaskState, obs: Obs):
+        """The subgoal the executor's privileged expert (an empty subgoal handed over) runs now; it
+        is asked again each time a step completes, at the executor's pace, not at step boundaries.
+        Default: the oracle. A task whose oracle defers (returns the empty subgoal) to have its
+        timing kept by the task overrides this."""
+        return self.oracle(ep, ts, obs)
+
     def demo_plan(self, ep: Episode):
         from envs.tasks import subgoal
         return subgoal.stack([subgoal.home()] * self.demo_plan_len), jnp.int32(0)

@@ -135,7 +135,13 @@ class Env:
     def oracle(self, ep: Episode, s: EnvState):
         """Ground-truth next subgoal: (SubgoalArray with ``<y, x>`` filled and obj = -1, i.e. what
         a planner hands the executor; int32[2] object slots it refers to)."""
-        sub = self.task.oracle(ep, s.task, s.obs)
+        return self._grounded(s, self.task.oracle(ep, s.task, s.obs))
+
+    def expert(self, ep: Episode, s: EnvState):
+        """The subgoal the executor's privileged expert runs now (``Task.expert``), as ``oracle``."""
+        return self._grounded(s, self.task.expert(ep, s.task, s.obs))
+
+    def _grounded(self, s: EnvState, sub):
         objs = sub.obj
         yx = self.pixel_of(s, jnp.maximum(objs, 0))
         yx = jnp.where((objs >= 0)[:, None], yx, 0.0)

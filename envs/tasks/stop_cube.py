@@ -18,10 +18,15 @@ Sub-check (1 stage): the cube at rest (< 1 cm/s) within 6 cm of the target, afte
 made during the k-th arrival. Failures: a press outside the 6 cm window or during another
 arrival (``off_target``); the k-th arrival ending without a press (``late_press``).
 
-Oracle: "remain static" until the press must be started, then "press the button at <> to
-stop". The start time is the k-th centre crossing minus the press duration of the scripted
-executor from its home pose (``PRESS_LEAD`` ticks, measured; see docs/TASKS_RESULTS.md),
-with the dwell of a "remain static" step (``REMAIN_TICKS``) split evenly around it.
+Oracle: the press is timed by the task, as RoboMME's ground-truth subgoals are. Until the press
+the oracle defers (the empty subgoal): the executor's privileged expert (``expert``) then runs
+"remain static" steps of ``REMAIN_TICKS`` and asks again after each, and "press the button at <>
+to stop" from the tick the press must start. A planner's decisions come only at step boundaries
+(a "remain static" step has no terminating event: ~30 ticks each), too coarse for the arrival
+window (12 ticks wide at 60-tick passes): handing "remain static" blocks over from the planner
+pressed late (``late_press``). The start time is the k-th centre crossing minus the press
+duration of the scripted executor from its home pose (``PRESS_LEAD`` ticks, measured; see
+docs/TASKS_RESULTS.md), with the dwell of a "remain static" step split evenly around it.
 Instruction: "press the button to stop the cube just as it reaches the target for the
 {k-th ordinal} time".
 """
@@ -143,6 +148,12 @@ class StopCube(Task):
         return t_c - PRESS_LEAD - REMAIN_TICKS / 2
 
     def oracle(self, ep, ts, obs):
+        """Defers (the empty subgoal) until the press is made: ``expert`` times it."""
+        waiting = (ts.m["press_t"] < 0) & (ts.status == base.RUNNING)
+        subs = [sg.by_template("remain static"), sg.empty()]
+        return jax.tree.map(lambda *xs: jnp.stack(xs)[waiting.astype(jnp.int32)], *subs)
+
+    def expert(self, ep, ts, obs):
         button = self.slots("button")[0]
         go = (ts.t >= self.press_tick(ep)) & (ts.m["press_t"] < 0) & (ts.status == base.RUNNING)
         subs = [sg.by_template("remain static"), sg.by_template(PRESS_STOP, obj=(button, -1))]

@@ -37,9 +37,44 @@ def episode_key(rec: Mapping[str, Any]) -> Tuple[str, str, int, int]:
 
 # ----------------------------------------------------------------------------- episodes.jsonl
 def append_episode(path: str, rec: Mapping[str, Any]) -> None:
+    """Append one record as a line (flushed, fsynced). A torn last line left by a kill mid-write
+    is cut off first (its episode is not in ``read_episodes`` and re-runs); appended to, it would
+    have swallowed this record too."""
     line = json.dumps(rec, sort_keys=True, default=_json_default)
+    _drop_torn_tail(path)
     with open(path, "a", encoding="utf-8") as f:
         f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _drop_torn_tail(path: str) -> None:
+    """A file not ending in a newline ends in an unfinished record (every record is written with
+    its newline in one write): truncate it to its last complete line. A tail that still parses
+    (a record that lost only its newline) gets the newline instead."""
+    try:
+        size = os.path.getsize(path)
+    except OSError:
+        return
+    if size == 0:
+        return
+    with open(path, "rb+") as f:
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return
+        f.seek(0)
+        data = f.read()                  # only after a kill: the usual append reads one byte
+        cut = data.rfind(b"\n") + 1
+        tail = data[cut:]
+        try:
+            json.loads(tail)
+        except ValueError:
+            f.truncate(size - len(tail))
+            warnings.warn(f"{path}: dropped a torn last line ({len(tail)} bytes: an interrupted write); "
+                          "its episode re-runs")
+        else:
+            f.seek(0, os.SEEK_END)
+            f.write(b"\n")
         f.flush()
         os.fsync(f.fileno())
 

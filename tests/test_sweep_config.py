@@ -103,6 +103,25 @@ def test_episode_log_survives_torn_line_and_dedups(tmp_path):
     assert sorted(r["index"] for r in recs) == [0, 1]
 
 
+def test_append_after_a_torn_line_loses_nothing(tmp_path):
+    """The first record appended after a kill mid-write must not be glued onto the torn fragment
+    (it would be unreadable too, and a finished episode lost): the fragment is cut off first. A
+    last record that lost only its newline is kept."""
+    p = str(tmp_path / "episodes.jsonl")
+    R.append_episode(p, _rec("BinFill", 7, 0, True))
+    with open(p, "a") as f:
+        f.write('{"task": "BinFill", "split": "te')
+    with pytest.warns(UserWarning, match="torn"):
+        R.append_episode(p, _rec("BinFill", 7, 1, False))
+    R.append_episode(p, _rec("BinFill", 7, 2, True))
+    lines = open(p).read().splitlines()
+    assert len(lines) == 3 and [json.loads(l)["index"] for l in lines] == [0, 1, 2]
+    with open(p, "a") as f:                         # a whole record without its newline
+        f.write(json.dumps(_rec("BinFill", 7, 3, True)))
+    R.append_episode(p, _rec("BinFill", 7, 4, True))
+    assert sorted(r["index"] for r in R.read_episodes(p)) == [0, 1, 2, 3, 4]
+
+
 def test_write_all_outputs(tmp_path):
     recs = [_rec("BinFill", 7, 0, True), _rec("VideoRepick", 7, 0, False)]
     res = R.write_all(str(tmp_path), recs, {k: v.suite for k, v in REG.items()}, {"x": 1}, "Ledger")

@@ -34,6 +34,41 @@ def _key(r):
             tuple(d.get("subgoal") for d in r["decisions"]))
 
 
+_ENV = []
+
+
+def _env():
+    if not _ENV:
+        import envs
+        _ENV.append(envs.make(TASK, backend="cpu"))
+    return _ENV[0]
+
+
+def _named_cube(rec):
+    """Slot of the cube the instruction names (VideoUnmask's first pick)."""
+    import numpy as np
+    task = _env().task
+    ep = task.episode(rec["split"], rec["seed"], rec["index"])
+    return int(task.slots("cube")[int(np.asarray(ep.p["target_cube"])[0])])
+
+
+def _picked_cube(rec):
+    """Slot of the cube nearest (in the front image) to where the first completed pick was grounded;
+    the cubes stay where they are in VideoUnmask, 11 cm apart, and their containers come straight down."""
+    import re
+
+    import numpy as np
+    env = _env()
+    ep = env.task.episode(rec["split"], rec["seed"], rec["index"])
+    s = env.reset(ep, demo=False)
+    picks = [c for c in rec["completed"] if c["subgoal"].startswith("pick up the container at <")]
+    y, x = map(int, re.search(r"<(\d+), (\d+)>", picks[0]["subgoal"]).groups())
+    cubes = [int(c) for c in env.task.slots("cube") if bool(ep.obj_active[int(c)])]
+    d = [np.linalg.norm(np.asarray(env.pixel_of(s, c)) - [y, x]) for c in cubes]
+    assert min(d) < 15, d
+    return cubes[int(np.argmin(d))]
+
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "run"
@@ -63,6 +98,11 @@ def test_outputs_are_consistent(first_run):
         assert len(d0["prompt_sha"]) == 16 and d0["status"] == "ok"
         # The ledger planner grounds a container pick at a live <y, x>.
         assert d0["subgoal"].startswith("pick up the container at <")
+    # Every episode succeeds: the task fails any lift of another container, so the one lifted is
+    # the right one; and the pick was grounded at the named cube's place (nearest of the three).
+    assert [r["status"] for r in recs] == ["success"] * 3, [(r["status"], r["reason"]) for r in recs]
+    for r in recs:
+        assert _picked_cube(r) == _named_cube(r)
     for f in ("table.md", "variance.md", "summary.png"):
         assert os.path.getsize(out / f) > 0
     assert "Video Umsk" in open(out / "table.md").read()

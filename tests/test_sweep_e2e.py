@@ -53,15 +53,16 @@ def _named_cube(rec):
 
 
 def _picked_cube(rec):
-    """Slot of the cube nearest (in the front image) to where the first completed pick was grounded;
-    the cubes stay where they are in VideoUnmask, 11 cm apart, and their containers come straight down."""
+    """Slot of the cube nearest (in the front image) to where the first pick was grounded (its filled
+    subgoal; the episode succeeds on the lift, before that step's boundary is confirmed); the cubes
+    stay where they are in VideoUnmask, 11 cm apart, and their containers come straight down."""
     import re
 
     import numpy as np
     env = _env()
     ep = env.task.episode(rec["split"], rec["seed"], rec["index"])
     s = env.reset(ep, demo=False)
-    picks = [c for c in rec["completed"] if c["subgoal"].startswith("pick up the container at <")]
+    picks = [d for d in rec["decisions"] if d.get("subgoal", "").startswith("pick up the container at <")]
     y, x = map(int, re.search(r"<(\d+), (\d+)>", picks[0]["subgoal"]).groups())
     cubes = [int(c) for c in env.task.slots("cube") if bool(ep.obj_active[int(c)])]
     d = [np.linalg.norm(np.asarray(env.pixel_of(s, c)) - [y, x]) for c in cubes]

@@ -12,9 +12,13 @@ float rounding.
 
 ``DIR`` is an openpi checkpoint step directory (``DIR/params`` + ``DIR/assets/<id>/norm_stats.json``)
 or the params directory itself (then ``norm_stats=`` is needed unless ``DIR/../assets`` holds
-one asset id). The PaliGemma tokenizer cannot be downloaded here: it is taken from ``tokenizer=``,
-else ``DIR/paligemma_tokenizer.model``, ``DIR/assets/paligemma_tokenizer.model``, or openpi's
-download cache (``$OPENPI_DATA_HOME`` or ``~/.cache/openpi``)``/big_vision/paligemma_tokenizer.model``.
+one asset id), or a training run of ``python -m ledger_jax.train`` (``DIR/checkpoints/<step>/``:
+its latest step). The PaliGemma tokenizer cannot be downloaded here: it is taken from ``tokenizer=``,
+else ``DIR/paligemma_tokenizer.model``, ``DIR/assets/paligemma_tokenizer.model``, the tokenizer a
+training run saved (``DIR/assets/tokenizer.model``), or openpi's download cache
+(``$OPENPI_DATA_HOME`` or ``~/.cache/openpi``)``/big_vision/paligemma_tokenizer.model``. The model
+config is ``config=``, else the one a training run saved (``DIR/assets/model_config.json``), else
+``pi05``.
 
 ``random:CONFIG`` (``small``, ``tiny``, ``pi05``) builds random weights with identity norm stats,
 for tests and benchmarks; without ``tokenizer=`` prompts are encoded byte-wise
@@ -97,7 +101,8 @@ def _tokenizer_path(dirs: Sequence[str], given: Optional[str]) -> str:
         return given
     home = os.environ.get("OPENPI_DATA_HOME", os.path.expanduser("~/.cache/openpi"))
     cands = [os.path.join(d, n) for d in dirs for n in ("paligemma_tokenizer.model",
-                                                      os.path.join("assets", "paligemma_tokenizer.model"))]
+                                                      os.path.join("assets", "paligemma_tokenizer.model"),
+                                                      os.path.join("assets", "tokenizer.model"))]
     cands.append(os.path.join(home, "big_vision", "paligemma_tokenizer.model"))
     for c in cands:
         if os.path.isfile(c):
@@ -127,6 +132,29 @@ def _norm_stats_path(root: str, opts: Dict[str, Any]) -> str:
     if not found:
         raise ValueError(f"pi05 checkpoint: no {assets}/<asset_id>/norm_stats.json (pass ,norm_stats=PATH)")
     raise ValueError(f"pi05 checkpoint: several asset ids under {assets} ({', '.join(ids)}); pass ,asset_id=ID")
+
+
+def latest_step_dir(run: str) -> Optional[str]:
+    """A training run directory -> its latest complete ``checkpoints/<step>`` (None if not a run)."""
+    ck = os.path.join(run, "checkpoints")
+    if not os.path.isdir(ck):
+        return None
+    steps = [int(d) for d in os.listdir(ck) if d.isdigit() and os.path.isdir(os.path.join(ck, d, "params"))]
+    if not steps:
+        raise ValueError(f"pi05 checkpoint: training run {run} has no complete checkpoint under {ck}")
+    return os.path.join(ck, str(max(steps)))
+
+
+def model_config(step_dir: str, name: Optional[str]):
+    """``config=NAME``, else the config a training run saved beside its weights, else ``pi05``."""
+    import json
+
+    from policies.pi05.config import Pi05Config, get_config
+    saved = os.path.join(step_dir, "assets", "model_config.json")
+    if name is None and os.path.isfile(saved):
+        with open(saved) as f:
+            return Pi05Config.from_dict(json.load(f))
+    return get_config(name or "pi05")
 
 
 def load(checkpoint: str):
@@ -160,6 +188,7 @@ def load(checkpoint: str):
     root = os.path.abspath(os.path.expanduser(head))
     if not os.path.isdir(root):
         raise ValueError(f"pi05 checkpoint directory not found: {root}")
+    root = latest_step_dir(root) or root
     params_dir = os.path.join(root, "params") if os.path.isdir(os.path.join(root, "params")) else root
     step_dir = root if params_dir != root else os.path.dirname(root)
     norm = _norm_stats_path(step_dir, opts)
@@ -169,7 +198,7 @@ def load(checkpoint: str):
     kw["fused_denoise"] = kw["unroll_expert"] = opts.get("fused", False)
     dtype = opts.get("dtype", "bfloat16")
     try:  # Pi05Policy.from_checkpoint, with the frame memory's capacity (not a parameter) settable
-        cfg = get_config(opts.get("config", "pi05"))
+        cfg = model_config(step_dir, opts.get("config"))
         if "capacity" in opts:
             cfg = cfg.replace(modulator=dataclasses.replace(cfg.modulator, capacity=opts["capacity"]))
         params = load_params(params_dir, cfg, dtype=jnp.dtype(dtype), modulator=kw["use_modulator"])

@@ -23,12 +23,13 @@ def _log(msg: str) -> None:  # host
     print(msg, file=sys.stderr, flush=True)
 
 
-def matmul_peak(jax, jnp, n: int, reps: int = 10) -> float:
-    """Measured bf16 matmul rate, TFLOP/s (best of ``reps``)."""
+def matmul_peak(jax, jnp, n: int, reps: int = 10, dtype=None) -> float:
+    """Measured matmul rate of an n x n x n product in ``dtype`` (default bf16), TFLOP/s (best of ``reps``)."""
+    dtype = jnp.bfloat16 if dtype is None else dtype
     k1, k2 = jax.random.split(jax.random.key(0, impl="rbg"))
-    a = jax.random.normal(k1, (n, n), jnp.bfloat16)
-    b = jax.random.normal(k2, (n, n), jnp.bfloat16)
-    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=jnp.bfloat16))
+    a = jax.random.normal(k1, (n, n), dtype)
+    b = jax.random.normal(k2, (n, n), dtype)
+    f = jax.jit(lambda a, b: jnp.dot(a, b, preferred_element_type=dtype))
     f(a, b).block_until_ready()
     best = float("inf")
     for _ in range(reps):

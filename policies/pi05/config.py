@@ -1,8 +1,15 @@
-"""Configurations of the pi0.5 port (openpi ``Pi0Config(pi05=True)`` and smaller test sizes).
+"""Configurations of the pi0.5 port (openpi ``Pi0Config(pi05=True)`` and smaller sizes).
 
 Sizes follow openpi at commit 15a9616 (``gemma.get_config`` variants and the SigLIP So400m/14
 preset); ``tiny`` is the golden data's model (../shared/golden/pi05_tiny.json) and ``small`` is a
 CPU-test model that is faster still (fewer image tokens come from a 56x56 input).
+
+``micro`` and ``mid`` are the models of the training configs ``tiny`` and ``small``
+(``ledger_jax.train``): the engine's own 1024-piece tokenizer (``TOKENIZER_VOCAB``), 128 prompt
+tokens (the longest prompt of the shipped tokenizer is 99), 16 tokens per memory frame (a 4x4
+pool) as the full model has. ``micro`` is ``small``'s sizes (CPU, CI); ``mid`` is ~29M parameters
+(SigLIP 256 wide x 4 deep on 112x112 input, Gemma 512 x 6, action expert 256 x 6) for one GPU.
+A trained checkpoint records its full config (``to_dict``), so it loads whatever its name.
 """
 from __future__ import annotations
 
@@ -83,6 +90,38 @@ class Pi05Config:
     def replace(self, **kw) -> "Pi05Config":
         return dataclasses.replace(self, **kw)
 
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Pi05Config":
+        """Inverse of ``to_dict``; an unknown or missing field is a ``ValueError`` naming it."""
+        parts = {"llm": GemmaConfig, "expert": GemmaConfig, "siglip": SiglipConfig, "modulator": ModulatorConfig}
+        _check_fields(cls, d, "config")
+        kw = {}
+        for k, v in d.items():
+            if k in parts:
+                _check_fields(parts[k], v, f"config.{k}")
+                v = parts[k](**v)
+            kw[k] = v
+        return cls(**kw)
+
+
+def _check_fields(typ, d: dict, where: str) -> None:
+    names = [f.name for f in dataclasses.fields(typ)]
+    required = [f.name for f in dataclasses.fields(typ)
+                if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING]
+    for k in d:
+        if k not in names:
+            close = difflib.get_close_matches(k, names, n=1, cutoff=0.0)
+            raise ValueError(f"{where}: unknown field {k!r} (closest: {close[0]!r})")
+    for k in required:
+        if k not in d:
+            raise ValueError(f"{where}: missing field {k!r}")
+
+
+TOKENIZER_VOCAB = 1024  # pieces of the engine's own tokenizer (ledger_jax.train.tokenizer)
+
 
 CONFIGS = {
     "pi05": Pi05Config(
@@ -111,6 +150,26 @@ CONFIGS = {
         max_token_len=48,
         dtype="float32",
         modulator=ModulatorConfig(num_frames=32, pool=2, num_heads=4, capacity=64),
+    ),
+    "micro": Pi05Config(
+        name="micro",
+        llm=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, image_size=56),
+        vocab_size=TOKENIZER_VOCAB,
+        action_horizon=20,
+        max_token_len=128,
+        modulator=ModulatorConfig(num_frames=32, pool=4, num_heads=4, capacity=512),
+    ),
+    "mid": Pi05Config(
+        name="mid",
+        llm=GemmaConfig(width=512, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
+        expert=GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
+        siglip=SiglipConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, image_size=112),
+        vocab_size=TOKENIZER_VOCAB,
+        action_horizon=20,
+        max_token_len=128,
+        modulator=ModulatorConfig(num_frames=32, pool=4, num_heads=4, capacity=512),
     ),
 }
 

@@ -7,7 +7,7 @@ used for the 10-step denoising loop; this count is what the benchmark reports, a
 """
 from __future__ import annotations
 
-from policies.pi05.config import Pi05Config
+from policies.pi05.config import GemmaConfig, Pi05Config
 
 
 def siglip_flops(cfg: Pi05Config) -> int:
@@ -94,3 +94,54 @@ def jaxpr_matmul_flops(fn, *args, **kwargs) -> int:
         return total
 
     return count(jax.make_jaxpr(lambda *a: fn(*a, **kwargs))(*args).jaxpr)
+
+
+def train_forward_flops(cfg: Pi05Config, *, text_len: int, num_cameras: int = 2, size_in: int = 256) -> dict:
+    """Matmul FLOPs of one training sample's forward pass (``ledger_jax.train.step``'s loss), by part.
+
+    The joint pass (openpi ``compute_loss``) runs the prefix (``num_cameras`` images + ``text_len``
+    tokens) through the PaliGemma expert and the ``action_horizon`` action tokens through the
+    action expert in one attention over all P + S tokens; every sample also encodes its
+    ``num_frames`` memory frames (resize, SigLIP, pool, ``in_proj``) and projects the memory
+    keys/values of every expert layer."""
+    m, g, e = cfg.modulator, cfg.llm, cfg.expert
+    P = num_cameras * cfg.siglip.tokens + text_len
+    S, A, W = cfg.action_horizon, cfg.action_dim, e.width
+    M = m.num_frames * m.pool * m.pool
+
+    def weights(x: GemmaConfig, T: int) -> int:
+        NH, KH = x.num_heads * x.head_dim, x.num_kv_heads * x.head_dim
+        return 2 * T * x.width * NH + 2 * T * x.width * 2 * KH + 2 * T * NH * x.width + 3 * 2 * T * x.width * x.mlp_dim
+
+    return {
+        "resize": (num_cameras + m.num_frames) * resize_flops(cfg, size_in),
+        "siglip_cameras": num_cameras * siglip_flops(cfg),
+        "siglip_memory": m.num_frames * siglip_flops(cfg),
+        "memory": m.num_frames * 2 * m.pool * m.pool * g.width * W + e.depth * 2 * 2 * M * W * W,
+        "llm": g.depth * weights(g, P),
+        "expert": e.depth * (weights(e, S) + 2 * 2 * W * 3 * W),
+        "attention": g.depth * 2 * 2 * (P + S) ** 2 * g.num_heads * g.head_dim,
+        "modulator": e.depth * (2 * S * W * W + 2 * 2 * S * M * W + 2 * S * W * W + 2 * S * W * 2 * W),
+        "heads": 2 * S * A * W * 2 + 2 * (W // 2) + 2 * 2 * W * W + 2 * W * 3 * W,
+    }
+
+
+def train_step_flops(cfg: Pi05Config, *, text_len: int, memory_grad: bool = False, lora: bool = False,
+                     num_cameras: int = 2, size_in: int = 256) -> dict:
+    """Model FLOPs of one training sample: forward + backward, by part, and their ``total``.
+
+    Backward = 2x forward for every part the gradient flows through (activation and weight
+    gradients), so those count 3x. Frames and the resize carry no gradient (1x); the memory
+    frames' SigLIP pass counts 1x unless ``memory_grad``; with ``lora`` the frozen Gemma weights
+    get no weight gradient (2x; the adapters' own small matmuls are not counted). Recomputation
+    (``remat``) is not model work and is not counted."""
+    fwd = train_forward_flops(cfg, text_len=text_len, num_cameras=num_cameras, size_in=size_in)
+    factor = {k: 3 for k in fwd}
+    factor["resize"] = 1
+    factor["siglip_memory"] = 3 if memory_grad else 1
+    if lora:
+        factor["llm"] = factor["expert"] = 2
+    out = {k: factor[k] * v for k, v in fwd.items()}
+    out["total"] = sum(out.values())
+    out["forward"] = sum(fwd.values())
+    return out

@@ -54,8 +54,10 @@ def gelu(x):
 # ----------------------------------------------------------------------------- SigLIP
 
 
-def siglip(p, image, cfg: Pi05Config, dtype):
-    """So400m/14-style ViT, no pooling, head to the Gemma width. ``image`` [B,H,W,3] in [-1, 1]."""
+def siglip(p, image, cfg: Pi05Config, dtype, remat: bool = False):
+    """So400m/14-style ViT, no pooling, head to the Gemma width. ``image`` [B,H,W,3] in [-1, 1].
+
+    ``remat``: recompute each block in the backward pass instead of keeping its activations."""
     s = cfg.siglip
     x = jax.lax.conv_general_dilated(image.astype(F32), p["embedding"]["kernel"].astype(F32),
                                      (s.patch, s.patch), "VALID",
@@ -82,7 +84,8 @@ def siglip(p, image, cfg: Pi05Config, dtype):
         y = dense(gelu(dense(y, lp["MlpBlock_0"]["Dense_0"], dtype)), lp["MlpBlock_0"]["Dense_1"], dtype)
         return x + y, None
 
-    x, _ = jax.lax.scan(block, x, p["Transformer"]["encoderblock"])
+    x, _ = jax.lax.scan(jax.checkpoint(block, prevent_cse=False) if remat else block, x,
+                        p["Transformer"]["encoderblock"])
     x = layer_norm(x, p["Transformer"]["encoder_norm"], dtype)
     return dense(x, p["head"], dtype)
 
@@ -116,6 +119,41 @@ def apply_rope(x, positions, max_wavelength=10_000):
     sin, cos = jnp.sin(radians), jnp.cos(radians)
     x1, x2 = jnp.split(x, 2, axis=-1)
     return jnp.concatenate([x1 * cos - x2 * sin, x2 * cos + x1 * sin], axis=-1).astype(x.dtype)
+
+
+# LoRA as openpi's ``gemma_2b_lora`` / ``gemma_300m_lora`` (models/lora.py): an einsum node with
+# ``lora_a`` / ``lora_b`` beside ``w`` (an MLP with ``<name>_lora_a`` / ``<name>_lora_b``) adds
+# ``(x . a) . b * alpha / rank``; both shipped variants have alpha = rank. Without them: plain matmuls.
+LORA_SCALE = 1.0
+LORA_LABEL = "L"
+
+
+def lora_eqns(eqn: str):
+    """openpi's ``Einsum._make_lora_eqns``: LoRA over the weight's last two axes (a_label, b_label)."""
+    ins, out = eqn.split("->")
+    lhs, rhs = ins.split(",")
+    a_label, b_label = rhs[-2], rhs[-1]
+    a_out = out.replace(b_label, LORA_LABEL)
+    return f"{lhs},{rhs.replace(b_label, LORA_LABEL)}->{a_out}", f"{a_out},{rhs.replace(a_label, LORA_LABEL)}->{out}"
+
+
+def lora_einsum(eqn: str, x, node, dtype):
+    y = jnp.einsum(eqn, x, node["w"].astype(dtype))
+    if "lora_a" not in node:
+        return y
+    eqn_a, eqn_b = lora_eqns(eqn)
+    lo = jnp.einsum(eqn_b, jnp.einsum(eqn_a, x, node["lora_a"].astype(dtype)), node["lora_b"].astype(dtype))
+    return y + lo * LORA_SCALE
+
+
+def lora_dot(x, mp, name: str, dtype, index=None):
+    """``x . mp[name]`` (``[index]`` of a stacked gating weight) plus openpi's FeedForward LoRA path."""
+    def pick(w):
+        return (w if index is None else w[index]).astype(dtype)
+    y = jnp.dot(x, pick(mp[name]))
+    if name + "_lora_a" not in mp:
+        return y
+    return y + jnp.dot(jnp.dot(x, pick(mp[name + "_lora_a"])), pick(mp[name + "_lora_b"])) * LORA_SCALE
 
 
 class ModLayer(NamedTuple):
@@ -157,8 +195,8 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
     for i, x in enumerate(pre):
         if x is None:
             continue
-        qs.append(jnp.einsum("BTD,NDH->BTNH", x, a[_n("q_einsum", i)]["w"].astype(dtype)))
-        k, v = jnp.einsum("BSD,2KDH->2BSKH", x, a[_n("kv_einsum", i)]["w"].astype(dtype))
+        qs.append(lora_einsum("BTD,NDH->BTNH", x, a[_n("q_einsum", i)], dtype))
+        k, v = lora_einsum("BSD,2KDH->2BSKH", x, a[_n("kv_einsum", i)], dtype)
         ks.append(k)
         vs.append(v)
     q, k, v = (jnp.concatenate(t, axis=1) for t in (qs, ks, vs))
@@ -175,7 +213,7 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
             new_xs.append(None)
             continue
         end = start + x.shape[1]
-        o = jnp.einsum("BTNH,NHD->BTD", enc[:, start:end], a[_n("attn_vec_einsum", i)]["w"].astype(dtype))
+        o = lora_einsum("BTNH,NHD->BTD", enc[:, start:end], a[_n("attn_vec_einsum", i)], dtype)
         start = end
         new_xs.append(x + o if gates[i] is None else x + o * gates[i])
     out = []
@@ -187,21 +225,22 @@ def _block(lp, xs, kv, positions, mask, conds, mod: Optional[ModLayer], cfg: Pi0
         if i == 1 and mod is not None:
             y = modulate(y, mod, dtype)
         mp = lp[_n("mlp", i)]
-        w_gate = mp["gating_einsum"].astype(dtype)
-        y = gelu(jnp.dot(y, w_gate[0])) * jnp.dot(y, w_gate[1])
-        y = jnp.dot(y, mp["linear"].astype(dtype))
+        y = gelu(lora_dot(y, mp, "gating_einsum", dtype, 0)) * lora_dot(y, mp, "gating_einsum", dtype, 1)
+        y = lora_dot(y, mp, "linear", dtype)
         out.append(x + y if g is None else x + y * g)
     return out, (k, v)
 
 
 def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05Config, dtype,
-          kv_cache=None, mod: Optional[ModLayer] = None, unroll: int | bool = 1, attn_impl: str = "xla"):
+          kv_cache=None, mod: Optional[ModLayer] = None, unroll: int | bool = 1, attn_impl: str = "xla",
+          remat: bool = False):
     """Both experts over their token lists (``None`` = expert not run); returns (outs, kv_cache).
 
     ``mask`` is bool [B, T, S] (S includes the cached prefix); ``kv_cache`` is (k, v) stacked over
     layers [L, B, P, K, H]; ``mod`` holds per-layer modulator inputs stacked on a leading L axis.
     ``unroll`` is ``lax.scan``'s: unrolled layers index their weights statically (no per-layer
-    dynamic slices of the stacked weights), at the price of a longer compile.
+    dynamic slices of the stacked weights), at the price of a longer compile. ``remat``: each layer
+    is recomputed in the backward pass (training), only its input is kept.
     """
     xs = [None if x is None else x.astype(dtype) for x in xs]
     conds = list(conds)
@@ -211,6 +250,8 @@ def gemma(p_llm, xs: Sequence, positions, mask, conds=(None, None), *, cfg: Pi05
         xs, kv_out = _block(lp, xs, kv, positions, mask, conds, m, cfg, dtype, attn_impl)
         return xs, kv_out
 
+    if remat:
+        body = jax.checkpoint(body, prevent_cse=False)
     xs, kv = jax.lax.scan(body, xs, (p_llm["layers"], kv_cache, mod), unroll=unroll)
     outs = []
     for i, x in enumerate(xs):
@@ -244,8 +285,8 @@ def posemb_sincos(pos, dim, min_period=4e-3, max_period=4.0):
     return jnp.concatenate([jnp.sin(x), jnp.cos(x)], axis=-1)
 
 
-def embed_images(params, obs: Observation, cfg: Pi05Config, dtype):
-    return [siglip(params["PaliGemma"]["img"], im, cfg, dtype) for im in obs.images]
+def embed_images(params, obs: Observation, cfg: Pi05Config, dtype, remat: bool = False):
+    return [siglip(params["PaliGemma"]["img"], im, cfg, dtype, remat) for im in obs.images]
 
 
 def embed_text(params, tokens, dtype):
@@ -255,10 +296,10 @@ def embed_text(params, tokens, dtype):
     return x.astype(dtype)
 
 
-def embed_prefix(params, obs: Observation, cfg: Pi05Config, dtype, image_tokens=None):
+def embed_prefix(params, obs: Observation, cfg: Pi05Config, dtype, image_tokens=None, remat: bool = False):
     """Returns (tokens [B,P,D], input mask [B,P], ar mask [P]); ``image_tokens`` reuses SigLIP outputs."""
     if image_tokens is None:
-        image_tokens = embed_images(params, obs, cfg, dtype)
+        image_tokens = embed_images(params, obs, cfg, dtype, remat)
     toks, masks = [], []
     for t, m in zip(image_tokens, obs.image_masks):
         toks.append(t)
@@ -285,28 +326,28 @@ def embed_suffix(params, x_t, time, cfg: Pi05Config):
     return tokens, jnp.ones(tokens.shape[:2], bool), ar, cond
 
 
-def joint_forward(params, obs: Observation, x_t, time, cfg: Pi05Config, dtype, mod=None):
+def joint_forward(params, obs: Observation, x_t, time, cfg: Pi05Config, dtype, mod=None, remat: bool = False):
     """One pass over prefix + suffix as in openpi ``compute_loss``. Returns a dict of intermediates."""
-    pt, pm, par = embed_prefix(params, obs, cfg, dtype)
+    pt, pm, par = embed_prefix(params, obs, cfg, dtype, remat=remat)
     st, sm, sar, cond = embed_suffix(params, x_t, time, cfg)
     input_mask = jnp.concatenate([pm, sm], axis=1)
     ar = jnp.concatenate([par, sar], axis=0)
     attn = make_attn_mask(input_mask, ar)
     positions = jnp.cumsum(input_mask, axis=1) - 1
     (po, so), _ = gemma(params["PaliGemma"]["llm"], [pt, st], positions, attn, [None, cond],
-                        cfg=cfg, dtype=dtype, mod=mod)
+                        cfg=cfg, dtype=dtype, mod=mod, remat=remat)
     v_t = linear_f32(so[:, -x_t.shape[1]:], params["action_out_proj"])
     return dict(prefix_tokens=pt, prefix_mask=pm, prefix_ar_mask=par, suffix_tokens=st, suffix_mask=sm,
                 suffix_ar_mask=sar, adarms_cond=cond, attn_mask=attn, positions=positions,
                 prefix_out=po, suffix_out=so, v_t=v_t)
 
 
-def compute_loss(params, obs, actions, noise, time, cfg: Pi05Config, dtype, mod=None):
+def compute_loss(params, obs, actions, noise, time, cfg: Pi05Config, dtype, mod=None, remat: bool = False):
     """Per-(sample, step) flow-matching loss for given noise and time (openpi draws them from a key)."""
     t = time[:, None, None]
     x_t = t * noise + (1 - t) * actions
     u_t = noise - actions
-    v_t = joint_forward(params, obs, x_t, time, cfg, dtype, mod)["v_t"]
+    v_t = joint_forward(params, obs, x_t, time, cfg, dtype, mod, remat)["v_t"]
     return jnp.mean(jnp.square(v_t - u_t), axis=-1)
 
 

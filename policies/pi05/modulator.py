@@ -66,17 +66,27 @@ def sample_indices(count, num_frames: int):
     return (i * t) // (num_frames - 1)
 
 
-def memory_tokens(mp, memory: FrameMemory, cfg: Pi05Config, dtype):
-    """[B, N * pool^2, W]: the sampled frames with spatial + temporal embeddings, RMS-normalised."""
-    m = cfg.modulator
-    idx = sample_indices(memory.count, m.num_frames)  # [B, N]
-    x = jnp.take_along_axis(memory.frames, idx[:, :, None, None], axis=1).astype(F32)  # [B, N, P2, W]
+def sampled_frames(memory: FrameMemory, cfg: Pi05Config):
+    """[B, N, pool^2, W]: the cached frames at ``sample_indices``."""
+    idx = sample_indices(memory.count, cfg.modulator.num_frames)  # [B, N]
+    return jnp.take_along_axis(memory.frames, idx[:, :, None, None], axis=1)
+
+
+def embed_memory(mp, frames, dtype):
+    """[B, N, pool^2, W] sampled frame features -> [B, N * pool^2, W] memory tokens: spatial +
+    temporal embeddings, RMS-normalised. Training calls it on frames it encoded itself."""
+    x = frames.astype(F32)
     x = x + mp["spatial_pos"].astype(F32)[None, None] + mp["temporal_pos"].astype(F32)[None, :, None]
     B, N, P2, W = x.shape
     x = x.reshape(B, N * P2, W)
     var = jnp.mean(jnp.square(x), axis=-1, keepdims=True)
     x = x * jax.lax.rsqrt(var + 1e-6) * (1 + mp["mem_norm"]["scale"].astype(F32))
     return x.astype(dtype)
+
+
+def memory_tokens(mp, memory: FrameMemory, cfg: Pi05Config, dtype):
+    """[B, N * pool^2, W]: the sampled frames with spatial + temporal embeddings, RMS-normalised."""
+    return embed_memory(mp, sampled_frames(memory, cfg), dtype)
 
 
 def layer_inputs(mp, mem_tokens, dtype) -> ModLayer:

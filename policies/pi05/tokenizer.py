@@ -70,6 +70,10 @@ class PromptTokenizer:
     def tokenize(self, instruction: str, subgoal: str, state: Optional[np.ndarray]):
         return self.encode_text(format_prompt(instruction, subgoal, state, self.template))
 
+    def count(self, instruction: str, subgoal: str, state: Optional[np.ndarray]) -> int:
+        """Tokens of the prompt before padding or truncation (BOS included)."""
+        return len(self._sp.encode(format_prompt(instruction, subgoal, state, self.template), add_bos=True))
+
     def tokenize_batch(self, instructions: Sequence[str], subgoals: Sequence[str],
                        states: Optional[np.ndarray]) -> Tuple[np.ndarray, np.ndarray]:
         if len(instructions) != len(subgoals):

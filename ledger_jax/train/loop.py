@@ -135,13 +135,14 @@ def compiled(tcfg: TC.TrainConfig, cfg: Pi05Config, render: Optional[Callable], 
     def init(params, frozen):
         return ST.init_state(tcfg, params, frozen)
 
-    abstract = jax.eval_shape(init, *_abstract_params(tcfg, cfg))
+    abstract = state_template(tcfg, cfg)
     state_sh = SH.state_shardings(abstract, mesh, tcfg.fsdp, fsdp_min_bytes)
     metrics_sh = {"loss": rep, "grad_norm": rep, "lr": rep, "per_sample_loss": bsh}
     batch_sh = jax.tree.map(lambda _: bsh, batch_structure)
+    from ledger_jax.harness import _jit_kw  # CPU: cheaper XLA code generation (compile time dominates)
     j_init = jax.jit(init, out_shardings=state_sh)
     j_step = jax.jit(ST.make_step(tcfg, cfg, render), in_shardings=(state_sh, batch_sh, rep),
-                     out_shardings=(state_sh, metrics_sh), donate_argnums=(0,))
+                     out_shardings=(state_sh, metrics_sh), donate_argnums=(0,), **_jit_kw())
     return abstract, state_sh, j_init, j_step
 
 
@@ -277,6 +278,11 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
             MET.plot(os.path.join(out, "metrics.jsonl"), os.path.join(out, "loss.png"))
         mngr.close()
     return RunResult(status, step, last_ckpt, out, message)
+
+
+def state_template(tcfg: TC.TrainConfig, cfg: Pi05Config):
+    """The train state's structure, shapes and dtypes (``jax.ShapeDtypeStruct`` leaves; nothing drawn)."""
+    return jax.eval_shape(functools.partial(ST.init_state, tcfg), *_abstract_params(tcfg, cfg))
 
 
 def _abstract_params(tcfg: TC.TrainConfig, cfg: Pi05Config):

@@ -89,9 +89,19 @@ def masked_mean(per_step, pad):
     return jnp.sum(per_step * valid) / jnp.maximum(jnp.sum(valid), 1.0)
 
 
+def flow_matching_loss(p, obs: M.Observation, mod, actions, pad, noise, time, cfg: Pi05Config, dt,
+                       remat: bool = False):
+    """openpi's ``compute_loss`` [B, H] (with the modulator's ``mod``), averaged over the chunk steps
+    inside the episode: (the batch's scalar loss, the per-sample loss [B])."""
+    per_step = M.compute_loss(p, obs, actions, noise, time, cfg, dt, mod, remat=remat)
+    valid = jnp.logical_not(pad).astype(jnp.float32)
+    per_sample = jnp.sum(per_step * valid, -1) / jnp.maximum(jnp.sum(valid, -1), 1.0)
+    return masked_mean(per_step, pad), per_sample
+
+
 def loss_fn(params, frozen, batch: Batch, tables, key, *, cfg: Pi05Config, tcfg: TrainConfig,
             render: Optional[Callable] = None):
-    """The batch's flow-matching loss (a scalar) and the per-sample mean loss [B]."""
+    """The batch's flow-matching loss (a scalar) and the per-sample loss [B]."""
     dt = jnp.dtype(tcfg.dtype)
     p = merged_params(params, frozen)
     front, wrist, memory = images_of(batch, render, tables)
@@ -101,10 +111,7 @@ def loss_fn(params, frozen, batch: Batch, tables, key, *, cfg: Pi05Config, tcfg:
                         (jnp.ones(B, bool), jnp.ones(B, bool)), batch.tokens, batch.token_mask)
     mod = memory_inputs(p, memory, cfg, dt, tcfg.memory_grad)
     noise, time = noise_and_time(key, batch.actions.shape)
-    per_step = M.compute_loss(p, obs, batch.actions, noise, time, cfg, dt, mod, remat=tcfg.remat)
-    valid = jnp.logical_not(batch.action_pad).astype(jnp.float32)
-    per_sample = jnp.sum(per_step * valid, -1) / jnp.maximum(jnp.sum(valid, -1), 1.0)
-    return masked_mean(per_step, batch.action_pad), per_sample
+    return flow_matching_loss(p, obs, mod, batch.actions, batch.action_pad, noise, time, cfg, dt, tcfg.remat)
 
 
 def init_state(tcfg: TrainConfig, params: Dict[str, Any], frozen: Dict[str, Any]) -> Dict[str, Any]:

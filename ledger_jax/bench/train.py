@@ -65,7 +65,6 @@ def main(argv=None) -> int:
     from ledger_jax.train import loop as L
     from ledger_jax.train import metrics as MET
     from ledger_jax.train import sharding as SH
-    from policies.pi05 import get_config
     from policies.pi05.flops import train_step_flops
     from policies.pi05.params import count_params
 
@@ -81,7 +80,7 @@ def main(argv=None) -> int:
     except TC.TrainConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    cfg = get_config(tcfg.model)
+    cfg = tcfg.model_config()
     dev = jax.devices()[0]
     mesh = SH.make_mesh()
     steps = args.steps or {"tiny": 5, "small": 20, "pi05": 5}.get(tcfg.name, 5)

@@ -72,6 +72,13 @@ class TrainConfig:
         d = dict(self.dropout)
         return float(d.get(task, d.get(suite, 0.0)))
 
+    def model_config(self):
+        """The model's ``Pi05Config`` with the 20-step action chunk the engine trains and acts on
+        (``policies.pi05.CHUNK``; openpi's pi0.5 default is 50)."""
+        from policies.pi05.config import get_config
+        from policies.pi05.policy import CHUNK
+        return get_config(self.model).replace(action_horizon=CHUNK)
+
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
         d["dropout"] = dict(self.dropout)

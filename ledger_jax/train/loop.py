@@ -35,7 +35,7 @@ from ledger_jax.train import metrics as MET
 from ledger_jax.train import sharding as SH
 from ledger_jax.train import step as ST
 from ledger_jax.train import tokenizer as TOK
-from policies.pi05 import NormStats, PromptTokenizer, get_config, load_params
+from policies.pi05 import NormStats, PromptTokenizer, load_params
 from policies.pi05 import lora as LO
 from policies.pi05.checkpoint import CheckpointError
 from policies.pi05.config import Pi05Config
@@ -182,7 +182,7 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
     ``ledger_jax.data`` interface) or ``data`` (its path) gives the samples; ``on_step(step)`` is
     called after each dispatched step (tests use it to raise a signal)."""
     tcfg = prepare_out(out, tcfg, resume, overrides or {})
-    cfg = get_config(tcfg.model)
+    cfg = tcfg.model_config()
     main = jax.process_index() == 0
     os.makedirs(out, exist_ok=True)
     run_assets = os.path.join(out, "assets")
@@ -364,7 +364,7 @@ def check_resume_config(out: str, tcfg: TC.TrainConfig, overrides: Dict[str, Any
         mngr = CK.manager(out, saved.keep)
         step = mngr.latest_step()
         if step is not None:
-            params, frozen = _abstract_params(tcfg, get_config(tcfg.model))
+            params, frozen = _abstract_params(tcfg, tcfg.model_config())
             CK.check_state_tree(mngr, step, {"params": params, "frozen": frozen})
         mngr.close()
     conflicts = TC.resume_conflicts(saved, dataclasses.replace(saved, **{

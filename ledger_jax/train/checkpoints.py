@@ -28,9 +28,6 @@ import orbax.checkpoint as ocp
 from policies.pi05.checkpoint import CheckpointError, check_tree
 from policies.pi05.params import flatten
 
-ITEMS = ("params", "train_state", "assets")
-
-
 class AssetsHandler(ocp.CheckpointHandler):
     """Writes a dict {relative path: bytes} into the item directory (process 0), reads it back."""
 
@@ -65,8 +62,10 @@ def assets(norm_stats: Dict[str, Any], asset_id: str, tokenizer_path: str, model
 
 def manager(run_dir: str, keep: int) -> ocp.CheckpointManager:
     opts = ocp.CheckpointManagerOptions(max_to_keep=keep, create=True, enable_async_checkpointing=False)
+    handlers = {"params": ocp.PyTreeCheckpointHandler(), "train_state": ocp.StandardCheckpointHandler(),
+                "assets": AssetsHandler()}
     return ocp.CheckpointManager(os.path.abspath(os.path.join(run_dir, "checkpoints")), options=opts,
-                                 item_names=ITEMS)
+                                 item_handlers=handlers)
 
 
 def save(mngr: ocp.CheckpointManager, step: int, state: Dict[str, Any], acting: dict, files: Dict[str, bytes]):

@@ -114,6 +114,10 @@ def loss_fn(params, frozen, batch: Batch, tables, key, *, cfg: Pi05Config, tcfg:
     return flow_matching_loss(p, obs, mod, batch.actions, batch.action_pad, noise, time, cfg, dt, tcfg.remat)
 
 
+def global_norm(tree):
+    return jnp.sqrt(sum(jnp.sum(jnp.square(x.astype(jnp.float32))) for x in jax.tree.leaves(tree)))
+
+
 def init_state(tcfg: TrainConfig, params: Dict[str, Any], frozen: Dict[str, Any]) -> Dict[str, Any]:
     """The train state (nested dicts): float32 trainable params, frozen params as given (bfloat16
     under LoRA), AdamW state, the EMA of the trainable params, the step."""
@@ -139,7 +143,7 @@ def make_step(tcfg: TrainConfig, cfg: Pi05Config, render: Optional[Callable] = N
         ema = OPT.ema_update(state["ema"], params, tcfg.ema_decay) if tcfg.ema_decay > 0 else state["ema"]
         new = {"step": state["step"] + 1, "params": params, "frozen": state["frozen"], "opt_state": opt_state,
                "ema": ema}
-        metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lr(state["step"]),
+        metrics = {"loss": loss, "grad_norm": global_norm(grads), "lr": lr(state["step"]),
                    "per_sample_loss": per_sample}
         return new, metrics
 

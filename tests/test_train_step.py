@@ -5,8 +5,6 @@ evaluation) equals openpi's ``compute_loss`` on the golden tiny model; the memor
 from 32 frames is the policy's own memory of those frames; the optimiser's schedule, the EMA, the
 subgoal dropout, the sampler, the FLOP count and LoRA are checked against NumPy / traced values.
 """
-import os
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -22,17 +20,9 @@ from policies.pi05 import model as M
 from policies.pi05 import modulator as MOD
 from policies.pi05.params import MODULATOR_KEY, flatten, init_params_numpy, unflatten
 from policies.pi05.tokenizer import format_prompt
+from test_pi05_golden import golden  # noqa: F401  (the golden data's module fixture)
 
 F32_TOL = 1e-4
-
-
-@pytest.fixture(scope="module")
-def golden(shared_dir):
-    path = os.path.join(shared_dir, "golden", "pi05_tiny.npz")
-    if not os.path.exists(path):
-        pytest.skip(f"golden data not found at {path}")
-    z = np.load(path)
-    return {k: z[k] for k in z.files}
 
 
 @pytest.fixture(scope="module")

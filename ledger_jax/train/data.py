@@ -49,8 +49,9 @@ def _check(name: str, got, want, where: str) -> None:
                               f"expects {tuple(want)}")
 
 
-def check_dataset(ds, tcfg: TrainConfig, cfg: Pi05Config) -> None:
-    """The dataset's declared features and one sample's arrays against what the config trains on."""
+def check_dataset(ds, tcfg: TrainConfig, cfg: Pi05Config, host_images: bool = True) -> None:
+    """The dataset's declared features and one sample's arrays (and images, for the host path)
+    against what the config trains on."""
     where = f"training config {tcfg.name!r} (model {cfg.name!r})"
     feats = (ds.info or {}).get("features", {})
     for name, want in (("observation.state", (ROBOT_DIM,)), ("action", (ROBOT_DIM,)), ("actions", (ROBOT_DIM,))):
@@ -71,6 +72,15 @@ def check_dataset(ds, tcfg: TrainConfig, cfg: Pi05Config) -> None:
     for name in ("instruction", "subgoal", "task", "suite"):
         if name not in f or len(f[name]) != 1:
             raise DatasetMismatch(f"feature {name!r}: ds.host_fields must give one string per sample")
+    if host_images:
+        R, N = int(ds.res), cfg.modulator.num_frames
+        im = ds.images(one, np.asarray(f["memory_index"], np.int32))
+        for name, want in (("front", (R, R, 3)), ("wrist", (R, R, 3)), ("memory", (N, R, R, 3))):
+            if name not in im:
+                raise DatasetMismatch(f"image {name!r}: missing from ds.images (have {sorted(im)})")
+            _check(f"images.{name}", np.shape(im[name])[1:], want, where)
+            if np.asarray(im[name]).dtype != np.uint8:
+                raise DatasetMismatch(f"image {name!r}: dtype {np.asarray(im[name]).dtype}, expected uint8")
 
 
 class StepSampler:
@@ -202,13 +212,14 @@ class Prefetcher:
 
 
 def norm_stats_of(ds) -> Dict[str, Dict[str, list]]:  # host
-    """``ds.norm_stats()`` checked: state and actions with q01/q99 of 8 dims."""
+    """``ds.norm_stats()`` checked: openpi's quantile stats (``NormStats``) of the 8 robot dims."""
+    from policies.pi05.checkpoint import NormStats
     st = ds.norm_stats()
+    try:
+        NormStats(st)
+    except ValueError as e:
+        raise DatasetMismatch(str(e)) from None
     for key in ("state", "actions"):
-        if key not in st:
-            raise DatasetMismatch(f"norm stats: missing {key!r} (have {sorted(st)})")
         for q in ("q01", "q99"):
-            if q not in st[key]:
-                raise DatasetMismatch(f"norm stats: {key!r} has no {q!r}")
             _check(f"norm_stats.{key}.{q}", np.shape(st[key][q]), (ROBOT_DIM,), "policy")
     return {k: {q: [float(x) for x in v] for q, v in d.items()} for k, d in st.items()}

@@ -85,8 +85,13 @@ def prepare_out(out: str, tcfg: TC.TrainConfig, resume: bool, overrides: Dict[st
     return tcfg
 
 
+def tokenizer_path(tcfg: TC.TrainConfig, run_assets: str, resume: bool) -> str:
+    """The run's own copy on resume, else ``--tokenizer``, else the engine's shipped tokenizer."""
+    return os.path.join(run_assets, "tokenizer.model") if resume else (tcfg.tokenizer or TOK.SHIPPED_MODEL)
+
+
 def tokenizer_for(tcfg: TC.TrainConfig, cfg: Pi05Config, run_assets: str, resume: bool) -> PromptTokenizer:
-    path = os.path.join(run_assets, "tokenizer.model") if resume else (tcfg.tokenizer or TOK.SHIPPED_MODEL)
+    path = tokenizer_path(tcfg, run_assets, resume)
     if tcfg.init and not tcfg.tokenizer and not resume:
         raise TrainError("--init: an openpi checkpoint was trained with PaliGemma's tokenizer; pass --tokenizer "
                          "PATH/paligemma_tokenizer.model")
@@ -187,7 +192,10 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
     os.makedirs(out, exist_ok=True)
     run_assets = os.path.join(out, "assets")
     ds = dataset if dataset is not None else D.open_dataset(data)
-    D.check_dataset(ds, tcfg, cfg)
+    source = ds.device_source() if tcfg.images in ("auto", "device") else None
+    if tcfg.images == "device" and source is None:
+        raise TrainError("field 'images': 'device' needs a dataset with device_source() (the states format)")
+    D.check_dataset(ds, tcfg, cfg, host_images=source is None)
     norm_path = os.path.join(run_assets, tcfg.asset_id, "norm_stats.json")
     if resume:
         norm_stats = json.load(open(norm_path))["norm_stats"]
@@ -199,15 +207,12 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
         with open(norm_path, "w") as f:
             json.dump({"norm_stats": norm_stats}, f, indent=2)
         with open(os.path.join(run_assets, "tokenizer.model"), "wb") as f:
-            f.write(open(tcfg.tokenizer or TOK.SHIPPED_MODEL, "rb").read())
+            f.write(open(tokenizer_path(tcfg, run_assets, resume), "rb").read())
         with open(os.path.join(out, CONFIG_FILE), "w") as f:
             json.dump(tcfg.to_dict(), f, indent=2)
-    files = CK.assets(norm_stats, tcfg.asset_id, os.path.join(run_assets, "tokenizer.model"), cfg.to_dict(),
+    files = CK.assets(norm_stats, tcfg.asset_id, tokenizer_path(tcfg, run_assets, resume), cfg.to_dict(),
                       tcfg.to_dict())
 
-    source = ds.device_source() if tcfg.images in ("auto", "device") else None
-    if tcfg.images == "device" and source is None:
-        raise TrainError("field 'images': 'device' needs a dataset with device_source() (the states format)")
     mesh = SH.make_mesh()
     feeder = D.Feeder(ds, tcfg, cfg, tok, NormStats(norm_stats), device_images=source is not None,
                       rows=SH.local_rows(tcfg.batch))
@@ -229,7 +234,7 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
     tables = jax.device_put(source.tables, SH.replicated(mesh)) if source else None
 
     per_sample = train_step_flops(cfg, text_len=cfg.max_token_len, memory_grad=tcfg.memory_grad,
-                                  lora=tcfg.lora, size_in=_res(first[0]))["total"]
+                                  lora=tcfg.lora, size_in=int(getattr(ds, "res", 256)))["total"]
     peak = MET.matmul_rate()
     log = MET.MetricsLog(os.path.join(out, "metrics.jsonl"), start) if main else None
     bar = _progress(tcfg, start) if main else None
@@ -296,10 +301,6 @@ def _abstract_params(tcfg: TC.TrainConfig, cfg: Pi05Config):
                     unflatten({k: v.astype(jnp.bfloat16) for k, v in flat.items() if LO.is_frozen(k)}))
         return unflatten(flat), {}
     return jax.eval_shape(make)
-
-
-def _res(batch: ST.Batch) -> int:
-    return 256 if batch.front is None else int(batch.front.shape[1])
 
 
 def _step_dir(out: str, step: int) -> str:

@@ -123,6 +123,14 @@ def _check_fields(typ, d: dict, where: str) -> None:
 TOKENIZER_VOCAB = 1024  # pieces of the engine's own tokenizer (ledger_jax.train.tokenizer)
 
 
+def _engine_model(name: str, llm: GemmaConfig, expert: GemmaConfig, siglip: SiglipConfig) -> "Pi05Config":
+    """A model of the training configs: the engine's tokenizer, 128 prompt tokens, 20-step chunks,
+    32 memory frames of 16 tokens, room for 512 frames an episode."""
+    return Pi05Config(name=name, llm=llm, expert=expert, siglip=siglip, vocab_size=TOKENIZER_VOCAB,
+                      action_horizon=20, max_token_len=128,
+                      modulator=ModulatorConfig(num_frames=32, pool=4, num_heads=4, capacity=512))
+
+
 CONFIGS = {
     "pi05": Pi05Config(
         name="pi05",
@@ -151,26 +159,16 @@ CONFIGS = {
         dtype="float32",
         modulator=ModulatorConfig(num_frames=32, pool=2, num_heads=4, capacity=64),
     ),
-    "micro": Pi05Config(
-        name="micro",
-        llm=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
-        expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
-        siglip=SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, image_size=56),
-        vocab_size=TOKENIZER_VOCAB,
-        action_horizon=20,
-        max_token_len=128,
-        modulator=ModulatorConfig(num_frames=32, pool=4, num_heads=4, capacity=512),
-    ),
-    "mid": Pi05Config(
-        name="mid",
-        llm=GemmaConfig(width=512, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
-        expert=GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
-        siglip=SiglipConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, image_size=112),
-        vocab_size=TOKENIZER_VOCAB,
-        action_horizon=20,
-        max_token_len=128,
-        modulator=ModulatorConfig(num_frames=32, pool=4, num_heads=4, capacity=512),
-    ),
+    "micro": _engine_model(
+        "micro",
+        GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=4, num_kv_heads=1, head_dim=8),
+        SiglipConfig(width=16, depth=1, mlp_dim=32, num_heads=2, image_size=56)),
+    "mid": _engine_model(
+        "mid",
+        GemmaConfig(width=512, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
+        GemmaConfig(width=256, depth=6, mlp_dim=1024, num_heads=8, num_kv_heads=1, head_dim=64),
+        SiglipConfig(width=256, depth=4, mlp_dim=1024, num_heads=4, image_size=112)),
 }
 
 

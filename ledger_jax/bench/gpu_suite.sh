@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# One GPU session's benchmark batch (run from the repo root on the device machine):
-#   bash ledger_jax/bench/gpu_suite.sh [names...]
+# The GPU benchmark set, run from the repo root on a GPU machine:
+#   bash ledger_jax/bench/gpu_suite.sh [names...]      (no name: all of them, in this order)
+#   names: physics physics_nocc policy1 render ledger policy episodes sweep (SWEEP_TASKS, SWEEP_EPISODES,
+#   SWEEP_BATCH, SWEEP_LIMIT)
 # Installs the carried wheels (.whl/), then runs each benchmark with --json, writing logs and the
 # JSON lines to $OUT (or ./gpu_out). Each step has its own time limit so one slow step does not
-# eat the others.
+# eat the others. Exploration groups (solver levers, fused renderer, batches, the paper protocol):
+# gpu_explore.sh.
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh

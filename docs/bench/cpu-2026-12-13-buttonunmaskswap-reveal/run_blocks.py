@@ -1,13 +1,13 @@
 """# host: ButtonUnmaskSwap (and neighbours) closed loop on chosen blocks of (seed, first index).
 
-Like docs/bench/cpu-closed-loop-2/run_blocks.py, but each block names its seed, so one output
+Like docs/bench/cpu-2026-12-13-closed-loop-planners/run_blocks.py, but each block names its seed, so one output
 directory (``resume``) aggregates blocks of several seeds: results.json / table.md cover them all.
 Equal block sizes keep the batch (and so the compiled runner) the same across blocks.
 
-  PYTHONPATH=. python docs/bench/cpu-bus-s6/run_blocks.py --tasks ButtonUnmaskSwap \
+  PYTHONPATH=. python docs/bench/cpu-2026-12-13-buttonunmaskswap-reveal/run_blocks.py --tasks ButtonUnmaskSwap \
       --blocks 7:0,7:4,7:26,7:38 --per-block 4 --out runs/bus-after
 
-Run from the tree under test (``PYTHONPATH=.``: the venv's editable install points elsewhere).
+Run from the tree under test (``PYTHONPATH=.``: so that an installed copy elsewhere does not win).
 """
 import argparse
 import time
@@ -24,7 +24,7 @@ def main(argv=None):
     p.add_argument("--per-block", type=int, default=4)
     p.add_argument("--backend", default="cpu")
     p.add_argument("--out", required=True)
-    p.add_argument("--name", default="cpu-bus-s6")
+    p.add_argument("--name", default="buttonunmaskswap-reveal")
     a = p.parse_args(argv)
     tasks = tuple(t for t in a.tasks.replace(",", " ").split() if t)
     t0 = time.time()

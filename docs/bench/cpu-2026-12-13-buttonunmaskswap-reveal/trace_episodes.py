@@ -1,6 +1,6 @@
 """# host: run chosen (seed, index) episodes of a task through the closed loop on CPU and pickle per-step traces
 (task time, stage, executor phase and subgoal, TCP, gripper, button depths, object poses, grasps,
-tracks). Usage (from the tree under test): PYTHONPATH=. python docs/bench/cpu-bus-s6/trace_episodes.py
+tracks). Usage (from the tree under test): PYTHONPATH=. python docs/bench/cpu-2026-12-13-buttonunmaskswap-reveal/trace_episodes.py
 --eps 7:4,0:0 --batch 2 --out /tmp/t.pkl; then show_trace.py /tmp/t.pkl 7:4 55 100 2, knock_check.py /tmp/t.pkl."""
 import argparse, json, pickle, sys, time
 import numpy as np

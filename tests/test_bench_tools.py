@@ -102,3 +102,28 @@ def test_runner_compile_rejects_unknown_mode():
     r = cached_runner("PickXtimes", backend="cpu")
     with pytest.raises(ValueError, match="mode: unknown mode 'greedy'"):
         r.compile(r.env.episodes("test", 0, [0]), mode="greedy")
+
+
+def test_gpu_explore_groups_named_in_the_docs_exist():
+    """Every `gpu_explore.sh GROUP` a doc names is one of the script's groups, and each listed group
+    has its function (a renamed or dropped group would leave the docs pointing at nothing)."""
+    import re
+    import subprocess
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    script = os.path.join(root, "ledger_jax", "bench", "gpu_explore.sh")
+    src = open(script).read()
+    groups = re.search(r'^ALL="([^"]*)"', src, re.M).group(1).split()
+    assert len(groups) == len(set(groups)) > 0
+    for g in groups:
+        assert re.search(rf"^grp_{g.replace('-', '_')}\(\) \{{", src, re.M), g
+        assert re.search(rf"^#   {re.escape(g)}\s", src, re.M), f"{g} is not described in the header"
+    subprocess.run(["bash", "-n", script], check=True)
+    named = set()
+    for doc in ("README.md", "BENCHMARKS.md", os.path.join("docs", "MULTIHOST.md")):
+        text = open(os.path.join(root, doc)).read()
+        for cmd in re.findall(r"gpu_explore\.sh((?: [a-z][a-z0-9-]*)+)", text):
+            named.update(cmd.split())
+        named.update(re.findall(r"\(`([a-z]+(?:-[a-z0-9]+)+)`[,;)]", text))
+    unknown = {n for n in named if n not in groups and re.fullmatch(r"(physics|render|policy|tasks|loop|paper|gpu)-[a-z0-9-]+", n)}
+    assert not unknown, f"docs name gpu_explore groups that do not exist: {sorted(unknown)}"
+    assert {"physics-implicit", "render-fused-vs-xla", "paper-protocol", "loop-batch"} <= named

@@ -8,7 +8,7 @@ steps), how many changed status, and each side's success rate on those common ep
 Why: the sweep promises that an episode's result depends only on (task, split, seed, index). On a
 CPU the tests check that exactly (batch sizes, device counts, workers). On a GPU, MJX's float32
 physics with unordered reductions is not bitwise reproducible, and contact-rich episodes amplify
-the difference (H100 run 6: the paper protocol twice on one machine, BENCHMARKS.md); this tool
+the difference (the paper protocol twice on one H100: BENCHMARKS.md, GPU reproducibility); this tool
 says how much, e.g. with and without ``XLA_FLAGS=--xla_gpu_deterministic_ops=true``.
 The last line with ``--json`` is one JSON object (host code only; no JAX).
 """

@@ -3,9 +3,9 @@
 Why: the worker processes of a ``--workers`` sweep share one GPU. Without MPS their kernels are
 time-sliced: one process's kernels at a time. The closed loop's physics step at ~150 worlds is
 latency-bound (small kernels), so time slicing adds no device throughput. Under the CUDA
-Multi-Process Service the processes' kernels run at once. Measured on one H100
-(BENCHMARKS.md, run 6): 4 processes of the 150-world physics bench, 43,600 steps/s together when
-time-sliced, 101,200 under MPS (2.3x).
+Multi-Process Service the processes' kernels run at once. Measured on one H100 (BENCHMARKS.md,
+"Physics at the closed loop's batch"): 4 processes of the 150-world physics bench, 43,600 steps/s
+together when time-sliced, 101,200 under MPS (2.3x).
 
 How: ``field 'mps'``: ``"off"``, ``"on"`` (fail when MPS cannot start), ``"auto"`` (the default:
 MPS when there is more than one worker, the backend is not ``cpu`` and ``nvidia-cuda-mps-control``

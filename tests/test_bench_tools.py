@@ -80,8 +80,8 @@ def test_physics_bench_cpu_backend_runs_on_the_cpu_device_anywhere(monkeypatch):
 
 @pytest.mark.gpu
 def test_physics_bench_mjx_on_the_accelerator():
-    """The GPU bench's initial state comes from the cpu backend's reset (session 24's first solver
-    call failed here with XLA's NOT_FOUND for the custom call on CUDA)."""
+    """The GPU bench's initial state comes from the cpu backend's reset, run on the CPU device (on the
+    GPU's default device it failed with XLA's NOT_FOUND for the custom call on CUDA)."""
     from ledger_jax.bench.physics import run
     res = run("mjx", worlds=4, steps=2, scene_name="cubes6", repeats=1, max_contact_points=64)
     assert res["platform"] != "cpu" and res["diverged_worlds"] == 0 and res["active_contacts_dropped"] == 0

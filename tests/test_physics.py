@@ -258,7 +258,7 @@ def test_cpu_and_mjx_agree():
 
 def test_mjx_implicit_block_solve_equals_the_full_solve():
     """The mjx step's implicitfast solve per kinematic-tree block (the default) against one dense
-    nv x nv Cholesky of M - dt qDeriv (``implicit="full"``, the step before session 25) and against
+    nv x nv Cholesky of M - dt qDeriv (``implicit="full"``, the step before the block solve) and against
     C MuJoCo's own implicitfast step: the small scene from a state with random velocities and
     controls (some actuators at their force limits), forwarded by C MuJoCo (``mjx.put_data``), M in
     MJX's sparse layout (the one the 12-cube scene gets) and dense. And the block's layout: the arm

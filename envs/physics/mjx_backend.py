@@ -6,7 +6,7 @@ by ``forcerange`` (its force no longer depends on velocity); MJX-JAX 3.17 keeps 
 over-damps every saturated joint (the Panda's kp saturates at ~20 mrad of error), so a
 saturated arm moved at half the speed of the cpu backend. ``_step`` is ``mjx.forward``
 followed by MJX's own implicit integration with C's derivative, kept, as C keeps it, in M's
-sparsity (before session 25 the fingers' coupling through the gripper tendon was kept too, which
+sparsity (an earlier version kept the fingers' coupling through the gripper tendon too, which
 C drops: at the test state of test_mjx_implicit_block_solve_equals_the_full_solve a finger's
 acceleration was 20 against C's 47).
 

@@ -3,7 +3,7 @@
 Why: the XLA path (``Renderer._render_pairs``) is a chain of full-image passes. Its work-list
 scatters, the surface, shadow and compose steps each read and write per-pixel arrays in device
 memory. On an H100 its 2048-world frame is 133 kernels, none above 2 ms, but most of them touch
-every pixel (run 9's profile, BENCHMARKS.md). Here one program per (world, tile) keeps a tile's
+every pixel (its profile: BENCHMARKS.md, Rendering). Here one program per (world, tile) keeps a tile's
 pixels in registers from the first ray test to the last store: the nearest hit and its normal,
 colour and entity, then the shadow ray, then Lambert shading. Device memory sees only the small
 per-world tables and the outputs.
@@ -20,7 +20,7 @@ Same scene, cameras and culling as the XLA path, so the pictures agree with it (
   test of ``Renderer._light_overlap``), so shadow work needs no list and drops nothing. The test
   runs on vectors: per culled type, the light-space extents of all its geoms (one row each of
   ``_light_rows``, padded to a power of two) give one overlap mask per tile, and a loop visits only
-  its set entries (the next one is a min-reduction over the mask). Before session 25 the kernel
+  its set entries (the next one is a min-reduction over the mask). An earlier version of the kernel
   looped over every culled geom with a scalar test each (on VideoUnmask's 109 culled geoms, ~2 of
   them overlap a tile's lit points on average).
 - Differences from the XLA path: the XLA path keeps the nearest hit as a packed (depth, geom) key

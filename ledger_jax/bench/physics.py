@@ -230,7 +230,7 @@ def main(argv=None) -> int:
     p.add_argument("--ls-iterations", type=int, default=None, help="override the line-search iterations")
     p.add_argument("--implicit", default="blocks", choices=("blocks", "full"),
                    help="mjx: the implicitfast solve per kinematic-tree block (default) or one dense nv x nv "
-                        "Cholesky (before session 25)")
+                        "Cholesky (the step before the block solve)")
     p.add_argument("--profile", default=None, metavar="DIR",
                    help="trace one timed rollout with jax.profiler into DIR and summarise the device kernels")
     p.add_argument("--json", action="store_true", help="print only the JSON line")

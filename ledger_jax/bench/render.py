@@ -148,8 +148,8 @@ def main(argv=None) -> int:
                     "for every type (F) or for some (e.g. capsule=0.1,shadow_capsule=0.6; keys as pair_cap); "
                     "default: the renderer's DEFAULT_BATCH_FRAC")
     ap.add_argument("--legacy-lists", action="store_true",
-                    help="the pair work lists as before session 9 (unused slots scattered onto tile 0, flat prefix "
-                    "count, light-space matmul): same pictures, to time against the current layout")
+                    help="the pair work lists in their earlier layout (unused slots scattered onto tile 0, "
+                    "flat prefix count, light-space matmul): same pictures, to time against the current layout")
     ap.add_argument("--impl", choices=("xla", "fused", "both"), default="xla",
                     help="xla: the renderer's XLA program; fused: one Pallas kernel per image tile "
                     "(envs.render.fused; batch path only, needs --cull pairs and a power-of-two --tile); "

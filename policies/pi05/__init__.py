@@ -1,4 +1,4 @@
-"""Flax-tree port of openpi's pi0.5 with the frame-sampling modulator (issue 9).
+"""Flax-tree port of openpi's pi0.5 with the frame-sampling modulator.
 
 Public names: ``Pi05Policy`` (the engine's policy ``pi05``), ``get_config`` / ``CONFIGS``,
 ``load_params`` / ``save_params`` (openpi orbax params directories), ``NormStats``,

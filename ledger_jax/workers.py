@@ -51,7 +51,7 @@ from ledger_jax import results as R
 CHILD_MAIN: List[str] = ["-m", "ledger_jax.sweep"]
 POLL_S = 0.5
 # Cost model for the start order. Measured: wall seconds per episode of each task's worker in
-# the paper protocol on one H100 (docs/bench/h100-run7/paper_warm_results.json, 2026-12-13: 8
+# the paper protocol on one H100 (docs/bench/h100-2026-12-13-paper-repro-batch4096/paper_warm_results.json, 2026-12-13: 8
 # workers under CUDA MPS, warm compile cache, 150 episodes per task, start to end of the child).
 # A task's child lasts about as long as its longest episodes (all its slots start at once),
 # which the static estimate below cannot see: run 6's static order started the Button* tasks

@@ -9,6 +9,17 @@ subgoal (``mode="privileged"``: the executor's own privileged-expert fallback, c
 ``n_privileged``) whenever the previous step completed. Finished episodes are frozen.
 The host loops over chunks of ``chunk`` steps until every episode is decided.
 
+Per-step record for datasets (``Runner(env, states=True)``): each step's record then also holds
+what re-renders the frame the episode saw before the step and what the robot did
+(``STATE_FIELDS``): ``live`` (the step is a frame of the episode: demonstration or running),
+``xpos``/``xquat`` of the bodies the renderer reads (``render_bodies``), the colours ``rgba`` and
+``rgba_own`` (they differ from the episode's own ``geom_rgba``), the joints ``q`` and aperture
+``grip``, the joint action sent (``joint_action``), the subgoal being executed (``sub_tid``,
+``sub_slots``, ``sub_yx``: the oracle's pixels, or for a demonstration step the live pixels of the
+objects it names) and ``flags`` (``FLAG_BITS``). ``frames=Renderer`` adds the ``front`` and ``wrist``
+pictures of the same state (what a policy would have been shown). ``run(..., on_chunk=f)`` hands
+each chunk's record to ``f`` instead of keeping it, while the next chunk runs on the device.
+
     res = run_episodes("VideoUnmask", indices=range(50), backend="cpu")
     res["status"], res["reason"], res["steps"], res["episodes_per_s"]
 """
@@ -26,6 +37,18 @@ from envs.tasks import base
 from envs.tasks import subgoal as sg
 
 MODES = ("oracle", "privileged")
+# bits of the record's ``flags``: a new subgoal began at this step, the executor reported the step
+# complete after it, the step came from the privileged expert, an object is held
+FLAG_BITS = ("subgoal_start", "step_done", "privileged", "grasping")
+STATE_FIELDS = ("live", "xpos", "xquat", "rgba", "rgba_own", "q", "grip", "joint_action", "sub_tid",
+                "sub_slots", "sub_yx", "flags")
+
+
+def render_bodies(renderer) -> np.ndarray:
+    """Bodies whose poses ``renderer.render`` reads (its drawn geoms' and its cameras' bodies),
+    sorted: the rest of ``xpos``/``xquat`` never reaches a picture."""
+    cams = [c.body for c in renderer.cameras.values()]
+    return np.unique(np.concatenate([renderer.g_body, np.asarray(cams, np.int32)])).astype(np.int32)
 
 
 @struct.dataclass
@@ -42,11 +65,14 @@ class Carry:
 class Runner:
     """Compiled episode runner of one ``Env`` (single-episode body, vmapped at ``chunk_fn``)."""
 
-    def __init__(self, env, executor=None, chunk: int = 100):
+    def __init__(self, env, executor=None, chunk: int = 100, states: bool = False, frames=None):
         from policies.scripted import Executor
         self.env = env
         self.ex = executor if executor is not None else Executor(env)
         self.chunk = int(chunk)
+        self.states = bool(states) or frames is not None
+        self.frames = frames            # a Renderer: the record also holds front and wrist pictures
+        self.bodies = render_bodies(env.renderer)
         self._chunk_fn = jax.jit(jax.vmap(self._chunk))
         self._init_fn = jax.jit(jax.vmap(self.init))
         self._init_fixed_fn = jax.jit(jax.vmap(self.init))
@@ -86,7 +112,26 @@ class Runner:
                    grip=s2.obs.grip, obj_pos=s2.obs.obj_pos, grasped=s2.obs.grasped,
                    button_depth=s2.obs.button_depth, action=est.cur.action, phase=est.phase)
         demo_len = jnp.where(switch & (demo_len < 0), task.demo_steps, demo_len)
+        if self.states:
+            rec.update(self._state_record(ep, s, est, new, action, demo | running))
         return c.replace(s=s2, est=est, plan_i=c.plan_i + take_plan, demo_len=demo_len), rec
+
+    def _state_record(self, ep, s, est, new, action, live):
+        """What re-renders the frame before this step and what was done in it (``STATE_FIELDS``)."""
+        env, sub = self.env, est.sub
+        # a demonstration step names object slots: its pixels are the live ones of those objects
+        named = sub.obj >= 0
+        yx = jnp.where(named[:, None], env.pixel_of(s, jnp.maximum(sub.obj, 0)), sub.yx)
+        bits = (new, est.done, est.privileged, jnp.any(s.obs.grasped))
+        flags = sum(b.astype(jnp.uint8) << i for i, b in enumerate(bits))
+        rec = dict(live=live, xpos=s.phys.xpos[self.bodies], xquat=s.phys.xquat[self.bodies], rgba=s.rgba,
+                   rgba_own=jnp.any(s.rgba != ep.geom_rgba), q=s.obs.q, grip=s.obs.grip, joint_action=action,
+                   sub_tid=sub.tid, sub_slots=sub.slots, sub_yx=yx, flags=flags.astype(jnp.uint8))
+        if self.frames is not None:
+            r = self.frames
+            rec["front"] = r.render(s.phys.xpos, s.phys.xquat, s.rgba, "front")[0]
+            rec["wrist"] = r.render(s.phys.xpos, s.phys.xquat, s.rgba, "wrist")[0]
+        return rec
 
     def _chunk(self, ep, c: Carry):
         return jax.lax.scan(lambda cc, x: self._body(ep, cc, x), c, None, length=self.chunk)
@@ -106,9 +151,12 @@ class Runner:
         self._chunk_fn.lower(eps, c).compile()
         return dict(init_s=round(t1 - t0, 2), chunk_compile_s=round(time.time() - t1, 2))
 
-    def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False, fixed=None):
+    def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False, fixed=None,
+            on_chunk=None):
         """Run a batch of episodes (``eps`` batched Episode) to the end. Returns a dict of numpy
-        arrays: status, reason, steps, stage, demo_len, n_privileged (+ ``trace`` if record)."""
+        arrays: status, reason, steps, stage, demo_len, n_privileged (+ ``trace`` if record).
+        ``on_chunk(rec)`` (host) receives each chunk's record (device arrays, [B, chunk, ...]) while
+        the next chunk is already dispatched; it is then not kept in ``trace``."""
         if mode not in MODES:
             raise ValueError(f"mode: unknown mode {mode!r} (valid: {', '.join(MODES)})")
         task = self.env.task
@@ -118,15 +166,22 @@ class Runner:
         c = self._init_fn(eps, modes) if fixed is None else self._init_fixed_fn(eps, modes, fixed)
         traces = []
         done_steps = 0
+        step = self._chunk_fn(eps, c)
         while done_steps < total:
-            c, rec = self._chunk_fn(eps, c)
+            c, rec = step
             done_steps += self.chunk
-            if record:
+            if on_chunk is not None and done_steps < total:
+                step = self._chunk_fn(eps, c)      # dispatched: the device runs it while the host reads rec
+            if on_chunk is not None:
+                on_chunk(rec)
+            elif record:
                 traces.append(jax.device_get(rec))
             st = np.asarray(c.s.task.status)
             in_demo = np.asarray(c.s.task.in_demo)
             if not in_demo.any() and (st != base.RUNNING).all():
                 break
+            if on_chunk is None:
+                step = self._chunk_fn(eps, c)
         s = jax.device_get(c.s)
         status = np.asarray(s.task.status).copy()
         if max_steps is not None:
@@ -143,12 +198,12 @@ class Runner:
 _RUNNERS: Dict = {}
 
 
-def cached_runner(task: str, backend: str = "auto", chunk: int = 100) -> Runner:  # host
-    """One compiled Runner per (task, backend, chunk) in this process (tests share them)."""
-    key = (task, backend, chunk)
+def cached_runner(task: str, backend: str = "auto", chunk: int = 100, states: bool = False) -> Runner:  # host
+    """One compiled Runner per (task, backend, chunk, states) in this process (tests share them)."""
+    key = (task, backend, chunk, states)
     if key not in _RUNNERS:
         import envs
-        _RUNNERS[key] = Runner(envs.make(task, backend=backend), chunk=chunk)
+        _RUNNERS[key] = Runner(envs.make(task, backend=backend), chunk=chunk, states=states)
     return _RUNNERS[key]
 
 

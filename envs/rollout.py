@@ -16,9 +16,9 @@ what re-renders the frame the episode saw before the step and what the robot did
 ``rgba_own`` (they differ from the episode's own ``geom_rgba``), the joints ``q`` and aperture
 ``grip``, the joint action sent (``joint_action``), the subgoal being executed (``sub_tid``,
 ``sub_slots``, ``sub_yx``: the oracle's pixels, or for a demonstration step the live pixels of the
-objects it names) and ``flags`` (``FLAG_BITS``). ``frames=Renderer`` adds the ``front`` and ``wrist``
-pictures of the same state (what a policy would have been shown). ``run(..., on_chunk=f)`` hands
-each chunk's record to ``f`` instead of keeping it, while the next chunk runs on the device.
+objects it names) and ``flags`` (``FLAG_BITS``). ``live_poses=True`` adds every body's pose (``live_xpos``,
+``live_xquat``): what a policy's renderer is given (checks of the re-render). ``run(...,
+on_chunk=f)`` hands each chunk's record to ``f`` instead of keeping it, while the next chunk runs.
 
     res = run_episodes("VideoUnmask", indices=range(50), backend="cpu")
     res["status"], res["reason"], res["steps"], res["episodes_per_s"]
@@ -65,13 +65,13 @@ class Carry:
 class Runner:
     """Compiled episode runner of one ``Env`` (single-episode body, vmapped at ``chunk_fn``)."""
 
-    def __init__(self, env, executor=None, chunk: int = 100, states: bool = False, frames=None):
+    def __init__(self, env, executor=None, chunk: int = 100, states: bool = False, live_poses: bool = False):
         from policies.scripted import Executor
         self.env = env
         self.ex = executor if executor is not None else Executor(env)
         self.chunk = int(chunk)
-        self.states = bool(states) or frames is not None
-        self.frames = frames            # a Renderer: the record also holds front and wrist pictures
+        self.states = bool(states) or bool(live_poses)
+        self.live_poses = bool(live_poses)   # the record also holds every body's pose
         self.bodies = render_bodies(env.renderer)
         self._chunk_fn = jax.jit(jax.vmap(self._chunk))
         self._init_fn = jax.jit(jax.vmap(self.init))
@@ -127,10 +127,8 @@ class Runner:
         rec = dict(live=live, xpos=s.phys.xpos[self.bodies], xquat=s.phys.xquat[self.bodies], rgba=s.rgba,
                    rgba_own=jnp.any(s.rgba != ep.geom_rgba), q=s.obs.q, grip=s.obs.grip, joint_action=action,
                    sub_tid=sub.tid, sub_slots=sub.slots, sub_yx=yx, flags=flags.astype(jnp.uint8))
-        if self.frames is not None:
-            r = self.frames
-            rec["front"] = r.render(s.phys.xpos, s.phys.xquat, s.rgba, "front")[0]
-            rec["wrist"] = r.render(s.phys.xpos, s.phys.xquat, s.rgba, "wrist")[0]
+        if self.live_poses:
+            rec.update(live_xpos=s.phys.xpos, live_xquat=s.phys.xquat)
         return rec
 
     def _chunk(self, ep, c: Carry):

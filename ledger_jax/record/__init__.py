@@ -127,8 +127,8 @@ def record(settings: Settings, out: str, resume: bool = False, progress: bool = 
            on_log: Optional[Callable] = None, runner_for: Optional[Callable] = None) -> Dict[str, Any]:
     """# host: record ``settings`` into ``out``; returns a summary (per task kept / failed / reasons,
     frames, frames written per second). ``on_log(log)`` sees every finished episode's log;
-    ``runner_for(task)`` replaces the cached ``Runner(env, states=True)`` (e.g. one that also renders
-    the live frames, ``frames=Renderer``, to check the re-render against)."""
+    ``runner_for(task)`` replaces the cached ``Runner(env, states=True)`` (e.g. one with
+    ``live_poses=True``, whose logs keep every body's pose to check the re-render against)."""
     import envs
     from envs.rollout import cached_runner
     from ledger_jax.data.device import scene_render

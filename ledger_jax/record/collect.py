@@ -18,7 +18,7 @@ from envs.tasks import base
 from ledger_jax.data import schema
 
 _FIELDS = ("xpos", "xquat", "joint_action", "sub_tid", "sub_slots", "sub_yx", "flags", "in_demo", "rgba_own")
-_PICTURES = ("front", "wrist")   # kept when the Runner renders the live frames (frames=Renderer)
+_PICTURES = ("live_xpos", "live_xquat")   # kept when the Runner records every body's pose (live_poses)
 _Obs = namedtuple("_Obs", "q grip")
 
 
@@ -43,7 +43,7 @@ class EpisodeLog:
     reason: str
     steps: int                       # rollout control steps (the demonstration's not counted)
     arrays: Dict[str, np.ndarray]
-    frames: Dict[str, np.ndarray] = dataclasses.field(default_factory=dict)   # live pictures (Runner frames=)
+    live: Dict[str, np.ndarray] = dataclasses.field(default_factory=dict)   # Runner(live_poses=True): every pose
 
     @property
     def key(self):
@@ -127,5 +127,5 @@ def collect_batch(runner, eps, split: str, seeds, keep: int | None = None) -> tu
                                index=int(res["index"][b]), difficulty=int(res["difficulty"][b]),
                                instruction=task.instruction(one), status=base.STATUS_NAMES[st],
                                reason=task.reasons[int(res["reason"][b])], steps=int(res["steps"][b]),
-                               arrays=col.arrays(b, one.geom_rgba), frames=col.pictures(b)))
+                               arrays=col.arrays(b, one.geom_rgba), live=col.pictures(b)))
     return logs, col.steps

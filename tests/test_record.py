@@ -1,0 +1,224 @@
+"""``python -m ledger_jax.record`` and ``ledger_jax.data``: two VideoUnmask train episodes (a 64-frame
+demonstration each) recorded on the cpu backend at 32x32 in both formats, checked by independent
+readers (pyarrow, OpenCV), re-rendered on the device bit for bit against the frames the episodes
+showed (their live poses drawn as the pi0.5 runner draws them), read back through ``open_dataset``
+against NumPy references, resumed and refused."""
+import json
+import os
+import shutil
+
+import cv2
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+
+from envs import vocab
+from ledger_jax import config as C
+from ledger_jax.data import DatasetError, open_dataset, schema
+from ledger_jax.record import Settings, check_not_test, record
+from ledger_jax.record.__main__ import main
+
+TASK, RES, CHUNK = "VideoUnmask", 32, 50
+SETTINGS = Settings(tasks=(TASK,), split="train", episodes=2, seeds=(0,), res=RES, format="both", backend="cpu",
+                    batch=2, chunk=CHUNK)
+
+
+@pytest.fixture(scope="module")
+def runner_for():
+    import envs
+    from envs.render import Renderer
+    from envs.rollout import Runner
+    env = envs.make(TASK, backend="cpu")
+    runner = Runner(env, chunk=CHUNK, states=True, live_poses=True)    # logs keep every body's live pose
+    return lambda task: runner
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory, runner_for):
+    out = str(tmp_path_factory.mktemp("demos") / "ds")
+    logs = []
+    summary = record(SETTINGS, out, progress=False, on_log=logs.append, runner_for=runner_for)
+    return out, logs, summary
+
+
+@pytest.fixture(scope="module")
+def live(recorded):
+    """The frames the episodes showed: every body's live pose and colours through a jitted vmap of the
+    renderer, as the pi0.5 runner draws its policy's frames (harness_pi05, ``_before_chunk``)."""
+    import jax
+    from envs.render import Renderer
+    from envs.tasks import TASKS
+    r = Renderer(TASKS[TASK].scene, width=RES, height=RES)
+    fn = jax.jit(lambda p, q, c: {cam: jax.vmap(lambda a, b, g: r.render(a, b, g, cam)[0])(p, q, c)
+                                  for cam in ("front", "wrist")})
+    out = []
+    for lg in recorded[1]:
+        rgba = lg.arrays["rgba_palette"][lg.arrays["rgba_index"]]
+        out.append({k: np.asarray(v) for k, v in fn(lg.live["live_xpos"], lg.live["live_xquat"], rgba).items()})
+    return out
+
+
+def test_lerobot_layout_read_by_pyarrow_and_opencv(recorded, live):
+    out, logs, summary = recorded
+    assert summary["tasks"][TASK]["kept"] == 2 and [lg.status for lg in logs] == ["success"] * 2
+    info = json.load(open(os.path.join(out, "meta/info.json")))
+    assert info["codebase_version"] == "v2.1" and info["fps"] == 20 and info["total_episodes"] == 2
+    feats = info["features"]
+    for cam in ("front", "wrist"):
+        assert feats[f"observation.images.{cam}"]["dtype"] == "video"
+        assert feats[f"observation.images.{cam}"]["shape"] == [RES, RES, 3]
+    assert feats["observation.state"]["shape"] == [8] and feats["action"]["names"][-1] == "gripper"
+    tasks = {t["task_index"]: t["task"] for t in map(json.loads, open(os.path.join(out, "meta/tasks.jsonl")))}
+    eps = [json.loads(x) for x in open(os.path.join(out, "meta/episodes.jsonl"))]
+    stats = [json.loads(x) for x in open(os.path.join(out, "meta/episodes_stats.jsonl"))]
+    arrow = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_(), "string": pa.string()}
+    first = 0
+    for ep, st, lg, pics in zip(eps, stats, logs, live):
+        k, T = ep["episode_index"], ep["length"]
+        assert (ep["task"], ep["split"], ep["seed"], ep["index"]) == lg.key and T == lg.length
+        t = pq.read_table(os.path.join(out, info["data_path"].format(episode_chunk=0, episode_index=k)))
+        assert t.num_rows == T
+        for name, f in feats.items():
+            if f["dtype"] == "video":
+                continue
+            want = arrow[f["dtype"]] if f["shape"] == [1] else pa.list_(arrow[f["dtype"]], f["shape"][0])
+            assert t.schema.field(name).type == want, name
+        col = {n: t.column(n).to_pylist() for n in t.schema.names}
+        assert col["frame_index"] == list(range(T)) and col["index"] == list(range(first, first + T))
+        np.testing.assert_array_equal(np.float32(col["timestamp"]), np.arange(T, dtype=np.float32) / np.float32(20))
+        assert set(col["episode_index"]) == {k} and tasks[col["task_index"][0]] == ep["instruction"]
+        # the demonstration leads, and is flagged
+        assert ep["demo_length"] == 64 and col["is_demo"] == [True] * 64 + [False] * (T - 64)
+        assert col["prompt"][100] == f"Task: {ep['instruction']};\nCurrent Subgoal: {col['subgoal'][100]};\nAction: "
+        assert st["stats"]["action"]["count"] == [T] and len(st["stats"]["observation.images.front"]["mean"]) == 3
+        for cam in ("front", "wrist"):
+            path = os.path.join(out, info["video_path"].format(episode_chunk=0, video_key=f"observation.images.{cam}",
+                                                                episode_index=k))
+            cap = cv2.VideoCapture(path)
+            frames = []
+            while True:
+                ok, f = cap.read()
+                if not ok:
+                    break
+                frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+            assert len(frames) == T and frames[0].shape == (RES, RES, 3)
+            # lossy mp4v, but the right pictures in the right order: far closer to its own frame
+            shown = pics[cam].astype(int)
+            own = np.abs(np.stack(frames) - shown).mean()
+            assert own < 6.0 and own < np.abs(np.stack(frames)[::-1] - shown).mean()
+        first += T
+
+
+def test_states_rerender_bit_identical_to_live_frames(recorded, live):
+    import jax
+    import jax.numpy as jnp
+    out, logs, _ = recorded
+    ds = open_dataset(out)
+    assert ds.format == "states"
+    frames = ds.device_source()
+    render = jax.jit(frames.render)
+    for k, lg in enumerate(logs):
+        T = lg.length
+        pics = render(frames.tables, jnp.full((1,), k, jnp.int32), jnp.arange(T, dtype=jnp.int32)[None])
+        for cam in ("front", "wrist"):
+            shown = live[k][cam]
+            assert len(np.unique(shown.reshape(T, -1), axis=0)) > T // 4          # the scene moves
+            np.testing.assert_array_equal(np.asarray(pics[cam])[0], shown)
+    # the compact log: far smaller than the pictures it re-renders (at 256x256, two cameras)
+    per_frame = os.path.getsize(os.path.join(out, schema.states_path(0))) / logs[0].length
+    assert per_frame * 100 < 2 * 256 * 256 * 3
+
+
+def test_open_dataset_fields_match_numpy_references(recorded, live):
+    out, logs, _ = recorded
+    st, lr = open_dataset(out), open_dataset(out, format="lerobot")
+    n_roll = [lg.length - lg.demo_length for lg in logs]
+    samples = st.samples()
+    assert len(samples) == sum(n_roll) and samples[0].tolist() == [0, 64]
+    np.testing.assert_array_equal(samples, lr.samples())
+    pick = samples[[0, 1, n_roll[0] - 3, n_roll[0] - 1, len(samples) - 1]]
+    fs, fl = st.host_fields(pick), lr.host_fields(pick)
+    for key in fs:
+        assert (np.array_equal(fs[key], fl[key]) if isinstance(fs[key], np.ndarray) else fs[key] == fl[key]), key
+    for i, (e, t) in enumerate(pick):
+        act = logs[e].arrays["action"]
+        ref = np.stack([act[min(t + j, len(act) - 1)] for j in range(20)])
+        np.testing.assert_array_equal(fs["actions"][i], ref)
+        assert fs["action_is_pad"][i].tolist() == [t + j >= len(act) for j in range(20)]
+        np.testing.assert_array_equal(fs["memory_index"][i], np.linspace(0, t, 32).astype(int))
+        np.testing.assert_array_equal(fs["state"][i], logs[e].arrays["state"][t])
+        parsed = vocab.parse(fs["subgoal"][i], filled=True)
+        assert all(0 <= c < 256 for yx in parsed.coords for c in yx)
+        assert fs["instruction"][i] == logs[e].instruction and fs["suite"][i] == "Permanence"
+    # robot state: the gripper aperture mapped to [-1, 1]; actions: RoboMME's joint action, gripper -1 / 1
+    state = np.concatenate([lg.arrays["state"] for lg in logs])
+    action = np.concatenate([lg.arrays["action"] for lg in logs])
+    assert state[:, 7].min() >= -1 and state[:, 7].max() <= 1 and state[0, 7] > 0.9
+    assert set(np.unique(action[:, 7])) <= {-1.0, 1.0}
+    stats = st.norm_stats()
+    np.testing.assert_allclose(stats["state"]["mean"], state.astype(np.float64).mean(0), rtol=1e-12)
+    np.testing.assert_allclose(stats["actions"]["q99"], np.quantile(action.astype(np.float64), 0.99, axis=0))
+    assert lr.norm_stats() == stats and os.path.exists(os.path.join(out, "meta/norm_stats.json"))
+    pics = st.images(pick[:2], fs["memory_index"][:2])
+    np.testing.assert_array_equal(pics["front"][1], live[0]["front"][pick[1, 1]])
+    np.testing.assert_array_equal(pics["memory"][1], live[0]["front"][fs["memory_index"][1]])
+
+
+def test_bad_input_is_refused(recorded, tmp_path, capsys):
+    out, _, _ = recorded
+    base = ["--tasks", TASK, "--episodes", "2", "--seeds", "0", "--backend", "cpu", "--no-progress"]
+    assert main(base + ["--split", "test", "--out", str(tmp_path / "a")]) == 2
+    assert "test split is never recorded" in capsys.readouterr().err
+    assert main(["--tasks", "VideoUnmsk", "--out", str(tmp_path / "b")]) == 2
+    assert "did you mean 'VideoUnmask'" in capsys.readouterr().err
+    assert main(base + ["--split", "tran", "--out", str(tmp_path / "c")]) == 2
+    assert "'train'" in capsys.readouterr().err
+    assert main(base + ["--out", out]) == 2
+    assert "pass --resume" in capsys.readouterr().err
+    assert main(base + ["--out", out, "--resume", "--seeds", "1"]) == 2
+    assert "field 'seeds'" in capsys.readouterr().err
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "x.txt").write_text("x")
+    assert main(base + ["--out", str(tmp_path / "foreign")]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "a") and not os.path.exists(tmp_path / "c")
+    # the key check fails when asked for test episodes themselves
+    with pytest.raises(AssertionError, match="key of a test episode"):
+        check_not_test([TASK], "test", [0], [3])
+    check_not_test([TASK], "train", [0, 7, 42], range(100))
+    with pytest.raises(C.ConfigError, match="field 'episodes'"):
+        record(Settings(tasks=(TASK,), split="val", episodes=51, seeds=(0,)), str(tmp_path / "d"))
+
+
+def test_interrupted_commit_is_rolled_back_and_resumed(recorded, runner_for, tmp_path):
+    out, logs, _ = recorded
+    ds = str(tmp_path / "ds")
+    shutil.copytree(out, ds)
+    # a crash inside episode 1's commit: its files and meta lines written, info.json not yet
+    info = json.load(open(os.path.join(ds, "meta/info.json")))
+    info.update(total_episodes=1, total_frames=logs[0].length, total_tasks=1)
+    json.dump(info, open(os.path.join(ds, "meta/info.json"), "w"))
+    files = [schema.data_path(1), schema.states_path(1)] + [schema.video_path(1, c) for c in schema.CAMERAS]
+    json.dump({"episode_index": 1, "files": files, "tasks_before": 1}, open(os.path.join(ds, "meta/commit.json"), "w"))
+    att = [x for x in open(os.path.join(ds, "meta/attempts.jsonl")) if json.loads(x)["index"] != 1]
+    open(os.path.join(ds, "meta/attempts.jsonl"), "w").writelines(att)
+    # readers see the committed episode only
+    assert len(open_dataset(ds).episodes) == 1 and len(open_dataset(ds, format="lerobot").samples()) == logs[0].length - 64
+    with pytest.raises(C.ConfigError, match="pass --resume"):
+        record(SETTINGS, ds, progress=False)
+    summary = record(SETTINGS, ds, resume=True, progress=False, runner_for=runner_for)
+    assert summary["tasks"][TASK]["attempted"] == 1 and summary["episodes"] == 2
+    assert not os.path.exists(os.path.join(ds, "meta/commit.json"))
+    again = open_dataset(ds)
+    arrs = again.arrays(1)
+    for name, a in logs[1].arrays.items():
+        np.testing.assert_array_equal(arrs[name], a, err_msg=name)      # the same episode, bit for bit
+    assert [e["index"] for e in again.episodes] == [0, 1]
+    assert len(open(os.path.join(ds, "meta/tasks.jsonl")).readlines()) == 2
+    # nothing left to do: a second resume runs no episode
+    assert record(SETTINGS, ds, resume=True, progress=False, runner_for=runner_for)["tasks"][TASK]["attempted"] == 0
+    # a corrupt states file is named
+    open(os.path.join(ds, schema.states_path(0)), "wb").write(b"not a zip")
+    with pytest.raises(DatasetError, match="episode_000000.npz"):
+        open_dataset(ds).arrays(0)

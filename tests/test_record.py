@@ -7,7 +7,6 @@ import json
 import os
 import shutil
 
-import cv2
 import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -16,6 +15,7 @@ import pytest
 from envs import vocab
 from ledger_jax import config as C
 from ledger_jax.data import DatasetError, open_dataset, schema
+from ledger_jax.data.lerobot import read_video
 from ledger_jax.record import Settings, check_not_test, record
 from ledger_jax.record.__main__ import main
 
@@ -95,13 +95,7 @@ def test_lerobot_layout_read_by_pyarrow_and_opencv(recorded, live):
         for cam in ("front", "wrist"):
             path = os.path.join(out, info["video_path"].format(episode_chunk=0, video_key=f"observation.images.{cam}",
                                                                 episode_index=k))
-            cap = cv2.VideoCapture(path)
-            frames = []
-            while True:
-                ok, f = cap.read()
-                if not ok:
-                    break
-                frames.append(cv2.cvtColor(f, cv2.COLOR_BGR2RGB))
+            frames = read_video(path)            # every frame decoded by OpenCV
             assert len(frames) == T and frames[0].shape == (RES, RES, 3)
             # lossy mp4v, but the right pictures in the right order: far closer to its own frame
             shown = pics[cam].astype(int)

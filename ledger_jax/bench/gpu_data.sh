@@ -11,9 +11,9 @@ OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
 DS=/tmp/ds_videounmask
 rm -rf "$DS"
-run record_states_pickx 170 python3 -m ledger_jax.bench record --task PickXtimes --backend mjx --batch 2048 --format states --json
-run record_states_vunmask 170 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 1024 --format states --out "$DS" --json
-run data_rerender 100 python3 -m ledger_jax.bench data --dataset "$DS" --batch 64 --memory 32 --json
+run record_states_pickx 200 python3 -m ledger_jax.bench record --task PickXtimes --backend mjx --batch 2048 --format states --json
+run record_states_vunmask 150 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 1024 --format states --out "$DS" --json
+run data_rerender 80 python3 -m ledger_jax.bench data --dataset "$DS" --batch 64 --memory 32 --json
 run record_lerobot_vunmask 110 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 32 --format lerobot --seed 5 --mp4 --json
 python3 - "$OUT/summary.txt" <<'PY' | tee "$OUT/table.md"
 import json, sys
@@ -23,6 +23,7 @@ print("|---|---|---:|---:|---:|---:|---|")
 for r in rows:
     if "format" in r:
         b = ", ".join(f"{k.split('_')[0]} {v}" for k, v in r.items() if k.endswith("bytes_per_frame"))
+        b += f"; mp4v alone {r['mp4_frames_per_s']} frames/s" if "mp4_frames_per_s" in r else ""
         print(f"| record {r['task']} {r['format']} {r['res']}px | {r['device']} | {r['batch']} | {r['frames']} | "
               f"{r['wall_s']} | {r['frames_per_s']} | {b} |")
     else:

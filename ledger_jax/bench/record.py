@@ -55,8 +55,9 @@ def main(argv=None) -> int:
     from ledger_jax.data.device import scene_render
     from ledger_jax.record import Settings, record
     enable_compilation_cache()
-    n = min(args.batch, SPLITS["train"])
-    seeds = tuple(range(args.seed, args.seed + -(-args.batch // n)))
+    # exactly one batch: n indices per seed, n the largest divisor of the batch within the train split
+    n = max(d for d in range(1, min(args.batch, SPLITS["train"]) + 1) if args.batch % d == 0)
+    seeds = tuple(range(args.seed, args.seed + args.batch // n))
     settings = Settings(tasks=(args.task,), split="train", episodes=n, seeds=seeds, res=args.res, format=args.format,
                         backend=args.backend, batch=args.batch, chunk=args.chunk)
     t0 = time.time()

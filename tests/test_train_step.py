@@ -34,7 +34,8 @@ def golden_loss(golden):
     cams = C.IMAGE_KEYS
     obs = M.Observation(tuple(jnp.asarray(golden[f"inputs/image/{c}"]) for c in cams),
                         tuple(jnp.asarray(golden[f"inputs/image_mask/{c}"]) for c in cams),
-                        jnp.asarray(golden["inputs/tokenized_prompt"]), jnp.asarray(golden["inputs/tokenized_prompt_mask"]))
+                        jnp.asarray(golden["inputs/tokenized_prompt"]),
+                        jnp.asarray(golden["inputs/tokenized_prompt_mask"]))
     rng = np.random.default_rng(0)
     memory = jnp.asarray(rng.integers(0, 256, (2, cfg.modulator.num_frames, 32, 32, 3), dtype=np.uint8))
     pad = jnp.asarray(np.arange(cfg.action_horizon)[None] >= np.array([[10], [6]]))
@@ -199,14 +200,16 @@ def test_lora_paths_freeze_filter_and_merge():
     assert specs["PaliGemma/llm/layers/attn/q_einsum/lora_a"][0] == (2, 4, 32, 16)
     assert specs["PaliGemma/llm/layers/attn/attn_vec_einsum_1/lora_b"][0] == (2, 4, 32, 32)
     assert specs["PaliGemma/llm/layers/mlp_1/gating_einsum_lora_b"][0] == (2, 2, 32, 64)
-    assert LO.is_frozen("PaliGemma/llm/layers/mlp/linear") and not LO.is_frozen("PaliGemma/llm/layers/mlp/linear_lora_a")
+    assert LO.is_frozen("PaliGemma/llm/layers/mlp/linear")
+    assert not LO.is_frozen("PaliGemma/llm/layers/mlp/linear_lora_a")
     assert not LO.is_frozen("PaliGemma/img/head/kernel") and not LO.is_frozen("memory_modulator/in_proj/kernel")
     params = init_params_numpy(cfg, 0)
     lo = {k: 10 * v for k, v in LO.init_lora(cfg, 1).items()}
     flat = {**flatten(params), **{k: jnp.asarray(v) for k, v in lo.items()}}
     merged = flatten(LO.merge(unflatten(flat)))
     # openpi's attn_vec equations contract b over the heads: delta[l,n,h,d] = sum_r a[l,n,h,r] * sum_m b[l,m,r,d]
-    a, b = lo["PaliGemma/llm/layers/attn/attn_vec_einsum/lora_a"], lo["PaliGemma/llm/layers/attn/attn_vec_einsum/lora_b"]
+    node = "PaliGemma/llm/layers/attn/attn_vec_einsum"
+    a, b = lo[node + "/lora_a"], lo[node + "/lora_b"]
     want = flat["PaliGemma/llm/layers/attn/attn_vec_einsum/w"] + np.einsum("lnhr,lrd->lnhd", a, b.sum(1))
     np.testing.assert_allclose(np.asarray(merged["PaliGemma/llm/layers/attn/attn_vec_einsum/w"]), want, rtol=1e-5,
                                atol=1e-6)

@@ -24,7 +24,8 @@ def test_vocabulary_and_ids(sp):
 
 def test_every_prompt_piece_is_known(sp):
     """Instructions, every template with every slot value, coordinates: no byte fallback, no <unk>."""
-    lines = TOK.read_instructions() + [vocab.fill_coords(s, [(255, 0)] * s.count("<>")) for s in TOK.subgoal_sentences()]
+    lines = TOK.read_instructions()
+    lines += [vocab.fill_coords(s, [(255, 0)] * s.count("<>")) for s in TOK.subgoal_sentences()]
     for text in lines:
         ids = sp.encode(text)
         assert not any(sp.is_byte(i) or i == sp.unk_id() for i in ids), text

@@ -89,7 +89,8 @@ def main(argv=None) -> int:
          f"fsdp {tcfg.fsdp}")
     t = time.perf_counter()
     peak = MET.matmul_rate()
-    _log(f"[train] matmul {peak['n']}^3 {peak['dtype']}: {peak['tflops']:.1f} TFLOP/s ({time.perf_counter() - t:.1f} s)")
+    _log(f"[train] matmul {peak['n']}^3 {peak['dtype']}: {peak['tflops']:.1f} TFLOP/s "
+         f"({time.perf_counter() - t:.1f} s)")
 
     batch = SH.global_batch(jax.device_get(synthetic_batch(cfg, tcfg.batch, args.res, jax.random.key(1))), mesh,
                             tcfg.batch)

@@ -53,8 +53,10 @@ def local_rows(global_batch: int):  # host
     """This process's rows ``[lo, hi)`` of a global batch (equal shares, process order)."""
     n, i = jax.process_count(), jax.process_index()
     if global_batch % (n * jax.local_device_count()):
-        raise ValueError(f"field 'batch': {global_batch} must divide by the {n * jax.local_device_count()} devices "
-                         f"({n} processes x {jax.local_device_count()} local devices)")
+        from ledger_jax.train.config import TrainConfigError
+        k = jax.local_device_count()
+        raise TrainConfigError(f"field 'batch': {global_batch} must divide by the {n * k} devices "
+                               f"({n} processes x {k} local devices)")
     share = global_batch // n
     return i * share, (i + 1) * share
 

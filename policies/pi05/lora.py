@@ -57,7 +57,8 @@ def lora_specs(cfg: Pi05Config, llm_rank: int = LLM_RANK, expert_rank: int = EXP
 def init_lora(cfg: Pi05Config, seed: int = 0, **ranks) -> Dict[str, np.ndarray]:
     """Flat ``{path: float32 array}`` drawn normal(0, 0.01) on the host (openpi's LoRA init)."""
     rng = np.random.default_rng(seed)
-    return {p: (INIT_STD * rng.standard_normal(s)).astype(np.float32) for p, (s, _, _) in lora_specs(cfg, **ranks).items()}
+    specs = lora_specs(cfg, **ranks)
+    return {p: (INIT_STD * rng.standard_normal(s)).astype(np.float32) for p, (s, _, _) in specs.items()}
 
 
 def is_lora(path: str) -> bool:

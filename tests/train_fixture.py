@@ -32,9 +32,9 @@ class DeviceFrames:
         self.tables = {"front": jnp.asarray(front), "wrist": jnp.asarray(wrist)}
 
     @staticmethod
-    def render(tables, episode, frame):
+    def render(tables, episode, frame, cameras=("front", "wrist")):
         e = episode[:, None]
-        return {"front": tables["front"][e, frame], "wrist": tables["wrist"][e, frame]}
+        return {cam: tables[cam][e, frame] for cam in cameras}
 
 
 class FixtureDataset:

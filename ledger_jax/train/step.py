@@ -12,8 +12,8 @@ that lie inside the episode (``action_is_pad`` masks the repeated last action), 
 noise and time draws: noise ~ N(0, 1), time ~ Beta(1.5, 1) * 0.999 + 0.001.
 
 Images come either as uint8 arrays in the batch (``front``, ``wrist``, ``memory``) or are
-rendered inside the step (``DeviceFrames.render(tables, episode, frames)``; frames[:, 0] = t,
-frames[:, 1:] = the memory indices). One ``jit`` per (config, image path) with the state donated.
+rendered inside the step (``DeviceFrames.render(tables, episode, frames, cameras)``: the front
+camera at frames[:, 0] = t and the memory indices frames[:, 1:], the wrist camera at t only). One ``jit`` per (config, image path) with the state donated.
 The per-step key is ``fold_in(key(seed), step)``: a resumed run draws what the uninterrupted
 run drew.
 """
@@ -60,8 +60,9 @@ def images_of(batch: Batch, render: Optional[Callable], tables):
     """(front, wrist, memory) uint8 of a batch, rendered on device when it carries indices."""
     if batch.front is not None:
         return batch.front, batch.wrist, batch.memory
-    out = render(tables, batch.episode, batch.frames)
-    return out["front"][:, 0], out["wrist"][:, 0], out["front"][:, 1:]
+    front = render(tables, batch.episode, batch.frames, cameras=("front",))["front"]             # t + memory
+    wrist = render(tables, batch.episode, batch.frames[:, :1], cameras=("wrist",))["wrist"][:, 0]  # t only
+    return front[:, 0], wrist, front[:, 1:]
 
 
 def memory_inputs(params, memory_u8, cfg: Pi05Config, dt, memory_grad: bool):

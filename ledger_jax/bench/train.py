@@ -34,7 +34,7 @@ def synthetic_batch(cfg, B: int, res: int, key):
     n, T = cfg.modulator.num_frames, cfg.max_token_len
 
     def u8(k, shape):
-        return jax.random.randint(k, shape, 0, 256, jnp.int32).astype(jnp.uint8)
+        return jax.random.bits(k, shape, jnp.uint8)
 
     return Batch(tokens=jax.random.randint(ks[0], (B, T), 1, cfg.vocab_size, jnp.int32),
                  token_mask=jnp.broadcast_to(jnp.arange(T) < int(0.75 * T), (B, T)),

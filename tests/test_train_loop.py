@@ -214,3 +214,5 @@ def test_cli_errors_name_the_field(tmp_path, capsys):
     assert "field 'images'" in capsys.readouterr().err
     assert main(["--out", str(tmp_path / "r"), "--resume", "--data", str(tmp_path)]) == 2
     assert "holds no training run" in capsys.readouterr().err
+    assert main(["--config", "tiny", "--data", str(tmp_path / "nodata"), "--out", str(tmp_path / "r")]) == 2
+    assert "no such dataset folder" in capsys.readouterr().err

@@ -105,6 +105,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:  # host
             FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:   # a second Ctrl-C: stopped without a new checkpoint
+        print(f"interrupted; the latest checkpoint in {args.out}/checkpoints is kept", file=sys.stderr)
+        return 130
     if res.status == "nan":
         print(f"error: {res.message}", file=sys.stderr)
         return 3

@@ -37,10 +37,13 @@ class DatasetMismatch(ValueError):
 def open_dataset(path: str):  # host
     """``ledger_jax.data.open_dataset`` (the dataset package reads both formats)."""
     try:
-        from ledger_jax.data import open_dataset as _open
+        from ledger_jax.data import DatasetError, open_dataset as _open
     except ImportError as e:
         raise DatasetMismatch(f"--data {path}: the dataset reader ledger_jax.data is not available ({e})") from None
-    return _open(path)
+    try:
+        return _open(path)
+    except DatasetError as e:
+        raise DatasetMismatch(f"--data: {e}") from None
 
 
 def _check(name: str, got, want, where: str) -> None:

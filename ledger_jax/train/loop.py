@@ -160,7 +160,8 @@ def _structure(batch: ST.Batch):
 
 
 class _Stop:
-    """SIGINT / SIGTERM set a flag the loop reads at each step boundary (main thread only)."""
+    """SIGINT / SIGTERM set a flag the loop reads at each step boundary (main thread only); a second
+    SIGINT interrupts at once."""
 
     def __init__(self):
         self.requested = None
@@ -173,11 +174,60 @@ class _Stop:
         return self
 
     def _handle(self, signum, frame):
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt  # a second Ctrl-C: stop now, without waiting for the step
         self.requested = signal.Signals(signum).name
 
     def __exit__(self, *exc):
         for sig, old in self._old.items():
             signal.signal(sig, old)
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything the loop needs that does not change while it runs (host)."""
+    tcfg: TC.TrainConfig
+    cfg: Pi05Config
+    out: str
+    feeder: D.Feeder
+    source: Any                      # DeviceFrames or None (host images)
+    files: Dict[str, bytes]          # the checkpoint's assets
+    mesh: Any
+    flops_per_sample: int
+    main: bool
+
+
+def prepare(tcfg: TC.TrainConfig, out: str, *, data: Optional[str], dataset, resume: bool,
+            overrides: Dict[str, Any]) -> Setup:
+    """The run's folder, dataset (checked), norm stats, tokenizer and assets; nothing compiled yet."""
+    tcfg = prepare_out(out, tcfg, resume, overrides)
+    cfg = tcfg.model_config()
+    main = jax.process_index() == 0
+    run_assets = os.path.join(out, "assets")
+    ds = dataset if dataset is not None else D.open_dataset(data)
+    source = ds.device_source() if tcfg.images in ("auto", "device") else None
+    if tcfg.images == "device" and source is None:
+        raise TrainError("field 'images': 'device' needs a dataset with device_source() (the states format)")
+    D.check_dataset(ds, tcfg, cfg, host_images=source is None)
+    norm_path = os.path.join(run_assets, tcfg.asset_id, "norm_stats.json")
+    norm_stats = json.load(open(norm_path))["norm_stats"] if resume else D.norm_stats_of(ds)
+    tok = tokenizer_for(tcfg, cfg, run_assets, resume)
+    tok_path = tokenizer_path(tcfg, run_assets, resume)
+    if main and not resume:
+        os.makedirs(os.path.dirname(norm_path), exist_ok=True)
+        with open(norm_path, "w") as f:
+            json.dump({"norm_stats": norm_stats}, f, indent=2)
+        with open(os.path.join(run_assets, "tokenizer.model"), "wb") as f:
+            f.write(open(tok_path, "rb").read())
+        with open(os.path.join(out, CONFIG_FILE), "w") as f:
+            json.dump(tcfg.to_dict(), f, indent=2)
+    feeder = D.Feeder(ds, tcfg, cfg, tok, NormStats(norm_stats), device_images=source is not None,
+                      rows=SH.local_rows(tcfg.batch))
+    flops = train_step_flops(cfg, text_len=cfg.max_token_len, memory_grad=tcfg.memory_grad, lora=tcfg.lora,
+                             size_in=int(getattr(ds, "res", 256)))["total"]
+    return Setup(tcfg, cfg, out, feeder, source,
+                 CK.assets(norm_stats, tcfg.asset_id, tok_path, cfg.to_dict(), tcfg.to_dict()),
+                 SH.make_mesh(), flops, main)
 
 
 def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset=None, resume: bool = False,
@@ -186,68 +236,36 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
     """Train ``tcfg`` into ``out`` (see the module docstring). ``dataset`` (an object with the
     ``ledger_jax.data`` interface) or ``data`` (its path) gives the samples; ``on_step(step)`` is
     called after each dispatched step (tests use it to raise a signal)."""
-    tcfg = prepare_out(out, tcfg, resume, overrides or {})
-    cfg = tcfg.model_config()
-    main = jax.process_index() == 0
-    os.makedirs(out, exist_ok=True)
-    run_assets = os.path.join(out, "assets")
-    ds = dataset if dataset is not None else D.open_dataset(data)
-    source = ds.device_source() if tcfg.images in ("auto", "device") else None
-    if tcfg.images == "device" and source is None:
-        raise TrainError("field 'images': 'device' needs a dataset with device_source() (the states format)")
-    D.check_dataset(ds, tcfg, cfg, host_images=source is None)
-    norm_path = os.path.join(run_assets, tcfg.asset_id, "norm_stats.json")
-    if resume:
-        norm_stats = json.load(open(norm_path))["norm_stats"]
-    else:
-        norm_stats = D.norm_stats_of(ds)
-    tok = tokenizer_for(tcfg, cfg, run_assets, resume)
-    if main and not resume:
-        os.makedirs(os.path.dirname(norm_path), exist_ok=True)
-        with open(norm_path, "w") as f:
-            json.dump({"norm_stats": norm_stats}, f, indent=2)
-        with open(os.path.join(run_assets, "tokenizer.model"), "wb") as f:
-            f.write(open(tokenizer_path(tcfg, run_assets, resume), "rb").read())
-        with open(os.path.join(out, CONFIG_FILE), "w") as f:
-            json.dump(tcfg.to_dict(), f, indent=2)
-    files = CK.assets(norm_stats, tcfg.asset_id, tokenizer_path(tcfg, run_assets, resume), cfg.to_dict(),
-                      tcfg.to_dict())
-
-    mesh = SH.make_mesh()
-    feeder = D.Feeder(ds, tcfg, cfg, tok, NormStats(norm_stats), device_images=source is not None,
-                      rows=SH.local_rows(tcfg.batch))
+    su = prepare(tcfg, out, data=data, dataset=dataset, resume=resume, overrides=overrides or {})
+    tcfg = su.tcfg
     mngr = CK.manager(out, tcfg.keep)
     restored = mngr.latest_step() if resume else None
     start = restored or 0
     if start >= tcfg.steps:
         mngr.close()
         return RunResult("done", start, _step_dir(out, start), out, f"already at step {start} >= steps {tcfg.steps}")
-
-    pre = D.Prefetcher(feeder.batch, start, tcfg.steps, tcfg.prefetch)
-    first = pre.get(start)
-    abstract, state_sh, j_init, j_step = compiled(step_key(tcfg), cfg, source.render if source else None, mesh,
-                                                  fsdp_min_bytes, _structure(first[0]))
-    if restored:
-        state = CK.restore(mngr, start, CK.abstract_of(abstract, state_sh))
-    else:
-        state = j_init(*initial_params(tcfg, cfg))
-    tables = jax.device_put(source.tables, SH.replicated(mesh)) if source else None
-
-    per_sample = train_step_flops(cfg, text_len=cfg.max_token_len, memory_grad=tcfg.memory_grad,
-                                  lora=tcfg.lora, size_in=int(getattr(ds, "res", 256)))["total"]
-    peak = MET.matmul_rate()
-    log = MET.MetricsLog(os.path.join(out, "metrics.jsonl"), start) if main else None
-    bar = _progress(tcfg, start) if main else None
-    pending: List[tuple] = []
-    t0 = time.perf_counter()
-    win = {"t": t0, "wait": 0.0, "skip": 1}
-    last_ckpt = _step_dir(out, start) if restored else None
-    status, message, step = "done", "", start
+    pre = D.Prefetcher(su.feeder.batch, start, tcfg.steps, tcfg.prefetch)
+    log = bar = None
+    status, message, step, last_ckpt = "done", "", start, (_step_dir(out, start) if restored else None)
     try:
+        first = pre.get(start)
+        abstract, state_sh, j_init, j_step = compiled(step_key(tcfg), su.cfg, su.source.render if su.source else None,
+                                                      su.mesh, fsdp_min_bytes, _structure(first[0]))
+        if restored:
+            state = CK.restore(mngr, start, CK.abstract_of(abstract, state_sh))
+        else:
+            state = j_init(*initial_params(tcfg, su.cfg))
+        tables = jax.device_put(su.source.tables, SH.replicated(su.mesh)) if su.source else None
+        peak = MET.matmul_rate()
+        if su.main:
+            log, bar = MET.MetricsLog(os.path.join(out, "metrics.jsonl"), start), _progress(tcfg, start)
+        pending: List[tuple] = []
+        t0 = time.perf_counter()
+        win = {"t": t0, "wait": 0.0, "skip": 1}
         with _Stop() as stop:
             for s in range(start, tcfg.steps):
                 b, info = first if s == start else pre.get(s)
-                state, m = j_step(state, SH.global_batch(b, mesh, tcfg.batch), tables)
+                state, m = j_step(state, SH.global_batch(b, su.mesh, tcfg.batch), tables)
                 step = s + 1
                 pending.append((step, m, info))
                 if s == start:  # the first step compiles: rates are measured from its end
@@ -258,15 +276,15 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
                 is_eval = bool(tcfg.eval_every) and step % tcfg.eval_every == 0
                 is_save = step % tcfg.save_every == 0 or is_eval or step == tcfg.steps or bool(stop.requested)
                 if step % tcfg.log_every == 0 or is_save:
-                    rec = _drain(pending, out, last_ckpt, tcfg, win, pre, per_sample, peak, mesh, t0)
+                    rec = _drain(pending, out, last_ckpt, tcfg, win, pre, su.flops_per_sample, peak, su.mesh, t0)
                     if is_save:
-                        CK.save(mngr, step, state, ST.acting_params(state), files)
+                        CK.save(mngr, step, state, ST.acting_params(state), su.files)
                         last_ckpt = _step_dir(out, step)
-                    if is_eval and main:
+                    if is_eval and su.main:
                         rec.update(EV.evaluate(tcfg, out, step, last_ckpt, eval_runner))
                     if is_save:   # saving and evaluating are not training time
                         win.update(t=time.perf_counter(), wait=pre.wait_s)
-                    if main:
+                    if log is not None:
                         log.write(rec)
                         _bar(bar, rec, step)
                 if stop.requested:

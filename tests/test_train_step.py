@@ -240,3 +240,18 @@ def test_config_registry_errors():
     assert C.Pi05Config.from_dict(cfg.to_dict()) == cfg
     with pytest.raises(ValueError, match="config.llm: unknown field 'widht'"):
         C.Pi05Config.from_dict({**cfg.to_dict(), "llm": {**cfg.to_dict()["llm"], "widht": 3}})
+
+
+def test_openpi_lora_checkpoint_loads_with_the_adapters_folded_in(tmp_path):
+    from policies.pi05 import load_params, save_params
+    cfg = C.get_config("micro")
+    params = init_params_numpy(cfg, 0)
+    lo = {k: jnp.asarray(10 * v) for k, v in LO.init_lora(cfg, 1).items()}
+    tree = unflatten({**flatten(params), **lo})
+    save_params(tmp_path / "p", tree, nnx_value=True)
+    got, want = flatten(load_params(tmp_path / "p", cfg)), flatten(LO.merge(tree))
+    assert sorted(got) == sorted(want) and not any(LO.is_lora(k) for k in got)
+    for k in want:
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(want[k]), rtol=1e-6, err_msg=k)
+    k = "PaliGemma/llm/layers/mlp/linear"
+    assert np.abs(np.asarray(got[k]) - np.asarray(flatten(params)[k])).max() > 1e-3

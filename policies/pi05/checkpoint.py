@@ -2,7 +2,9 @@
 
 An openpi params directory is an orbax PyTree checkpoint (OCDBT) holding ``{"params": tree}``;
 checkpoints written by openpi training end every path with ``/value`` (nnx state), which is
-stripped, as ``openpi.models.model.restore_params`` does. The tree and every shape are checked
+stripped, as ``openpi.models.model.restore_params`` does. A LoRA fine-tune's adapters
+(``lora_a`` / ``lora_b``, ``*_lora_a`` / ``*_lora_b``) are folded into their weights on load
+(``policies.pi05.lora.merge``). The tree and every shape are checked
 against the port's expected tree from metadata alone, before any array is read; the first
 mismatching path (sorted) is named in the error.
 """
@@ -75,7 +77,8 @@ def load_params(path: str | os.PathLike, cfg: Pi05Config, *, dtype=None, modulat
     flat_md = _strip_value(flatten(md["params"]))
     has_mod = any(k.startswith(MODULATOR_KEY + "/") for k in flat_md)
     want = {k: s for k, (s, _, _) in param_specs(cfg, modulator=modulator and has_mod).items()}
-    got = {k: tuple(getattr(v, "shape", ())) for k, v in flat_md.items()}
+    lora = _lora_paths(flat_md, path)
+    got = {k: tuple(getattr(v, "shape", ())) for k, v in flat_md.items() if k not in lora}
     if has_mod and not modulator:
         got = {k: v for k, v in got.items() if not k.startswith(MODULATOR_KEY + "/")}
     check_tree(got, want, path)
@@ -87,7 +90,11 @@ def load_params(path: str | os.PathLike, cfg: Pi05Config, *, dtype=None, modulat
             restored = ckptr.restore(path, ocp.args.PyTreeRestore(item=item, restore_args=restore_args))["params"]
     except Exception as e:
         raise CheckpointError(f"{path}: array data could not be read ({type(e).__name__}: {e})") from e
-    flat = {k: v for k, v in _strip_value(flatten(restored)).items() if k in want}
+    flat = {k: v for k, v in _strip_value(flatten(restored)).items() if k in want or k in lora}
+    if lora:  # an openpi LoRA fine-tune: fold the adapters into the weights they adapt
+        from policies.pi05.lora import merge
+        flat = flatten(merge(unflatten({k: np.asarray(v, np.float32) if k in lora else v for k, v in flat.items()})))
+        flat = {k: np.asarray(v) for k, v in flat.items()}
     # cast on the host (numpy / ml_dtypes), then one transfer per leaf: no per-shape XLA converts
     out = {k: jnp.asarray(np.asarray(v) if dtype is None else np.asarray(v).astype(dtype)) for k, v in flat.items()}
     tree = unflatten(out)
@@ -96,6 +103,17 @@ def load_params(path: str | os.PathLike, cfg: Pi05Config, *, dtype=None, modulat
         fresh = init_params_numpy(cfg, seed, dtype=dt, modulator=True)
         tree[MODULATOR_KEY] = fresh[MODULATOR_KEY]
     return tree
+
+
+def _lora_paths(flat_md: Dict[str, object], where: str) -> set:
+    """The LoRA leaves of a checkpoint (openpi's ``gemma_*_lora`` variants), each beside its base weight."""
+    from policies.pi05.lora import is_lora
+    out = {k for k in flat_md if is_lora(k)}
+    for k in out:
+        base = k.rsplit("/", 1)[0] + "/w" if k.endswith(("/lora_a", "/lora_b")) else k.rsplit("_lora_", 1)[0]
+        if base not in flat_md:
+            raise CheckpointError(f"{where}: LoRA parameter {k!r} has no base weight {base!r}")
+    return out
 
 
 def save_params(path: str | os.PathLike, params: dict, *, nnx_value: bool = False) -> None:

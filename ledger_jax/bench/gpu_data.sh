@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Dataset throughput on one GPU (run from the repo root on the device machine, one call, < 9.5 min):
-#   bash ledger_jax/bench/gpu_data.sh
+#   bash ledger_jax/bench/gpu_data.sh [pickx] [vunmask] [rerender] [lerobot]   (no names: all four)
 # 1. records the states format of PickXtimes and VideoUnmask on MJX at batch 2048 / 1024 (frames =
 #    control steps written per second, compile timed apart), keeping the VideoUnmask dataset;
 # 2. times the device re-render of training batches from it: 64 x (2 cameras + 32 memory frames);
@@ -9,12 +9,14 @@
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
+names=("$@")
+has() { [ ${#names[@]} -eq 0 ] && return 0; for n in "${names[@]}"; do [ "$n" = "$1" ] && return 0; done; return 1; }
 DS=/tmp/ds_videounmask
 rm -rf "$DS"
-run record_states_pickx 200 python3 -m ledger_jax.bench record --task PickXtimes --backend mjx --batch 2048 --format states --json
-run record_states_vunmask 150 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 1024 --format states --out "$DS" --json
-run data_rerender 80 python3 -m ledger_jax.bench data --dataset "$DS" --batch 64 --memory 32 --json
-run record_lerobot_vunmask 110 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 32 --format lerobot --seed 5 --mp4 --json
+has pickx && run record_states_pickx 200 python3 -m ledger_jax.bench record --task PickXtimes --backend mjx --batch 2048 --format states --json
+has vunmask && run record_states_vunmask 150 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 1024 --format states --out "$DS" --json
+has rerender && run data_rerender 80 python3 -m ledger_jax.bench data --dataset "$DS" --batch 64 --memory 32 --json
+has lerobot && run record_lerobot_vunmask 110 python3 -m ledger_jax.bench record --task VideoUnmask --backend mjx --batch 32 --format lerobot --seed 5 --mp4 --json
 python3 - "$OUT/summary.txt" <<'PY' | tee "$OUT/table.md"
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1]) if l.startswith("{")]

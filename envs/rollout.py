@@ -3,8 +3,10 @@
 One jitted, vmapped chunk function per task serves the whole episode: the scan body takes
 its subgoals from the task's demonstration plan while ``in_demo`` (the demo robot), leaves
 the demonstration when ``task.demo_steps`` ticks have passed (``Env.end_demo``), and from
-then on hands the executor the oracle's next subgoal (``mode="oracle"``, the pixels filled
-from the front camera, exactly what the harness's oracle planner does) or the empty
+then on hands the executor the task's next ground-truth subgoal (``mode="oracle"``: ``env.expert``,
+the oracle's subgoal with the pixels filled from the front camera, what the harness's oracle
+planner hands over; for a task whose oracle defers to keep a timing, StopCube's press, the
+subgoal that timing sets, so recorded data names it) or the empty
 subgoal (``mode="privileged"``: the executor's own privileged-expert fallback, counted in
 ``n_privileged``) whenever the previous step completed. Finished episodes are frozen.
 The host loops over chunks of ``chunk`` steps until every episode is decided.
@@ -93,7 +95,7 @@ class Runner:
         running = s.task.status == base.RUNNING
         take_plan = demo & est.done & (c.plan_i < count)
         plan_sub = jax.tree.map(lambda p: p[jnp.minimum(c.plan_i, p.shape[0] - 1)], plan)
-        orc_sub, _ = env.oracle(ep, s)
+        orc_sub, _ = env.expert(ep, s)       # the oracle's subgoal, timed by the task where it defers
         roll_sub = jax.tree.map(lambda e, o: jnp.where(c.mode == 1, e, o), sg.empty(), orc_sub)
         roll_sub = jax.tree.map(lambda f, r: jnp.where(c.use_fixed, f, r), c.fixed, roll_sub)
         sub = jax.tree.map(lambda p, r: jnp.where(demo, p, r), plan_sub, roll_sub)

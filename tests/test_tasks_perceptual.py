@@ -151,6 +151,8 @@ def test_smoke(name):
     assert np.isfinite(np.asarray(s.obs.obj_pos)).all() and not bool(s.phys.diverged)
     assert int(s.task.status) == base.RUNNING
     sub = jax.tree.map(np.asarray, env.task.oracle(ep, s.task, s.obs))
+    if int(sub.tid) == sg.EMPTY:          # the oracle defers: the expert it defers to says what runs
+        sub = jax.tree.map(np.asarray, env.task.expert(ep, s.task, s.obs))
     text = sg.sentence(sub, with_coords=False)
     assert vocab.parse(text, filled=False).template.tid == int(sub.tid)
     assert env.task.instruction(jax.tree.map(np.asarray, ep))
@@ -256,9 +258,13 @@ def test_stopcube_checks():
     from envs.tasks.stop_cube import arrival_tick
     t_c = float(arrival_tick(ep.p["k"], ep.p["s_t"], ep.p["pass_ticks"], ep.p["direction"]))
     assert 0 < t_press < t_c
-    assert task.oracle(ep, s.task, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
+    assert task.expert(ep, s.task, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
     late_ts = s.task.replace(t=jnp.int32(int(t_press) + 1))
-    assert task.oracle(ep, late_ts, s.obs).tid == vocab.TEMPLATE_BY_TEXT["press the button at <> to stop"].tid
+    assert task.expert(ep, late_ts, s.obs).tid == vocab.TEMPLATE_BY_TEXT["press the button at <> to stop"].tid
+    # the planner-facing oracle defers to that timing until the press is made, then says remain static
+    assert int(task.oracle(ep, s.task, s.obs).tid) == sg.EMPTY == int(task.oracle(ep, late_ts, s.obs).tid)
+    pressed = late_ts.replace(m=dict(late_ts.m, press_t=jnp.int32(int(t_press) + 1)))
+    assert task.oracle(ep, pressed, s.obs).tid == vocab.TEMPLATE_BY_TEXT["remain static"].tid
 
 
 def test_movecube_wrong_manner():
@@ -273,10 +279,17 @@ def test_movecube_wrong_manner():
         grasp = _lift(s.obs, cube, 0.03)
         hook = s.obs.replace(grasped=s.obs.grasped.at[peg].set(True),
                              obj_pos=s.obs.obj_pos.at[peg, :2].set(s.obs.obj_pos[cube, :2] + 0.02))
-        ev = [hook, None, grasp]
-        for other in (0, 2):
-            adv, fail, reason, _ = _check(env, ep, s.task, ev[other])
+        # push: nothing held, fingers closed, the TCP beside the cube and the cube sliding at 5 cm/s
+        c = s.obs.obj_pos[cube]
+        push = s.obs.replace(grip=jnp.float32(0.005), tcp_pos=c + jnp.array([0.03, 0.0, 0.02]),
+                             obj_vel=s.obs.obj_vel.at[cube, :2].set(jnp.array([0.05, 0.0])))
+        ev = [hook, push, grasp]
+        for other in range(3):
+            assert np.asarray(task.evidence(ep, ev[other])).tolist() == [k == other for k in range(3)]
+            adv, fail, reason, pr = _check(env, ep, s.task, ev[other])
             assert fail == (other != manner) and (not fail or reason == "wrong_manner")
+            assert bool(pr.m["used"][other])
+        assert not _check(env, ep, s.task, s.obs)[1]          # no manner at all is no failure yet
 
 
 def test_insertpeg_failures():

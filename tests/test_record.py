@@ -216,3 +216,34 @@ def test_interrupted_commit_is_rolled_back_and_resumed(recorded, runner_for, tmp
     open(os.path.join(ds, schema.states_path(0)), "wb").write(b"not a zip")
     with pytest.raises(DatasetError, match="episode_000000.npz"):
         open_dataset(ds).arrays(0)
+
+
+def test_frame_cache_gives_the_host_path_frames(recorded, tmp_path, capsys):
+    """The frame cache (``python -m ledger_jax.data cache``) is read by ``images`` once complete and
+    gives the re-rendered frames bit for bit; a partial or outdated cache is never read."""
+    from ledger_jax.data import cache as CA
+    from ledger_jax.data.__main__ import main as data_main
+    root = str(tmp_path / "ds")
+    shutil.copytree(recorded[0], root)
+    ds = open_dataset(root)
+    samples = ds.samples()[::37]
+    fields = ds.host_fields(samples)
+    want = ds.images(samples, fields["memory_index"])                    # no cache: re-rendered
+    assert CA.open_cache(ds) is None
+    assert data_main(["cache", root, "--no-progress"]) == 0
+    done = os.path.join(CA.cache_dir(ds), "done.json")
+    with open(done) as f:
+        assert json.load(f)["written"] == len(ds.episodes)
+    ds2 = open_dataset(root)
+    assert CA.open_cache(ds2) is not None
+    got = ds2.images(samples, fields["memory_index"])
+    for cam in ("front", "wrist", "memory"):
+        np.testing.assert_array_equal(got[cam], want[cam])
+        assert got[cam].std() > 0                                          # real pictures, not zeros
+    # a cache that has not written every episode (an interrupted build) is not read
+    with open(done, "w") as f:
+        json.dump({"layout": CA._layout(ds2), "written": len(ds2.episodes) - 1}, f)
+    assert CA.open_cache(open_dataset(root)) is None
+    # resuming the build writes the rest and the frames are the same
+    CA.build_cache(open_dataset(root), progress=False)
+    np.testing.assert_array_equal(open_dataset(root).images(samples, fields["memory_index"])["memory"], want["memory"])

@@ -67,7 +67,13 @@ class StatesDataset(Dataset):
         return sr
 
     def images(self, samples, memory_index):
-        """# host: re-rendered front/wrist at each sample and the front frames of its memory."""
+        """# host: re-rendered front/wrist at each sample and the front frames of its memory (read
+        from the dataset's frame cache when one is complete: ``ledger_jax.data.cache``)."""
+        if not hasattr(self, "_frame_cache"):
+            from ledger_jax.data.cache import open_cache
+            self._frame_cache = open_cache(self)
+        if self._frame_cache is not None:
+            return self._frame_cache.images(samples, memory_index)
         samples = np.asarray(samples, np.int64).reshape(-1, 2)
         memory_index = np.asarray(memory_index, np.int64).reshape(len(samples), -1)
         B, M, R = len(samples), memory_index.shape[1], self.res

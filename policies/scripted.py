@@ -25,6 +25,7 @@ scratch. Verb modules are imported when an executor is built (``VERB_MODULES``).
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib
 from typing import Callable, Dict, NamedTuple, Optional
 
@@ -37,6 +38,7 @@ from envs import controller
 from envs.tasks import subgoal as sg
 from envs.tasks.base import grasp_height
 from envs.tasks.geometry import quat_mul, quat_yaw, yaw_quat
+from policies.base import Policy, unkeyed
 
 P = 8                          # waypoint capacity of a verb
 VMAX, VSLOW = 0.45, 0.18       # m/s transit / final approach
@@ -367,3 +369,30 @@ class Executor:
                           done_t=jnp.where(done & ~est.done, est.t + 1, est.done_t), aux=aux)
         del timeout, stuck
         return action, est
+
+
+# ----------------------------------------------------------------------------- policy
+@dataclasses.dataclass(frozen=True)
+class ScriptedPolicy(Policy):
+    """Policy ``scripted`` (``policies.base`` protocol): the executor above, one subgoal at a time;
+    ``done`` is its completion from proprioception. It is its own demonstration robot
+    (``executor``), so a Video* task's rollout starts from the state the demonstration left."""
+    name = "scripted"
+    ik_iters: int = 12
+    executor: Optional[Executor] = unkeyed()
+
+    def bind(self, env, task, split, mesh) -> "ScriptedPolicy":
+        return dataclasses.replace(self, executor=Executor(env, ik_iters=self.ik_iters))
+
+    def init(self, ep, s) -> ExecState:
+        return self.executor.init(s)
+
+    def begin(self, state: ExecState, subgoal: sg.SubgoalArray, s, ep) -> ExecState:
+        return self.executor.begin(state, subgoal, s, ep)
+
+    def act(self, state: ExecState, s, ep):
+        action, state = self.executor.act(state, s, ep)
+        return action, state, state.done
+
+    def privileged_steps(self, state: ExecState):
+        return state.n_privileged

@@ -204,17 +204,20 @@ def test_runner_uses_it_on_both_backends(export_dir):
     from envs.tasks import TASKS
     from ledger_jax import config as C
     from ledger_jax import harness as H
+    from ledger_jax.harness import device as D
+    from policies import make_policy
     cfg = dataclasses.replace(C.SweepConfig(backend="mjx", batch=2), tasks=("PickXtimes",))
-    r = H.TaskRunner(TASKS["PickXtimes"], cfg, None, None)
+    r = H.TaskRunner(TASKS["PickXtimes"], cfg, None, make_policy("scripted"))
     assert r._export is not None and isinstance(r._jit_chunk, EC.ExportedJit)
     seeds, idx = jnp.asarray([7, 42], jnp.int32), jnp.asarray([0, 3], jnp.int32)
     got = r._jit_episodes(seeds, idx)
-    ref = jax.jit(jax.vmap(lambda s, i: TASKS["PickXtimes"].episode(cfg.split, s, i)), **H._jit_kw())(seeds, idx)
+    ref = jax.jit(jax.vmap(lambda s, i: TASKS["PickXtimes"].episode(cfg.split, s, i)), **D.jit_options())(seeds, idx)
     for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(ref)):
         np.testing.assert_array_equal(np.asarray(g), np.asarray(w))
     assert any(f.startswith("episodes-") for f in os.listdir(export_dir))
-    rc = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, None)
+    rc = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, make_policy("scripted"))
     assert rc._export is not None and isinstance(rc._jit_chunk, EC.ExportedJit)
     assert rc._export != r._export                       # backend in the key
-    ro = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, None, env=rc.env)
+    ro = H.TaskRunner(TASKS["PickXtimes"], dataclasses.replace(cfg, backend="cpu"), None, make_policy("scripted"),
+                      env=rc.env)
     assert ro._export is None and not isinstance(ro._jit_chunk, EC.ExportedJit)

@@ -21,8 +21,9 @@ from ledger_jax import config as C
 from ledger_jax import harness as H
 from ledger_jax import results as R
 from ledger_jax import sweep
-from ledger_jax.harness_pi05 import Pi05Runner
+from ledger_jax.harness import scheduler
 from policies import make_policy, pi05_spec
+from policies.pi05.closed_loop import Pi05LoopPolicy
 
 TASK = "VideoUnmask"
 LIMIT = 48          # three chunks of 16 rollout steps
@@ -31,24 +32,25 @@ CKPT = "random:small"
 
 @pytest.fixture(scope="module")
 def loop(tmp_path_factory):
-    """One sweep; every ``_before_chunk`` logs the slot's clock, phase, last ctrl and the query."""
+    """One sweep; every ``before_chunk`` logs the slot's clock, phase, last ctrl and the query."""
     mp = pytest.MonkeyPatch()
     mp.setattr(TB, "EPISODE_LIMIT", LIMIT)
     log = []
-    orig = Pi05Runner._before_chunk
+    orig = Pi05LoopPolicy.before_chunk
 
-    def logged(self, host):
-        s = self.slots.s
+    def logged(self, pol, start):
+        s = start.env_state
         entry = dict(tick=int((s.task.demo_t + s.task.t)[0]), in_demo=bool(s.task.in_demo[0]),
-                     waiting=bool(self.slots.waiting[0]), ctrl=np.asarray(s.phys.ctrl[0]),
+                     waiting=bool(start.waiting[0]), ctrl=np.asarray(s.phys.ctrl[0]),
                      queries=self.stats["queries"])
-        orig(self, host)
+        pol = orig(self, pol, start)
         entry.update(queried=self.stats["queries"] - entry["queries"],
                      actions=None if self.last_actions is None else np.array(self.last_actions),
                      count=int(self.mem.count[0]))
         log.append(entry)
+        return pol
 
-    mp.setattr(Pi05Runner, "_before_chunk", logged)
+    mp.setattr(Pi05LoopPolicy, "before_chunk", logged)
     out = tmp_path_factory.mktemp("pi05") / "run"
     cfg = C.SweepConfig(tasks=(TASK,), episodes=1, seeds=(7,), batch=1, policy="pi05", checkpoint=CKPT,
                         backend="cpu", out=str(out))
@@ -56,8 +58,8 @@ def loop(tmp_path_factory):
         res = sweep.run(cfg, progress=False)
     finally:
         mp.undo()
-    key = next(k for k, r in H._RUNNERS.items() if k[0] == TASK and isinstance(r, Pi05Runner))
-    runner = H._RUNNERS.pop(key)     # compiled with the patched limit: not for other tests
+    key = next(k for k, r in scheduler._RUNNERS.items() if k[0] == TASK and isinstance(r.policy, Pi05LoopPolicy))
+    runner = scheduler._RUNNERS.pop(key)     # compiled with the patched limit: not for other tests
     return out, res, runner, log
 
 
@@ -78,7 +80,7 @@ def test_one_query_per_rollout_chunk_and_actions_reach_physics(loop):
     assert len(rollout) == LIMIT // 16
     for e in log:
         assert e["queried"] == (0 if (e["in_demo"] or e["waiting"]) else 1)
-    assert runner.stats["queries"] == len(rollout)
+    assert runner.policy.stats["queries"] == len(rollout)
     for a, b in zip(rollout, rollout[1:] + [None]):
         acts = a["actions"]
         assert acts.shape == (1, 20, 8) and acts.dtype == np.float32 and np.isfinite(acts).all()
@@ -96,9 +98,10 @@ def test_frame_memory_holds_demo_and_rollout_frames(loop):
     out, _, runner, log = loop
     (rec,) = R.read_episodes(str(out / "episodes.jsonl"))
     n_demo = math.ceil(rec["demo_steps"] / 16)     # one front frame per chunk start of the demonstration
-    assert runner.stats["demo_frames"] == n_demo
-    assert runner.stats["rollout_frames"] == LIMIT // 16
-    assert int(runner.mem.count[0]) == n_demo + LIMIT // 16
+    pol = runner.policy
+    assert pol.stats["demo_frames"] == n_demo
+    assert pol.stats["rollout_frames"] == LIMIT // 16
+    assert int(pol.mem.count[0]) == n_demo + LIMIT // 16
     demo_counts = [e["count"] for e in log if e["in_demo"]]
     assert demo_counts == list(range(1, n_demo + 1))
     # no frame while the episode waits for its first decision (state unchanged)
@@ -106,12 +109,12 @@ def test_frame_memory_holds_demo_and_rollout_frames(loop):
     # frame 0 is the first demonstration frame (the reset scene), encoded by the policy's own path
     ep = runner._jit_episodes(jnp.asarray([7], jnp.int32), jnp.asarray([0], jnp.int32))
     s0 = jax.jit(jax.vmap(runner.env.reset))(ep)
-    front = np.asarray(runner._jit_obs(s0)[0])
-    ref = runner.model.add_frames(runner.model.init_memory(1), front[:, None])
-    np.testing.assert_allclose(np.asarray(runner.mem.frames[0, 0]), np.asarray(ref.frames[0, 0]), rtol=1e-5,
+    front = np.asarray(pol.observe(s0)[0])
+    ref = pol.model.add_frames(pol.model.init_memory(1), front[:, None])
+    np.testing.assert_allclose(np.asarray(pol.mem.frames[0, 0]), np.asarray(ref.frames[0, 0]), rtol=1e-5,
                                atol=1e-6)
     # later frames differ from it (the demonstration robot moved)
-    assert not np.allclose(np.asarray(runner.mem.frames[0, n_demo - 1]), np.asarray(ref.frames[0, 0]))
+    assert not np.allclose(np.asarray(pol.mem.frames[0, n_demo - 1]), np.asarray(ref.frames[0, 0]))
 
 
 # ----------------------------------------------------------------------------- checkpoint strings
@@ -128,7 +131,7 @@ def test_checkpoint_errors(tmp_path):
     with pytest.raises(ValueError, match="'capacity'.*expected int"):
         pi05_spec.parse("d,capacity=many")
     assert pi05_spec.parse("d,fused=1")[1] == {"fused": True}
-    fast = make_policy("pi05", checkpoint="random:small,fused=1").options["model"]
+    fast = make_policy("pi05", checkpoint="random:small,fused=1").model
     assert fast.fused_denoise and fast.unroll_expert and not fast.unroll_steps
     # a corrupt params directory: named, before anything runs
     (tmp_path / "ck" / "params").mkdir(parents=True)
@@ -161,7 +164,7 @@ def test_runner_checks_memory_capacity():
     spec = make_policy("pi05", checkpoint="random:small,capacity=16")
     cfg = C.SweepConfig(tasks=(TASK,), policy="pi05", checkpoint="random:small,capacity=16", batch=1)
     with pytest.raises(ValueError, match="memory frames but the frame memory holds 16"):
-        Pi05Runner(envs.TASKS[TASK], cfg, None, spec)
+        H.TaskRunner(envs.TASKS[TASK], cfg, None, spec)
 
 
 def test_openpi_checkpoint_directory(tmp_path):
@@ -183,7 +186,7 @@ def test_openpi_checkpoint_directory(tmp_path):
                                    character_coverage=1.0, model_type="unigram")
     (tmp_path / "tok.model").write_bytes(buf.getvalue())
     pol = make_policy("pi05", checkpoint=f"{tmp_path / 'ck'},config=small,dtype=float32,capacity=128,"
-                                         f"tokenizer={tmp_path / 'tok.model'}").options["model"]
+                                         f"tokenizer={tmp_path / 'tok.model'}").model
     assert isinstance(pol.tokenizer, PromptTokenizer) and pol.cfg.modulator.capacity == 128
     np.testing.assert_array_equal(pol.norm_stats.stats["actions"]["q99"], 3.0)
     got, want = flatten(pol.params), flatten(params)

@@ -91,7 +91,7 @@ def test_async_planner_loop_closes_cleanly():
     import threading
     import time
 
-    from ledger_jax.harness import _AsyncPlanner
+    from ledger_jax.harness.planning import AsyncPlanner
     done = threading.Event()
 
     class Slow:
@@ -101,7 +101,7 @@ def test_async_planner_loop_closes_cleanly():
                 return await loop.run_in_executor(None, lambda: (time.sleep(0.3), done.set()))
             await asyncio.sleep(60)
 
-    ap = _AsyncPlanner(Slow())
+    ap = AsyncPlanner(Slow())
     stuck, blocking = ap.submit(["stuck"]), ap.submit(["executor"])
     time.sleep(0.05)
     ap.close()

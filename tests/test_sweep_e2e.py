@@ -119,9 +119,9 @@ def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
     assert t_now["plan_wait_slot_steps"] == 0 < t_late["plan_wait_slot_steps"]
     assert t_now["control_steps"] < t_late["control_steps"]
     # Chunks of a fixed K steps (no early exit): the same episodes again, more control steps.
-    from ledger_jax import harness as H
+    from policies.scripted import ScriptedPolicy
     monkeypatch.setattr(LedgerPlanner, "answers_at_once", True)
-    monkeypatch.setattr(H.TaskRunner, "early_exit", False)      # (part of the runner cache's key)
+    monkeypatch.setattr(ScriptedPolicy, "early_exit", False)    # (part of the policy's key: a new runner)
     fixed = sweep.run(_cfg(tmp_path / "fixed", **cfg), progress=False)
     assert {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / "fixed" / "episodes.jsonl"))} == eps[0]
     t_fixed = fixed["metadata"]["timing"]["ButtonUnmask"]

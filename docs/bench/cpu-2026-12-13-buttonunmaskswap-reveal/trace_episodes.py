@@ -8,30 +8,39 @@ import jax, jax.numpy as jnp
 sys.path.insert(0, ".")
 import envs
 from ledger_jax import config as C, harness as H
+from ledger_jax.harness import device as D
 from ledger_jax.planner import make_planner
 from envs.tasks import base as TB
 
 
-class DiagRunner(H.TaskRunner):
-    def _step(self, sl):
-        out, rec = super()._step(sl)
-        frozen = ~sl.active | sl.waiting | (sl.s.task.status != TB.RUNNING)
-        rec["stepped"] = ~frozen
-        rec["t"] = sl.s.task.t
-        rec["stage"] = sl.s.task.stage
-        rec["phase"] = sl.est.phase
-        rec["tid"] = sl.est.cur.tid
-        rec["cmd_pos"] = sl.est.cmd_pos
-        rec["obj_vel"] = sl.s.obs.obj_vel
-        rec["status"] = sl.s.task.status
-        rec["trk_pos"] = out.trk.position
-        rec["trk_vis"] = out.trk.visible
-        rec["trk_follow"] = out.trk.follow
-        rec["trk_obj"] = out.trk.obj
-        rec["trk_cov"] = out.trk.covered_since
-        rec["est_slot"] = sl.est.slot
-        return out, rec
+_step = D.step
 
+
+def diag_step(loop, sl):
+    """``device.step`` with the traced fields added to its record (the scripted policy's state is ``sl.pol``)."""
+    out, rec = _step(loop, sl)
+    frozen = ~sl.active | sl.waiting | (sl.s.task.status != TB.RUNNING)
+    rec["stepped"] = ~frozen
+    rec["t"] = sl.s.task.t
+    rec["stage"] = sl.s.task.stage
+    rec["phase"] = sl.pol.phase
+    rec["tid"] = sl.pol.cur.tid
+    rec["cmd_pos"] = sl.pol.cmd_pos
+    rec["obj_vel"] = sl.s.obs.obj_vel
+    rec["status"] = sl.s.task.status
+    rec["trk_pos"] = out.trk.position
+    rec["trk_vis"] = out.trk.visible
+    rec["trk_follow"] = out.trk.follow
+    rec["trk_obj"] = out.trk.obj
+    rec["trk_cov"] = out.trk.covered_since
+    rec["est_slot"] = sl.pol.slot
+    return out, rec
+
+
+D.step = diag_step     # device.chunk looks the step up when it traces
+
+
+class DiagRunner(H.TaskRunner):
     def _collect_demo(self, host, rec):
         part = jax.device_get({k: v for k, v in rec.items() if k not in ("video",)})
         st = np.asarray(part["stepped"])

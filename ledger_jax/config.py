@@ -18,13 +18,31 @@ except ModuleNotFoundError:  # pragma: no cover
     tomllib = None  # type: ignore
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
+AUTO = "auto"       # field 'backend': MJX on an accelerator, else C MuJoCo (``resolved``)
 
-SUITES = ("Counting", "Permanence", "Reference", "Imitation")
-SPLITS = ("train", "val", "test")
-BACKENDS = ("auto", "cpu", "mjx")
-DECISION_LOOPS = ("once", "redecide", "carry")
-MPS_MODES = ("auto", "on", "off")
-POLICIES = ("scripted", "pi05")
+
+def valid_names(field: str) -> Tuple[str, ...]:
+    """The valid values of a name field, read from the registry that owns them (imported on use:
+    they pull in JAX and MuJoCo)."""
+    if field == "split":
+        from envs.tasks.base import SPLITS
+        return tuple(SPLITS)
+    if field == "backend":
+        from envs.physics import BACKENDS
+        return (AUTO, *BACKENDS)
+    if field == "decision_loop":
+        from ledger_jax.planner.types import DECISION_LOOPS
+        return tuple(DECISION_LOOPS)
+    if field == "mps":
+        from ledger_jax.mps import MODES
+        return tuple(MODES)
+    if field == "policy":
+        from policies import POLICIES
+        return tuple(POLICIES)
+    if field == "planner":
+        from ledger_jax.planner import PLANNERS
+        return tuple(PLANNERS)
+    raise KeyError(f"field {field!r} is not a name field")
 
 
 class ConfigError(ValueError):
@@ -172,10 +190,8 @@ def validate(cfg: SweepConfig) -> None:
             raise ConfigError(f"field {field!r}: unknown value {value!r}{suggest(value, valid)} "
                               f"(valid: {', '.join(valid)})")
 
-    choice("split", cfg.split, SPLITS)
-    choice("backend", cfg.backend, BACKENDS)
-    choice("decision_loop", cfg.decision_loop, DECISION_LOOPS)
-    choice("mps", cfg.mps, MPS_MODES)
+    for field in ("split", "backend", "decision_loop", "mps"):
+        choice(field, getattr(cfg, field), valid_names(field))
     for field in ("episodes", "batch", "chunk"):
         if getattr(cfg, field) < 1:
             raise ConfigError(f"field {field!r}: must be >= 1, got {getattr(cfg, field)}")
@@ -200,20 +216,45 @@ def validate(cfg: SweepConfig) -> None:
         raise ConfigError("field 'tasks': needs at least one task, suite name or 'all'")
 
 
+def resolved(cfg: SweepConfig, in_child: bool = False) -> SweepConfig:
+    """``cfg`` with field 'backend' ``auto`` replaced by the backend it means on this machine (mjx on
+    an accelerator, else cpu), so everything after reads one concrete name. Asking starts JAX's
+    backend; ``in_child``: ask a short-lived child process instead (a process that must not hold the
+    device, the ``--workers`` parent)."""
+    if cfg.backend != AUTO:
+        return cfg
+    if in_child:
+        import subprocess
+        import sys
+        env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
+        code = "from envs.physics import resolve_backend; print(resolve_backend('auto'))"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=600)
+        backend = r.stdout.strip().splitlines()[-1] if r.returncode == 0 and r.stdout.strip() else ""
+        if backend not in valid_names("backend"):
+            raise ConfigError(f"field 'backend': could not resolve 'auto' in a child process (exit {r.returncode}): "
+                              f"{r.stderr.strip()[-300:]}")
+    else:
+        from envs.physics import resolve_backend
+        backend = resolve_backend(AUTO)
+    return dataclasses.replace(cfg, backend=backend)
+
+
 def resolve_tasks(names: Sequence[str], registry: Mapping[str, Any]) -> Tuple[str, ...]:
-    """Expand 'all' and suite names into task names, in registry order; unknown names raise."""
+    """Expand 'all' and suite names (those of the registry's tasks) into task names, in registry
+    order; unknown names raise."""
     order = list(registry)
+    suites = list(dict.fromkeys(s for s in (getattr(registry[t], "suite", None) for t in order) if s))
     out = []
     for n in names:
         if n.lower() == "all":
             out.extend(order)
-        elif n in SUITES or n.capitalize() in SUITES:
-            suite = n if n in SUITES else n.capitalize()
+        elif n in suites or n.capitalize() in suites:
+            suite = n if n in suites else n.capitalize()
             out.extend(t for t in order if getattr(registry[t], "suite", None) == suite)
         elif n in registry:
             out.append(n)
         else:
-            valid = order + list(SUITES) + ["all"]
+            valid = order + suites + ["all"]
             raise ConfigError(f"field 'tasks': unknown task {n!r}{suggest(n, valid)} "
                               f"(valid: {', '.join(valid)})")
     seen = set()

@@ -174,7 +174,7 @@ def merge(out: str, suites: Optional[Mapping[str, str]] = None, plot: bool = Tru
     meta["merged_parts"] = [os.path.basename(p) for p in part_files(out)]
     if suites is None:
         suites = {r["task"]: r.get("suite") for r in records}
-    method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}
+    from ledger_jax.planner import planner_label
     planner = meta.get("config", {}).get("planner") or records[0].get("planner", "")
-    return R.write_all(out, records, suites, meta, method.get(planner, planner), plot=plot)
+    return R.write_all(out, records, suites, meta, planner_label(planner), plot=plot)
 

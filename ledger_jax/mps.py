@@ -28,7 +28,7 @@ from typing import Dict, Optional
 from ledger_jax import config as C
 
 CONTROL = "nvidia-cuda-mps-control"
-MODES = C.MPS_MODES
+MODES = ("auto", "on", "off")     # field 'mps'
 START_TIMEOUT_S = 30.0
 
 
@@ -44,6 +44,8 @@ class Mps:
     def __init__(self, mode: str, workers: int, backend: str, control: Optional[str] = None):
         if mode not in MODES:
             raise ValueError(f"field 'mps': unknown mode {mode!r} (valid: {', '.join(MODES)})")
+        if backend == C.AUTO:
+            raise ValueError("field 'backend': resolve 'auto' first (ledger_jax.config.resolved)")
         self.mode, self.workers, self.backend = mode, workers, backend
         self.control = control if control is not None else shutil.which(CONTROL)
         self.root: Optional[str] = None

@@ -31,22 +31,25 @@ from ledger_jax import results as R
 
 
 def build_parser() -> argparse.ArgumentParser:
+    def one_of(field: str) -> str:
+        return " | ".join(C.valid_names(field))
+
     p = argparse.ArgumentParser(prog="python -m ledger_jax.sweep", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("--config", help="config file (TOML/JSON) or shipped name: " + ", ".join(C.available_configs()))
     p.add_argument("--tasks", help="task names, suite names or 'all' (comma or space separated)")
-    p.add_argument("--split", help="train / val / test")
+    p.add_argument("--split", help=one_of("split"))
     p.add_argument("--episodes", type=int, help="episodes per task and seed")
     p.add_argument("--seeds", help="evaluation seeds, e.g. '7,42,0'")
     p.add_argument("--episode-offset", dest="episode_offset", type=int, help="first episode index")
-    p.add_argument("--planner", help="ledger | tracker-only | oracle | openai | anthropic")
-    p.add_argument("--policy", help="scripted | pi05")
+    p.add_argument("--planner", help=one_of("planner"))
+    p.add_argument("--policy", help=one_of("policy"))
     p.add_argument("--checkpoint", help="policy checkpoint directory (pi05: an openpi params directory)")
-    p.add_argument("--backend", help="physics backend: auto | cpu | mjx")
+    p.add_argument("--backend", help="physics backend: " + one_of("backend"))
     p.add_argument("--batch", type=int, help="episodes stepped in parallel (continuous batching)")
     p.add_argument("--devices", help="local devices the batch is sharded over (a count, or 'all'); "
                                      "batch must be a multiple of it")
-    p.add_argument("--decision-loop", dest="decision_loop", help="once | redecide | carry")
+    p.add_argument("--decision-loop", dest="decision_loop", help=one_of("decision_loop"))
     p.add_argument("--out", help="output directory")
     p.add_argument("--resume", action="store_true", default=None, help="continue an interrupted sweep in --out")
     p.add_argument("--videos", type=int, help="write MP4s of the first N episodes of each task")
@@ -208,11 +211,12 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     from envs.physics import enable_compilation_cache
     from ledger_jax import harness as H
     from ledger_jax import sharding as SH
-    from ledger_jax.planner import make_planner
+    from ledger_jax.planner import make_planner, planner_label
 
     cluster = cluster or DI.Cluster()
     apply_xla_flags(cfg)                           # before anything starts JAX's backend
     enable_export_cache(enable_compilation_cache())
+    cfg = C.resolved(cfg)                          # backend 'auto' -> the one it means here
     n_dev = SH.resolve(cfg.devices, cfg.batch)     # more than exist / batch not a multiple: named error now
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
     try:
@@ -248,7 +252,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     if cluster.multi:
         meta.update(host_index=cluster.host_index, num_hosts=cluster.num_hosts)
     n_before = len(records)
-    method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}.get(cfg.planner, cfg.planner)
+    method = planner_label(cfg.planner)
     bar = _Progress(total, len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
     t0 = time.time()
 

@@ -269,6 +269,7 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     from ledger_jax import sweep as S
 
     C.validate(cfg)
+    cfg = C.resolved(cfg, in_child=True)     # the parent never starts JAX's backend: the children need the device
     task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
     _check_planner_and_policy(cfg)
     os.makedirs(cfg.out, exist_ok=True)
@@ -383,5 +384,5 @@ def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str
     if caches:      # the children's traced-program cache, summed (ledger_jax.export_cache)
         meta["export_cache"] = {"dir": caches[0].get("dir"),
                                 **{k: sum(c.get(k, 0) for c in caches) for k in ("loaded", "exported", "replaced", "failed")}}
-    method = {"ledger": "Ledger", "tracker-only": "Tracker", "oracle": "Oracle"}.get(cfg.planner, cfg.planner)
-    return R.write_all(cfg.out, records, suites, meta, method, plot=True)
+    from ledger_jax.planner import planner_label
+    return R.write_all(cfg.out, records, suites, meta, planner_label(cfg.planner), plot=True)

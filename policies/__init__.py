@@ -35,11 +35,16 @@ def _pi05(checkpoint=None, model=None) -> Policy:
 POLICIES: Dict[str, Callable[..., Policy]] = {"scripted": _scripted, "pi05": _pi05}
 
 
-def make_policy(name: str, **opts) -> Policy:
+def check_name(name: str) -> None:
+    """``KeyError`` naming the valid policies, closest first, when ``name`` is not registered."""
     if name not in POLICIES:
         close = difflib.get_close_matches(name, POLICIES, n=1, cutoff=0.0)
         raise KeyError(f"unknown policy {name!r}; valid: {', '.join(POLICIES)} (closest: {close[0]!r})")
+
+
+def make_policy(name: str, **opts) -> Policy:
+    check_name(name)
     return POLICIES[name](**opts)
 
 
-__all__ = ["POLICIES", "ChunkStart", "Policy", "make_policy"]
+__all__ = ["POLICIES", "ChunkStart", "Policy", "check_name", "make_policy"]

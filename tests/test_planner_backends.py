@@ -13,6 +13,11 @@ from test_planner_prompt import APPENDIX_PROMPT
 
 def test_registry_names_and_helpful_errors():
     assert set(PLANNERS) == {"ledger", "tracker-only", "oracle", "openai", "anthropic"}
+    from ledger_jax.planner import planner_label
+    assert [planner_label(n) for n in ("ledger", "tracker-only", "oracle", "openai", "mine")] == \
+        ["Ledger", "Tracker", "Oracle", "openai", "mine"]
+    assert [n for n, c in PLANNERS.items() if c.takes_options] == ["openai", "anthropic"]
+    assert [n for n, c in PLANNERS.items() if c.needs_oracle] == ["oracle"]
     with pytest.raises(KeyError, match=r"unknown planner 'leger'; valid: ledger, "):
         make_planner("leger")
     with pytest.raises(KeyError, match=r"valid: tracker-only"):

@@ -141,3 +141,17 @@ def test_deterministic_after_jax_started_is_a_named_error(monkeypatch):
     sweep.apply_xla_flags(C.SweepConfig(deterministic=True))   # already set by the user: fine
     with pytest.raises(C.ConfigError, match=r"'deterministic'"):
         C.from_mapping({"deterministic": "maybe"})
+
+
+def test_backend_auto_is_resolved_once():
+    """``auto`` becomes the backend it means here, in this process or asked of a child process (the
+    ``--workers`` parent never starts JAX's backend); the MPS helper refuses the unresolved name."""
+    from envs.physics import resolve_backend
+    from ledger_jax import mps as M
+    here = resolve_backend("auto")
+    assert C.resolved(C.SweepConfig()).backend == here
+    assert C.resolved(C.SweepConfig(), in_child=True).backend == here
+    assert C.resolved(C.SweepConfig(backend="mjx")).backend == "mjx"
+    with pytest.raises(ValueError, match="'backend': resolve 'auto' first"):
+        M.Mps("auto", 2, "auto")
+    assert C.valid_names("backend")[0] == "auto" and "cpu" in C.valid_names("backend")

@@ -27,8 +27,10 @@ from envs.vocab import EVENTS
 
 
 def planner_kwargs(cfg) -> Dict[str, Any]:
-    """Options for ``make_planner`` from the sweep config (the rule planners take none)."""
-    if cfg.planner not in ("openai", "anthropic"):
+    """Options for ``make_planner`` from the sweep config (only a planner that ``takes_options``:
+    the LLM backends; an unknown name gets none, so ``make_planner`` names it)."""
+    from ledger_jax.planner import PLANNERS
+    if cfg.planner not in PLANNERS or not PLANNERS[cfg.planner].takes_options:
         return {}
     out = {"max_reprompts": cfg.max_reprompts, "concurrency": cfg.planner_concurrency,
            "timeout_s": cfg.planner_timeout_s}
@@ -134,7 +136,7 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
         return True
     rests_events = r.perception.view(slots.trk)   # every slot's, in one call
     oracle = None
-    if r.cfg.planner == "oracle":
+    if r.planner.needs_oracle:
         oracle = jax.device_get(r._jit_oracle(slots.ep, slots.s))
     decisions = []
     for i in decide:
@@ -161,7 +163,7 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
                 oracle_steps = []
         d = Decision(episode_id=i, prompt=prompt, tracked_ids=h.letters, gripper=gripper,
                      oracle_steps=oracle_steps, accounting=h.accounting,
-                     image=r.frames.annotated(slots.s, i, h, trk_i) if r.wants_image else None)
+                     image=r.frames.annotated(slots.s, i, h, trk_i) if r.planner.wants_image else None)
         h.decisions.append({"tick": int(view[2][i]) if h.completed else int(trk_i.t),
                             "prompt_sha": hashlib.sha256(prompt.encode()).hexdigest()[:16]})
         decisions.append(d)

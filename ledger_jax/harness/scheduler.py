@@ -112,11 +112,6 @@ class TaskRunner:
         if policy != self.loaded:
             self.loaded, self.policy = policy, policy.bind(self.env, self.task, self.cfg.split, self.mesh)
 
-    @property
-    def wants_image(self) -> bool:
-        """Multimodal backends get the annotated front frame with every decision."""
-        return self.cfg.planner in ("openai", "anthropic")
-
     def stop(self, mask) -> None:
         self.slots = self._jit_stop(self.slots, jnp.asarray(mask))
 

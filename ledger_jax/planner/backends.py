@@ -2,49 +2,22 @@
 
 Every backend answers a whole batch of decisions: ``await planner.decide_batch(decisions)``
 (or ``planner.decide_batch_sync``). The rule planners answer the batch in one call; the LLM
-backends (``ledger_jax.planner.llm``) keep several requests in flight at once.
+backends (``ledger_jax.planner.llm``) keep several requests in flight at once. ``PLANNERS`` maps
+every name to its class; what the closed loop needs to know of a backend (``label``,
+``takes_options``, ``wants_image``, ``needs_oracle``) are class attributes (``planner.base``).
 """
 from __future__ import annotations
 
-import asyncio
 import difflib
-from typing import Callable, Dict, List, Optional, Sequence
+from typing import Dict, List, Sequence, Type
 
 from envs import vocab
 from ledger_jax.planner import rules
+from ledger_jax.planner.base import Planner, accounted
+from ledger_jax.planner.llm import AnthropicPlanner, OpenAIPlanner
 from ledger_jax.planner.prompt import PromptError
 from ledger_jax.planner.types import (STATUS_ERROR, STATUS_INVALID, STATUS_OK, Decision, PlanResult, Step)
 from ledger_jax.planner.validate import PlanError, steps_json, validate
-
-
-class Planner:
-    """Base class. Subclasses implement ``decide_batch``; ``check`` fails fast on bad configuration.
-
-    ``answers_at_once``: the backend answers on this host within milliseconds (no network); the
-    harness then applies its plans before the next device chunk instead of letting the waiting
-    episodes sit one chunk out. Waiting episodes are frozen (world, clock, RNG), so this changes
-    wall time only, never an episode's result."""
-    name = "planner"
-    answers_at_once = False
-
-    def check(self) -> None:
-        """Raise a clear error now (before a sweep starts) if this backend cannot run."""
-
-    async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
-        raise NotImplementedError
-
-    def decide_batch_sync(self, decisions: Sequence[Decision]) -> List[PlanResult]:
-        """``decide_batch`` from synchronous code (not from inside a running event loop)."""
-        return asyncio.run(self.decide_batch(list(decisions)))
-
-    def decide(self, decision: Decision) -> PlanResult:
-        return self.decide_batch_sync([decision])[0]
-
-
-def _finish(d: Decision, r: PlanResult) -> PlanResult:
-    if d.accounting is not None:
-        d.accounting.add(r)
-    return r
 
 
 class RulePlanner(Planner):
@@ -59,14 +32,14 @@ class RulePlanner(Planner):
         try:
             text = self.reply(d.prompt)
         except PromptError as e:
-            return _finish(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"prompt: {e}"]))
+            return accounted(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"prompt: {e}"]))
         except (ValueError, TypeError, KeyError, IndexError) as e:  # a memory field of an unexpected type
-            return _finish(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"{self.name}: {type(e).__name__}: {e}"]))
+            return accounted(d, PlanResult(d.episode_id, STATUS_ERROR, [], [], [f"{self.name}: {type(e).__name__}: {e}"]))
         try:
             steps = validate(text, d.tracked_ids, d.gripper)
         except PlanError as e:
-            return _finish(d, PlanResult(d.episode_id, STATUS_INVALID, [], [text], [str(e)]))
-        return _finish(d, PlanResult(d.episode_id, STATUS_OK, steps, [text], []))
+            return accounted(d, PlanResult(d.episode_id, STATUS_INVALID, [], [text], [str(e)]))
+        return accounted(d, PlanResult(d.episode_id, STATUS_OK, steps, [text], []))
 
     async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
         return [self.decide_one(d) for d in decisions]
@@ -75,11 +48,13 @@ class RulePlanner(Planner):
 class LedgerPlanner(RulePlanner):
     """``ledger``: the paper's referent rules over the full memory (rests, covers, transcript)."""
     name = "ledger"
+    label = "Ledger"
 
 
 class TrackerOnlyPlanner(RulePlanner):
     """``tracker-only``: the same rules shown current positions only (the paper's Tracker row)."""
     name = "tracker-only"
+    label = "Tracker"
     history = False
 
 
@@ -98,7 +73,9 @@ def _as_step(s, i: int) -> Step:
 class OraclePlanner(Planner):
     """``oracle``: the task's ground-truth steps, passed in ``Decision.oracle_steps`` by the harness."""
     name = "oracle"
+    label = "Oracle"
     answers_at_once = True
+    needs_oracle = True
 
     async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
         out = []
@@ -106,23 +83,16 @@ class OraclePlanner(Planner):
             if d.oracle_steps is None:
                 raise ValueError(f"planner 'oracle' needs Decision.oracle_steps (episode {d.episode_id} has none)")
             steps = [_as_step(s, i) for i, s in enumerate(d.oracle_steps)]
-            out.append(_finish(d, PlanResult(d.episode_id, STATUS_OK, steps, [steps_json(steps)], [])))
+            out.append(accounted(d, PlanResult(d.episode_id, STATUS_OK, steps, [steps_json(steps)], [])))
         return out
 
 
-def _llm(kind: str) -> Callable[..., Planner]:
-    def make(**cfg) -> Planner:
-        from ledger_jax.planner import llm  # host-only SDK imports stay out of the package import
-        return (llm.OpenAIPlanner if kind == "openai" else llm.AnthropicPlanner)(**cfg)
-    return make
-
-
-PLANNERS: Dict[str, Callable[..., Planner]] = {
+PLANNERS: Dict[str, Type[Planner]] = {
     "ledger": LedgerPlanner,
     "tracker-only": TrackerOnlyPlanner,
     "oracle": OraclePlanner,
-    "openai": _llm("openai"),
-    "anthropic": _llm("anthropic"),
+    "openai": OpenAIPlanner,
+    "anthropic": AnthropicPlanner,
 }
 DEFAULT_PLANNER = "ledger"
 
@@ -132,6 +102,11 @@ def make_planner(name: str = DEFAULT_PLANNER, **cfg) -> Planner:
     if name not in PLANNERS:
         ranked = sorted(PLANNERS, key=lambda n: -difflib.SequenceMatcher(None, name, n).ratio())
         raise KeyError(f"unknown planner {name!r}; valid: {', '.join(ranked)} (closest first)")
-    if name in ("ledger", "tracker-only", "oracle") and cfg:
+    if cfg and not PLANNERS[name].takes_options:
         raise TypeError(f"planner {name!r} takes no options, got {sorted(cfg)}")
     return PLANNERS[name](**cfg)
+
+
+def planner_label(name: str) -> str:
+    """The method's name in result tables (``Ledger``, ``Tracker``, ...; an unknown name as it is)."""
+    return PLANNERS[name].label if name in PLANNERS else name

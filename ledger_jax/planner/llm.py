@@ -27,7 +27,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ledger_jax.planner.backends import Planner, _finish
+from ledger_jax.planner.base import Planner, accounted
 from ledger_jax.planner.prompt import reprompt_message, system_message
 from ledger_jax.planner.types import STATUS_ERROR, STATUS_INVALID, STATUS_OK, Decision, PlanResult
 from ledger_jax.planner.validate import PlanError, validate
@@ -110,6 +110,7 @@ class DiskCache:
 
 
 class LLMPlanner(Planner):
+    takes_options = True
     provider = "llm"
     key_env = "API_KEY"
     default_model = ""
@@ -135,6 +136,11 @@ class LLMPlanner(Planner):
         self.cache = DiskCache(self.cfg.cache_dir) if self.cfg.cache_dir else None
         self._sem: Optional[asyncio.Semaphore] = None
         self._sem_loop = None
+
+    @property
+    def wants_image(self) -> bool:
+        """Multimodal: the annotated front frame goes with every decision (``images`` option)."""
+        return self.cfg.images
 
     def _semaphore(self) -> asyncio.Semaphore:
         """One limit per planner and event loop, shared by overlapping ``decide_batch`` calls."""
@@ -184,7 +190,7 @@ class LLMPlanner(Planner):
             except PlannerCallError as e:
                 r.status = STATUS_ERROR
                 r.errors.append(f"{self.name}: {e}")
-                return _finish(d, r)
+                return accounted(d, r)
             r.replies.append(text)
             try:
                 r.steps = validate(text, d.tracked_ids, d.gripper)
@@ -193,8 +199,8 @@ class LLMPlanner(Planner):
                 messages += [{"role": "assistant", "content": text}, {"role": "user", "content": reprompt_message(str(e))}]
                 continue
             r.status = STATUS_OK
-            return _finish(d, r)
-        return _finish(d, r)
+            return accounted(d, r)
+        return accounted(d, r)
 
     def cache_key(self, system: str, messages: List[dict], png: Optional[bytes]) -> str:
         blob = json.dumps({"provider": self.provider, "model": self.model, "system": system, "messages": messages,
@@ -254,7 +260,7 @@ def _status_retryable(sdk, e: BaseException) -> bool:
 
 class OpenAIPlanner(LLMPlanner):
     """``openai``: any OpenAI-compatible chat-completions server; set ``base_url`` for vLLM/SGLang/Ollama."""
-    name = "openai"
+    name = label = "openai"
     provider = "openai"
     key_env = "OPENAI_API_KEY"
     model_env = "LEDGER_OPENAI_MODEL"
@@ -288,7 +294,7 @@ class OpenAIPlanner(LLMPlanner):
 
 class AnthropicPlanner(LLMPlanner):
     """``anthropic``: the Messages API (``base_url`` for a proxy or a compatible server)."""
-    name = "anthropic"
+    name = label = "anthropic"
     provider = "anthropic"
     key_env = "ANTHROPIC_API_KEY"
     model_env = "LEDGER_ANTHROPIC_MODEL"

@@ -36,7 +36,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import zlib
-from typing import Any, Dict, List, Optional
+from typing import Any, List, Optional
 
 import jax
 import jax.numpy as jnp

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import tempfile
 import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
@@ -33,6 +34,35 @@ SHORT = {
 
 def episode_key(rec: Mapping[str, Any]) -> Tuple[str, str, int, int]:
     return (rec["task"], rec["split"], int(rec["seed"]), int(rec["index"]))
+
+
+# ----------------------------------------------------------------------------- run metadata
+def versions() -> Dict[str, str]:
+    """The versions of Python, the libraries and the engine (results.json ``metadata.versions``)."""
+    out = {"python": platform.python_version()}
+    for mod in ("jax", "jaxlib", "mujoco", "flax", "numpy"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - metadata only
+            pass
+    try:
+        import ledger_jax
+        out["ledger_jax"] = ledger_jax.__version__
+    except Exception:  # noqa: BLE001
+        pass
+    return out
+
+
+def throughput(n_episodes: int, wall_s: float, devices: int, compile_s: float = 0.0) -> Dict[str, Any]:
+    """Episodes/hour of this invocation, compile time included (``episodes_per_hour``) and without
+    the JAX compile time the tasks' runs reported (``episodes_per_hour_steady``; ``bench scaling``
+    times a whole second pass on compiled runners instead)."""
+    eph = 3600.0 * n_episodes / wall_s if wall_s > 0 else 0.0
+    steady = wall_s - compile_s
+    ephs = 3600.0 * n_episodes / steady if steady > 0 else 0.0
+    return {"episodes": n_episodes, "wall_s": round(wall_s, 3), "devices": devices,
+            "compile_s": round(compile_s, 3), "episodes_per_hour": round(eph, 1),
+            "episodes_per_hour_steady": round(ephs, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
 
 
 # ----------------------------------------------------------------------------- episodes.jsonl

@@ -23,7 +23,7 @@ import signal
 import sys
 import threading
 import time
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, Optional, Sequence
 
 from ledger_jax import config as C
 from ledger_jax import distributed as DI
@@ -120,21 +120,6 @@ def apply_xla_flags(cfg: C.SweepConfig) -> None:
     os.environ["XLA_FLAGS"] = (flags + " " + DETERMINISTIC_FLAG).strip()
 
 
-def _versions() -> Dict[str, str]:
-    out = {"python": platform.python_version()}
-    for mod in ("jax", "jaxlib", "mujoco", "flax", "numpy"):
-        try:
-            out[mod] = __import__(mod).__version__
-        except Exception:  # noqa: BLE001 - metadata only
-            pass
-    try:
-        import ledger_jax
-        out["ledger_jax"] = ledger_jax.__version__
-    except Exception:  # noqa: BLE001
-        pass
-    return out
-
-
 def _device(used: int = 1) -> Dict[str, Any]:
     """The accelerator: ``count`` = every device JAX sees (all hosts), ``local`` = this process's,
     ``used`` = the local devices the episodes are sharded over (``--devices``)."""
@@ -142,47 +127,6 @@ def _device(used: int = 1) -> Dict[str, Any]:
     d = jax.local_devices()[0]
     return {"platform": d.platform, "kind": getattr(d, "device_kind", str(d)), "count": jax.device_count(),
             "local": jax.local_device_count(), "used": used, "host": platform.node()}
-
-
-def _throughput(n_episodes: int, wall_s: float, devices: int, compile_s: float = 0.0) -> Dict[str, Any]:
-    """Episodes/hour of this invocation, compile time included (``episodes_per_hour``) and without
-    the JAX compile time the tasks' runs reported (``episodes_per_hour_steady``; ``bench scaling``
-    times a whole second pass on compiled runners instead)."""
-    eph = 3600.0 * n_episodes / wall_s if wall_s > 0 else 0.0
-    steady = wall_s - compile_s
-    ephs = 3600.0 * n_episodes / steady if steady > 0 else 0.0
-    return {"episodes": n_episodes, "wall_s": round(wall_s, 3), "devices": devices,
-            "compile_s": round(compile_s, 3), "episodes_per_hour": round(eph, 1),
-            "episodes_per_hour_steady": round(ephs, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
-
-
-class _Progress:
-    """tqdm progress bar: episodes done, success so far, ETA (host)."""
-
-    def __init__(self, total: int, done: int, successes: int, enabled: bool):
-        self.successes, self.done = successes, done
-        self.bar = None
-        if enabled:
-            from tqdm import tqdm
-            self.bar = tqdm(total=total, initial=done, unit="ep", dynamic_ncols=True, smoothing=0.1)
-            self._post()
-
-    def _post(self):
-        if self.bar is not None:
-            rate = self.successes / self.done if self.done else 0.0
-            self.bar.set_postfix_str(f"success {100 * rate:.1f}%")
-
-    def update(self, rec: Dict[str, Any], task: str):
-        self.done += 1
-        self.successes += rec["status"] == "success"
-        if self.bar is not None:
-            self.bar.set_description(task)
-            self.bar.update(1)
-            self._post()
-
-    def close(self):
-        if self.bar is not None:
-            self.bar.close()
 
 
 _STOP = threading.Event()
@@ -210,42 +154,20 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     import envs
     from envs.physics import enable_compilation_cache
     from ledger_jax import harness as H
+    from ledger_jax import job as J
     from ledger_jax import sharding as SH
-    from ledger_jax.planner import make_planner, planner_label
+    from ledger_jax.planner import planner_label
 
     cluster = cluster or DI.Cluster()
     apply_xla_flags(cfg)                           # before anything starts JAX's backend
     enable_export_cache(enable_compilation_cache())
     cfg = C.resolved(cfg)                          # backend 'auto' -> the one it means here
     n_dev = SH.resolve(cfg.devices, cfg.batch)     # more than exist / batch not a multiple: named error now
-    task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
-    try:
-        planner = make_planner(cfg.planner, **H.planner_kwargs(cfg))
-        planner.check()  # missing API key, bad option: fail before any episode runs
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise C.ConfigError(f"field 'planner': {e}") from None
-    try:
-        policy = H.make_policy(cfg)
-    except (KeyError, TypeError, ValueError) as e:
-        raise C.ConfigError(f"field 'policy': {e}") from None
-
-    os.makedirs(cfg.out, exist_ok=True)
+    job = J.prepare(cfg, cluster)
+    records, pending, suites = job.records, job.pending, job.suites
     ep_path = cluster.episodes_path(cfg.out)
-    held = [p for p in (os.path.join(cfg.out, "episodes.jsonl"), ep_path) if os.path.exists(p)]
-    if held and not cfg.resume:
-        raise C.ConfigError(f"field 'out': {cfg.out} already holds {os.path.basename(held[0])}; pass --resume to "
-                            f"continue it or choose another --out")
-    records = DI.read_all(cfg.out) if cfg.resume else []
-    done_keys = {R.episode_key(r) for r in records}
-    suites = {t: envs.TASKS[t].suite for t in task_names}
-    suites.update({r["task"]: envs.TASKS[r["task"]].suite for r in records if r["task"] in envs.TASKS})
-    indices = range(cfg.episode_offset, cfg.episode_offset + cfg.episodes)
-    # This host's share of every task's episode list (all of it on a single host), minus what is done.
-    wanted, pending = cluster.assign(task_names, cfg.split, cfg.seeds, indices, done_keys)
-    in_scope = [r for r in records if R.episode_key(r) in wanted]
-    total = len(wanted)
     run_cfg = dataclasses.replace(cfg, devices=n_dev)
-    meta = {"config": cfg.to_dict(), "versions": _versions(), "device": _device(n_dev), "devices": n_dev,
+    meta = {"config": cfg.to_dict(), "versions": R.versions(), "device": _device(n_dev), "devices": n_dev,
             "started": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
             "xla_flags": os.environ.get("XLA_FLAGS", ""),
             "deterministic": DETERMINISTIC_FLAG in os.environ.get("XLA_FLAGS", "").split()}
@@ -253,7 +175,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
         meta.update(host_index=cluster.host_index, num_hosts=cluster.num_hosts)
     n_before = len(records)
     method = planner_label(cfg.planner)
-    bar = _Progress(total, len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
+    bar = J.Progress.of(job, progress)
     t0 = time.time()
 
     def on_done(rec: Dict[str, Any]):
@@ -267,8 +189,8 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     def flush(final: bool = False):
         meta["wall_s"] = time.time() - t0
         meta["finished" if final else "updated"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
-        meta["throughput"] = _throughput(len(records) - n_before, meta["wall_s"], n_dev,
-                                         sum(v.get("compile_s", 0.0) for v in timing.values()))
+        meta["throughput"] = R.throughput(len(records) - n_before, meta["wall_s"], n_dev,
+                                          sum(v.get("compile_s", 0.0) for v in timing.values()))
         meta["throughput"]["device_s"] = round(sum(v.get("device_s", 0.0) for v in timing.values()), 3)
         from ledger_jax import export_cache as EC
         meta["export_cache"] = {"dir": EC.directory(), **EC.STATS}    # traced programs loaded / exported
@@ -282,10 +204,10 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     main_thread = threading.current_thread() is threading.main_thread()
     prev = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
     try:
-        for t in task_names:
+        for t in job.tasks:
             if not pending[t]:
                 continue
-            H.run_task(envs.TASKS[t], run_cfg, planner, policy, pending[t], on_done,
+            H.run_task(envs.TASKS[t], run_cfg, job.planner, job.policy, pending[t], on_done,
                        should_stop=_check_stop, timings=timing)
             flush()
             _check_stop()

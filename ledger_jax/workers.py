@@ -9,8 +9,9 @@ device by time slicing unless CUDA MPS runs their kernels at once (``field 'mps'
 time but did not add device throughput (run 4); under MPS, 4 processes of the 150-world physics
 step ran 2.3x the steps/s of time slicing (run 6).
 
-How: the sweep process becomes a scheduler. It resolves the task list and the pending episodes
-as ``sweep.run`` does, then starts one child per task with work left (``python -m
+How: the sweep process becomes a scheduler. It prepares the job as ``sweep.run`` does
+(``ledger_jax.job.prepare``: tasks, planner and policy checks, resume, pending episodes; the
+policy's weights are not loaded here), then starts one child per task with work left (``python -m
 ledger_jax.sweep`` with the same config, that task only and the hidden ``--worker-part I``),
 at most N at a time, the most expensive first (``task_cost``: measured seconds per episode where
 known, ``MEASURED_S_PER_EPISODE``), and the next one when a child ends. A child is a ``WorkerPart``: it runs all of its task's pending episodes and appends them to
@@ -173,21 +174,6 @@ def _log_tail(path: str, n: int = 6) -> str:
         return ""
 
 
-def _check_planner_and_policy(cfg: C.SweepConfig) -> None:
-    """The checks ``sweep.run`` makes before any episode, without building the policy (a
-    checkpoint load belongs in the children; the parent never touches the device)."""
-    from ledger_jax import harness as H
-    from ledger_jax.planner import make_planner
-    import policies
-    try:
-        make_planner(cfg.planner, **H.planner_kwargs(cfg)).check()
-    except (KeyError, TypeError, ValueError, RuntimeError) as e:
-        raise C.ConfigError(f"field 'planner': {e}") from None
-    if cfg.policy not in policies.POLICIES:
-        raise C.ConfigError(f"field 'policy': unknown policy {cfg.policy!r}{C.suggest(cfg.policy, policies.POLICIES)} "
-                            f"(valid: {', '.join(policies.POLICIES)})")
-
-
 class _Pool:
     """# host: the running children, at most ``n`` at once; their part files feed the progress bar."""
 
@@ -266,29 +252,16 @@ def run(cfg: C.SweepConfig, progress: bool = True) -> Dict[str, Any]:
     written to ``cfg.out``). Raises ``KeyboardInterrupt`` after a stop, ``WorkersFailed`` when a
     child failed (both after merging what finished)."""
     import envs
-    from ledger_jax import sweep as S
+    from ledger_jax import job as J
 
     C.validate(cfg)
+    job = J.prepare(cfg, load_policy=False)    # a checkpoint load belongs in the children
     cfg = C.resolved(cfg, in_child=True)     # the parent never starts JAX's backend: the children need the device
-    task_names = C.resolve_tasks(cfg.tasks, envs.TASKS)
-    _check_planner_and_policy(cfg)
-    os.makedirs(cfg.out, exist_ok=True)
-    held = [p for p in [os.path.join(cfg.out, "episodes.jsonl")] + DI.part_files(cfg.out) if os.path.exists(p)]
-    if held and not cfg.resume:
-        raise C.ConfigError(f"field 'out': {cfg.out} already holds {os.path.basename(held[0])}; pass --resume to "
-                            f"continue it or choose another --out")
-    records = DI.read_all(cfg.out) if cfg.resume else []
+    records, pending, suites = job.records, job.pending, job.suites
     n_before = len(records)
-    indices = range(cfg.episode_offset, cfg.episode_offset + cfg.episodes)
-    wanted, pending = DI.Cluster().assign(task_names, cfg.split, cfg.seeds, indices,
-                                          {R.episode_key(r) for r in records})
-    in_scope = [r for r in records if R.episode_key(r) in wanted]
     queue = schedule(pending, envs.TASKS)
-    suites = {t: envs.TASKS[t].suite for t in task_names}
-    suites.update({r["task"]: envs.TASKS[r["task"]].suite for r in records if r["task"] in envs.TASKS})
-
-    bar = S._Progress(len(wanted), len(in_scope), sum(r["status"] == "success" for r in in_scope), progress)
-    pool = _Pool(cfg, {t: len(v) for t, v in pending.items()}, wanted, bar, envs.TASKS)
+    bar = J.Progress.of(job, progress)
+    pool = _Pool(cfg, {t: len(v) for t, v in pending.items()}, job.wanted, bar, envs.TASKS)
     mps = M.Mps(cfg.mps, min(cfg.workers, len(queue)), cfg.backend)
     try:
         pool.env.update(mps.start())         # before any child; mps = 'on' that cannot start fails here
@@ -365,14 +338,13 @@ def merge(cfg: C.SweepConfig, records: List[Dict[str, Any]], suites: Mapping[str
     sweep writes it, and ``worker_runs`` (each child: status, log, timing, throughput). The
     episode files are gathered by ``distributed.read_all`` / ``write_merged``, as ``--merge``
     does; only the metadata differs from ``distributed.merge`` (there the first part's)."""
-    from ledger_jax import sweep as S
     DI.write_merged(cfg.out, records)
     first = next((r for r in runs if r.get("device")), {})
-    tp = S._throughput(n_new, wall_s, 1)
+    tp = R.throughput(n_new, wall_s, 1)
     tp.pop("episodes_per_hour_steady")      # compiles of different workers overlap: no wall - compile
     tp["workers"] = cfg.workers
     tp["compile_s"] = round(sum((r.get("timing") or {}).get("compile_s", 0.0) for r in runs), 3)
-    meta = {"config": cfg.to_dict(), "versions": first.get("versions") or S._versions(),
+    meta = {"config": cfg.to_dict(), "versions": first.get("versions") or R.versions(),
             "device": first.get("device"), "devices": 1, "workers": cfg.workers, "mps": mps, "started": started,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"), "method": f"{cfg.planner}+{cfg.policy}",
             "wall_s": round(wall_s, 3), "throughput": tp,

@@ -155,3 +155,24 @@ def test_backend_auto_is_resolved_once():
     with pytest.raises(ValueError, match="'backend': resolve 'auto' first"):
         M.Mps("auto", 2, "auto")
     assert C.valid_names("backend")[0] == "auto" and "cpu" in C.valid_names("backend")
+
+
+def test_job_preparation_refuses_a_started_out_and_resumes_it(tmp_path):
+    """``job.prepare`` (shared by the sweep and the ``--workers`` parent): any part file left in
+    ``out`` means a started sweep; with ``resume`` its episodes count as done."""
+    from ledger_jax import job as J
+    out = tmp_path / "out"
+    out.mkdir()
+    R.append_episode(str(out / "episodes.part-3.jsonl"), dict(_rec("BinFill", 7, 1, True), suite="Counting"))
+    cfg = C.SweepConfig(tasks=("BinFill", "Permanence"), episodes=2, out=str(out))
+    with pytest.raises(C.ConfigError, match="field 'out'.*already holds episodes.part-3.jsonl; pass --resume"):
+        J.prepare(cfg, load_policy=False)
+    import dataclasses
+    job = J.prepare(dataclasses.replace(cfg, resume=True), load_policy=False)
+    assert job.tasks[0] == "BinFill" and set(job.tasks[1:]) == {"VideoUnmask", "ButtonUnmask", "VideoUnmaskSwap",
+                                                                "ButtonUnmaskSwap"}
+    assert job.pending["BinFill"] == [(7, 0)] and job.pending["VideoUnmask"] == [(7, 0), (7, 1)]
+    assert [r["index"] for r in job.in_scope] == [1] and job.suites["BinFill"] == "Counting"
+    assert job.policy is None and job.planner.name == "ledger"
+    with pytest.raises(C.ConfigError, match="field 'policy'.*unknown policy 'scripte'"):
+        J.prepare(dataclasses.replace(cfg, policy="scripte", resume=True), load_policy=False)

@@ -15,15 +15,7 @@ planner's annotated frame), ``timing`` (``RunTiming``).
 The low-level policy is any ``policies.base.Policy`` (registry ``policies.POLICIES``): the loop
 calls its ``init``/``begin``/``act`` on the device and ``before_chunk`` on the host.
 """
-from ledger_jax.harness.planning import planner_kwargs
 from ledger_jax.harness.scheduler import TaskRunner, run_task
 from ledger_jax.harness.timing import RunTiming, device_peak_bytes
 
-
-def make_policy(cfg):
-    """The low-level policy named in the config (registry ``policies.POLICIES``)."""
-    from policies import make_policy as mk
-    return mk(cfg.policy, checkpoint=cfg.checkpoint)
-
-
-__all__ = ["RunTiming", "TaskRunner", "device_peak_bytes", "make_policy", "planner_kwargs", "run_task"]
+__all__ = ["RunTiming", "TaskRunner", "device_peak_bytes", "run_task"]

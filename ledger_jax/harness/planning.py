@@ -15,8 +15,6 @@ import asyncio
 import concurrent.futures
 import hashlib
 import threading
-from typing import Any, Dict
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,23 +22,6 @@ import numpy as np
 from envs.tasks import base as TB
 from envs.tasks import subgoal as sg
 from envs.vocab import EVENTS
-
-
-def planner_kwargs(cfg) -> Dict[str, Any]:
-    """Options for ``make_planner`` from the sweep config (only a planner that ``takes_options``:
-    the LLM backends; an unknown name gets none, so ``make_planner`` names it)."""
-    from ledger_jax.planner import PLANNERS
-    if cfg.planner not in PLANNERS or not PLANNERS[cfg.planner].takes_options:
-        return {}
-    out = {"max_reprompts": cfg.max_reprompts, "concurrency": cfg.planner_concurrency,
-           "timeout_s": cfg.planner_timeout_s}
-    if cfg.planner_model:
-        out["model"] = cfg.planner_model
-    if cfg.planner_base_url:
-        out["base_url"] = cfg.planner_base_url
-    if cfg.planner_cache:
-        out["cache_dir"] = cfg.planner_cache
-    return out
 
 
 class AsyncPlanner:

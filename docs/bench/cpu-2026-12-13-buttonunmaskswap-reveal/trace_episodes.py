@@ -7,7 +7,7 @@ import numpy as np
 import jax, jax.numpy as jnp
 sys.path.insert(0, ".")
 import envs
-from ledger_jax import config as C, harness as H
+from ledger_jax import config as C, harness as H, job as J
 from ledger_jax.harness import device as D
 from ledger_jax.planner import make_planner
 from envs.tasks import base as TB
@@ -71,7 +71,7 @@ def main():
     cfg = C.SweepConfig(tasks=(a.task,), planner=a.planner, backend="cpu", batch=a.batch, out=a.out)
     task = envs.TASKS[a.task]
     planner = make_planner(a.planner)
-    runner = DiagRunner(task, cfg, planner, H.make_policy(cfg))
+    runner = DiagRunner(task, cfg, planner, J.make_policy(cfg))
     runner.traces = {}
     recs = []
     t0 = time.time()

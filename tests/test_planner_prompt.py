@@ -5,7 +5,7 @@ import re
 import pytest
 
 from envs import vocab
-from ledger_jax.planner import (Completed, Step, build_prompt, fill_step, format_memory, make_planner, parse_prompt,
+from ledger_jax.planner import (Completed, Step, build_prompt, format_memory, make_planner, parse_prompt,
                                 system_message, tracker_view, Decision)
 from ledger_jax.planner.prompt import PromptError
 
@@ -68,8 +68,8 @@ def test_ledger_planner_on_the_appendix_prompt():
     assert [(s.action, s.obj, s.subgoal, s.event) for s in r.steps] == [
         ("pick", "B", "pick up the container at <> that hides the green cube", "grasp")]
     live = {o["id"]: o["position"] for o in parse_prompt(APPENDIX_PROMPT).memory["objects"]}
-    assert fill_step(r.steps[0], live) == "pick up the container at <93, 119> that hides the green cube"
-    assert fill_step(r.steps[0], {"B": [119.1, 93.4]}) == "pick up the container at <93, 119> that hides the green cube"
+    assert r.steps[0].ground(live).subgoal == "pick up the container at <93, 119> that hides the green cube"
+    assert r.steps[0].ground({"B": [119.1, 93.4]}).subgoal == "pick up the container at <93, 119> that hides the green cube"
 
 
 def test_second_decision_of_the_appendix_defers():
@@ -155,10 +155,10 @@ def test_build_prompt_errors_name_the_field():
         build_prompt({"objects": [{"id": "A", "description": "cube"}]}, [], None, None, "x")
 
 
-def test_fill_step_two_slots_and_errors():
+def test_ground_two_slots_and_errors():
     s = Step("push", "C,D", "close the gripper and push the cube at <> to the target at <>", "arrive")
-    assert fill_step(s, {"C": [10.4, 20.6], "D": [30, 40]}) == \
-        "close the gripper and push the cube at <21, 10> to the target at <40, 30>"
+    assert s.ground({"C": [10.4, 20.6], "D": [30, 40]}) == Step(
+        "push", "C,D", "close the gripper and push the cube at <21, 10> to the target at <40, 30>", "arrive")
     with pytest.raises(ValueError, match="'D'"):
-        fill_step(s, {"C": [1, 2], "D": None})
-    assert fill_step(Step("put down", "B", "put down the cube", "release"), {}) == "put down the cube"
+        s.ground({"C": [1, 2], "D": None})
+    assert Step("put down", "B", "put down the cube", "release").ground({}).subgoal == "put down the cube"

@@ -27,10 +27,10 @@ class RunningEpisode:
     track_slots: List[int]
     transcript: Optional[str] = None
     demo_rows: Optional[Dict[str, list]] = None
-    completed: List[Any] = dataclasses.field(default_factory=list)
-    plan: List[Any] = dataclasses.field(default_factory=list)       # remaining steps after the current one
-    current: Any = None                                              # the step being executed
-    subgoal: str = ""                                                # the sentence handed to the policy ('' none)
+    completed: List[Any] = dataclasses.field(default_factory=list)  # planner.Completed: the confirmed steps
+    steps: List[Any] = dataclasses.field(default_factory=list)      # the plan's steps after the current one
+    step: Any = None                                                 # the step being executed (as planned)
+    subgoal: str = ""                                                # its subgoal as handed over ('' none)
     decisions: List[Dict[str, Any]] = dataclasses.field(default_factory=list)
     accounting: Any = None
     pending: Optional[concurrent.futures.Future] = None

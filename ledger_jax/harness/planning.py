@@ -3,9 +3,9 @@
 ``request``: a decision for every episode waiting at its start (after its demonstration) or at a
 confirmed boundary, built from the ledger (``perception.memory`` + ``build_prompt``), sent to
 the planner in one ``decide_batch`` on a background asyncio loop (``AsyncPlanner``). ``apply``:
-the plans that have arrived are applied at the next chunk boundary: the first step's ``<>`` filled
-from the live tracks, encoded (``envs.tasks.subgoal.encode``) and handed to the slots
-(``device.begin``). Decision loops: ``once`` pops the stored plan at each boundary, ``redecide``
+the plans that have arrived are applied at the next chunk boundary: the plan's first ``Step`` is
+grounded in the live tracks (``Step.ground`` fills its ``<>``) and its subgoal, encoded
+(``envs.tasks.subgoal.encode``), handed to the slot (``device.begin``). Decision loops: ``once`` pops the stored plan at each boundary, ``redecide``
 asks again without the carried plan, ``carry`` shows it. An empty plan defers: the empty subgoal
 for the rest of the episode. ``invalid_plan`` / ``planner_error`` end the episode as failed.
 """
@@ -86,7 +86,7 @@ def wait_any(host, when=concurrent.futures.FIRST_COMPLETED, timeout: float = 1.0
 def request(r, host, aplanner: AsyncPlanner, st) -> bool:
     """Start a decision for every waiting episode of runner ``r`` that has none in flight. True if any
     started. ``st``: (active, waiting, status) of every slot, on the host."""
-    from ledger_jax.planner import Completed, Decision, Step, build_prompt
+    from ledger_jax.planner import Completed, Decision, build_prompt
     waiting = [i for i in range(r.B) if host[i] is not None and st[0][i] and st[1][i]
                and st[2][i] == TB.RUNNING and host[i].pending is None and host[i].end_reason is None]
     if not waiting:
@@ -99,12 +99,12 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
     # out before the release (boundaries: ``dropped``) did not complete and is not recorded.
     for i in waiting:
         h = host[i]
-        if h.current is not None:
+        if h.step is not None:
             if bool(view[3][i]):
                 h.dropped_steps += 1
             else:
-                h.completed.append(Completed(h.current, int(view[2][i])))
-            h.current = None
+                h.completed.append(Completed(h.step, int(view[2][i])))
+            h.step = None
     # Steps that need no planner call: a carried 'once' plan, or a deferral.
     decide = []
     for i in waiting:
@@ -126,22 +126,16 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
         memory = r.perception.memory(trk_i, h.descriptions, h.transcript, jax.tree.map(lambda x: x[i], rests_events))
         gripper = h.gripper(np.nonzero(view[1][i])[0])
         letter = h.letter_of_slot()
-        remaining = h.plan if r.mode == "carry" else None
+        remaining = h.steps if r.mode == "carry" else None
         if not h.decisions:
             remaining = None
         prompt = build_prompt(memory, h.completed, remaining, gripper, h.instruction)
         oracle_steps = None
-        if oracle is not None:
-            sub_i = jax.tree.map(lambda x: x[i], oracle[0])
-            text = sg.sentence(sub_i)
-            tid = int(sub_i.tid)
-            if tid >= 0:
-                from envs import vocab
-                t = vocab.TEMPLATES[tid]
-                objs = [letter.get(int(o)) for o in oracle[1][i] if int(o) >= 0]
-                oracle_steps = [Step(t.action, ",".join(o for o in objs if o) or None, text, t.event)]
-            else:
-                oracle_steps = []
+        if oracle is not None:        # the task oracle's next subgoal; the planner makes it a Step
+            subgoal = jax.tree.map(lambda x: x[i], oracle[0])
+            objs = [letter.get(int(o)) for o in oracle[1][i] if int(o) >= 0]
+            oracle_steps = ([{"subgoal": sg.sentence(subgoal), "obj": ",".join(o for o in objs if o) or None}]
+                            if int(subgoal.tid) >= 0 else [])
         d = Decision(episode_id=i, prompt=prompt, tracked_ids=h.letters, gripper=gripper,
                      oracle_steps=oracle_steps, accounting=h.accounting,
                      image=r.frames.annotated(slots.s, i, h, trk_i) if r.planner.wants_image else None)
@@ -155,16 +149,15 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
 
 
 def apply(r, host) -> None:
-    """Apply every plan that has arrived for runner ``r``: fill the first step from the live tracks
-    and hand it to the slot (``r.begin``); end the episodes whose plan is invalid (``r.stop``)."""
-    from ledger_jax.planner import fill_step
+    """Apply every plan that has arrived for runner ``r``: ground its first step in the live tracks
+    and hand its subgoal to the slot; end the episodes whose plan is invalid (``r.stop``)."""
     ready = [i for i in range(r.B) if host[i] is not None and host[i].pending is not None
              and host[i].pending.done()]
     if not ready:
         return
     pos = np.asarray(jax.device_get(r.slots.trk.position))
     mask = np.zeros(r.B, bool)
-    subs = {}                                    # slot -> its first step's SubgoalArray (numpy)
+    subgoals = {}                                # slot -> its step's subgoal, encoded (SubgoalArray, numpy)
     events = np.full(r.B, EVENTS.index("none"), np.int32)
     stop = np.zeros(r.B, bool)
     for i in ready:
@@ -185,38 +178,33 @@ def apply(r, host) -> None:
                 h.end_reason = res.status
                 stop[i] = True
                 continue
-            h.plan = list(res.steps)
+            h.steps = list(res.steps)
             if not res.steps:
                 h.deferred = True
-        step = h.plan.pop(0) if (h.plan and not h.deferred) else None
+        step = h.steps.pop(0) if (h.steps and not h.deferred) else None
         if step is None:
             h.deferred = True
-            sentence = ""
-            event = "none"
+            h.subgoal, event = "", "none"
         else:
-            positions = {l: pos[i, k] for k, l in enumerate(h.letters)}
             try:
-                sentence = fill_step(step, positions)
-                sub = sg.encode(sentence)
+                grounded = step.ground({l: pos[i, k] for k, l in enumerate(h.letters)})
+                subgoals[i] = sg.encode(grounded.subgoal)
             except Exception as e:  # noqa: BLE001 - an unfillable step is an invalid plan
                 h.end_reason = "invalid_plan"
                 h.decisions[-1].setdefault("errors", []).append(f"fill: {e}")
                 stop[i] = True
                 continue
-            subs[i] = sub
-            event = step.event
-            h.current = step
+            h.step, h.subgoal, event = step, grounded.subgoal, step.event
         if res is not None or step is not None:
-            h.decisions[-1].setdefault("subgoal", sentence)
+            h.decisions[-1].setdefault("subgoal", h.subgoal)
         mask[i] = True
         events[i] = EVENTS.index(event)
-        h.subgoal = sentence
     if stop.any():
         r.stop(stop)
     if mask.any():
-        batch = sg.empty_np(r.B)              # empty subgoals, then the filled steps' rows
+        batch = sg.empty_np(r.B)              # empty subgoals, then the grounded steps' rows
         leaves = jax.tree.leaves(batch)
-        for i, sub in subs.items():
-            for dst, src in zip(leaves, jax.tree.leaves(sub)):
+        for i, subgoal in subgoals.items():
+            for dst, src in zip(leaves, jax.tree.leaves(subgoal)):
                 dst[i] = src
         r.slots = r._jit_begin(r.slots, jnp.asarray(mask), jax.tree.map(jnp.asarray, batch), jnp.asarray(events))

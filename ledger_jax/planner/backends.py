@@ -71,7 +71,8 @@ def _as_step(s, i: int) -> Step:
 
 
 class OraclePlanner(Planner):
-    """``oracle``: the task's ground-truth steps, passed in ``Decision.oracle_steps`` by the harness."""
+    """``oracle``: the task's ground-truth steps, passed in ``Decision.oracle_steps`` by the harness
+    (the task oracle's subgoal sentences and objects; this backend makes them ``Step``s)."""
     name = "oracle"
     label = "Oracle"
     answers_at_once = True

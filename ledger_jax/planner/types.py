@@ -26,7 +26,7 @@ failed with that reason; it is never executed.
 from __future__ import annotations
 
 import dataclasses
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -53,8 +53,9 @@ def check_decision_loop(mode: str) -> str:
 
 @dataclasses.dataclass(frozen=True)
 class Step:
-    """One planned step. ``subgoal`` keeps its ``<>`` slots; ``obj`` names the tracked id(s)
-    whose live positions fill them, comma separated for two-slot templates ("C,D")."""
+    """One planned step, from the planner to the policy. ``subgoal`` keeps its ``<>`` slots until
+    the step is handed over (``ground``: the live positions of ``obj`` fill them); ``obj`` names the
+    tracked id(s), comma separated for two-slot templates ("C,D"); ``event`` ends the step."""
     action: str
     obj: Optional[str]
     subgoal: str
@@ -63,6 +64,25 @@ class Step:
     @property
     def objs(self) -> Tuple[str, ...]:
         return tuple(o.strip() for o in self.obj.split(",")) if self.obj else ()
+
+    def ground(self, positions_by_id: Mapping[str, Any]) -> "Step":
+        """The step as the policy gets it: each ``<>`` of ``subgoal`` filled with its object's live
+        ``<y, x>`` (rounded (pos[1], pos[0]) of the ledger's [x, y]); a step without slots as it is.
+        ``ValueError`` when ``obj`` does not name one id per slot or an id has no live position."""
+        n = self.subgoal.count("<>")
+        if n == 0:
+            return self
+        ids = self.objs
+        if len(ids) != n:
+            raise ValueError(f"step {self.subgoal!r} has {n} slot(s) but obj={self.obj!r}")
+        coords = []
+        for o in ids:
+            p = positions_by_id.get(o)
+            if p is None:
+                raise ValueError(f"no live position for obj {o!r} (positions known for {sorted(positions_by_id)})")
+            coords.append((float(p[1]), float(p[0])))
+        from envs import vocab
+        return dataclasses.replace(self, subgoal=vocab.fill_coords(self.subgoal, coords))
 
     def to_json(self) -> dict:
         return {"action": self.action, "obj": self.obj, "subgoal": self.subgoal}
@@ -104,7 +124,8 @@ class Decision:
     image: the annotated front frame, uint8 [H, W, 3], for multimodal backends.
     tracked_ids: ids the reply may reference (the ledger's object ids).
     gripper: the id held now, or None when the gripper is empty.
-    oracle_steps: the task's ground-truth steps, used only by the ``oracle`` backend.
+    oracle_steps: the task's ground-truth steps, used only by the ``oracle`` backend: ``Step``s, or
+        ``{"subgoal": sentence, "obj": ids}`` dicts that the backend makes into ``Step``s.
     accounting: this episode's running cost; the planner adds each result to it."""
     episode_id: int
     prompt: str

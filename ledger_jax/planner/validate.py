@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import re
-from typing import Any, List, Mapping, Optional, Sequence, Tuple
+from typing import Any, List, Optional, Sequence, Tuple
 
 from envs import vocab
 from ledger_jax.planner.types import Step
@@ -126,21 +126,3 @@ def validate(reply: Any, tracked_ids: Sequence[str], gripper: Optional[str]) -> 
 def steps_json(steps: Sequence[Step]) -> str:
     """The canonical one-line reply for a list of steps."""
     return json.dumps({"steps": [s.to_json() for s in steps]})
-
-
-def fill_step(step: Step, positions_by_id: Mapping[str, Any]) -> str:
-    """The sentence handed to the policy: each ``<>`` filled with its object's live ``<y, x>``
-    (rounded (pos[1], pos[0]) of the ledger's [x, y]). Sentences without slots come back unchanged."""
-    n = step.subgoal.count("<>")
-    if n == 0:
-        return step.subgoal
-    ids = step.objs
-    if len(ids) != n:
-        raise ValueError(f"step {step.subgoal!r} has {n} slot(s) but obj={step.obj!r}")
-    coords = []
-    for o in ids:
-        p = positions_by_id.get(o)
-        if p is None:
-            raise ValueError(f"no live position for obj {o!r} (positions known for {sorted(positions_by_id)})")
-        coords.append((float(p[1]), float(p[0])))
-    return vocab.fill_coords(step.subgoal, coords)

@@ -98,7 +98,7 @@ def test_episodes_bench_compile_only_runs_no_episode(capsys):
 
 
 def test_runner_compile_rejects_unknown_mode():
-    from envs.rollout import cached_runner
+    from policies.rollout import cached_runner
     r = cached_runner("PickXtimes", backend="cpu")
     with pytest.raises(ValueError, match="mode: unknown mode 'greedy'"):
         r.compile(r.env.episodes("test", 0, [0]), mode="greedy")

@@ -38,7 +38,7 @@ def demo():
 def library():
     """envs.scene's Franka scene with every object-library kind placed on the table (tile culling)."""
     scene_mod = pytest.importorskip("envs.scene")
-    from ledger_jax.bench.render import LIBRARY, forward, library_states
+    from envs.render.scenes import LIBRARY, forward, library_states
     scene = scene_mod.build_scene(scene_mod.SceneSpec(**LIBRARY, stick=1))
     data = forward(scene, *library_states(scene, 1, seed=1)[0])
     xpos, xquat = data.xpos.astype(np.float32), data.xquat.astype(np.float32)
@@ -332,7 +332,7 @@ def _episode_states(name, indices):
 def _poses(scene, states):
     """xpos [B,nbody,3], xquat [B,nbody,4], rgba [B,ngeom,4] of ``_episode_states``-like states
     (C MuJoCo forward kinematics)."""
-    from ledger_jax.bench.render import forward
+    from envs.render.scenes import forward
     ds = [forward(scene, q, mp, mq) for q, mp, mq, _ in states]
     return (np.stack([d.xpos for d in ds]).astype(np.float32), np.stack([d.xquat for d in ds]).astype(np.float32),
             np.stack([st[3] for st in states]))
@@ -494,7 +494,7 @@ def test_render_batch_equals_vmap_render_library(library):
     fallback (a crowded batch that overflows the batch lists), with only the shadow rays falling back
     (tiny shadow batch_frac), and when a world overflows its per-world pair_cap (the fallback
     reproduces the dropped counts). Two renderers, each compiled once for both of its batches."""
-    from ledger_jax.bench.render import forward, library_states
+    from envs.render.scenes import forward, library_states
     scene = library[0]
     ds = [forward(scene, *st) for st in library_states(scene, 3, seed=2)]
     xpos, xquat = (np.stack([getattr(d, k) for d in ds]).astype(np.float32) for k in ("xpos", "xquat"))
@@ -593,7 +593,7 @@ def test_fused_kernel_equals_xla_path(library):
     """Renderer(impl="fused"), one Pallas kernel per tile (interpreted on a CPU), draws what the XLA
     path draws: library scene, front and wrist cameras, per-world colours (an object hidden in world 1),
     tile 16 and 8; and with a box list too small for the scene, both drop the same items."""
-    from ledger_jax.bench.render import forward, library_states
+    from envs.render.scenes import forward, library_states
     scene = library[0]
     ds = [forward(scene, *st) for st in library_states(scene, 2, seed=3)]
     xpos, xquat = (np.stack([getattr(d, k) for d in ds]).astype(np.float32) for k in ("xpos", "xquat"))

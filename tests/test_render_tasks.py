@@ -8,7 +8,7 @@ import pytest
 
 import envs
 from envs.render import Renderer
-from ledger_jax.bench.render import forward
+from envs.render.scenes import forward
 from test_render import CAMERAS, GROUPS_012, _episode_states, _frames, assert_matches_mujoco_renderer
 
 

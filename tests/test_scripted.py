@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from envs.rollout import cached_runner
+from policies.rollout import cached_runner
 from envs.tasks import base
 from envs.tasks import subgoal as sg
 

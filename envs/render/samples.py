@@ -45,10 +45,10 @@ def main(argv=None) -> int:  # host
     ap.add_argument("--res", type=int, default=256)
     args = ap.parse_args(argv)
     from envs.render import Renderer
-    from ledger_jax.bench.render import _scene, world_poses
+    from envs.render.scenes import scene_by_name, world_poses
     os.makedirs(args.out, exist_ok=True)
     for name in args.scenes:
-        scene = _scene(name)
+        scene = scene_by_name(name)
         rgba = np.asarray(scene.geom_rgba, np.float32)
         if name == "demo":
             from envs.render.demo_scene import demo_poses

@@ -1,7 +1,7 @@
 """Task framework: episodes, task state, observations, sub-checks, live-event helpers.
 
 A task is a static Python object (scene, capacities, templates) plus pure single-episode
-functions over pytrees; batching is ``jax.vmap`` at the edge (``envs.rollout``, the harness).
+functions over pytrees; batching is ``jax.vmap`` at the edge (``policies.rollout``, the harness).
 
 Episode identity
     An episode is fixed by (task, split, seed, index). Its key is

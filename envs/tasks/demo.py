@@ -1,7 +1,9 @@
 """The demonstration phase of Video* tasks: scripted, physically simulated, recorded at 20 Hz.
 
 The demonstration robot is the scripted executor driven by the task's privileged plan
-(``task.demo_plan``: subgoals naming object slots directly); the task's live events
+(``task.demo_plan``: subgoals naming object slots directly; ``demo_next`` hands it the next item,
+``demo_over`` says when plan and live events are done: the one driver every demonstration uses,
+here, in the closed loop and in the executor's rollouts); the task's live events
 (container reveals, swaps) run inside the same env step. ``run_demo`` scans
 ``task.demo_steps`` control steps and records the state each step (and, when asked, the
 front and wrist frames through ``envs.render``). ``length`` is the tick at which the plan
@@ -21,7 +23,6 @@ import numpy as np
 from flax import struct
 
 from envs.tasks import base
-from envs.tasks import subgoal as sg
 
 
 @struct.dataclass
@@ -40,24 +41,44 @@ class DemoRecord:
     front_seg: jax.Array       # int32[T, H, W] (shape [0] without frames)
 
 
-def run_demo(env, ep, s, executor=None, frames: bool = False, steps: int | None = None):
+def next_item(env, est, i, ep, active=True):
+    """The demonstration plan's next item for the robot whose executor state is ``est``: item ``i``
+    is taken once the previous one is done (``est.done``), while ``active`` and items are left.
+    Returns (subgoal, taken, next index, items in the plan). Single episode."""
+    plan, count = env.task.demo_plan(ep)
+    take = active & est.done & (i < count)
+    sub = jax.tree.map(lambda p: p[jnp.minimum(i, plan.tid.shape[0] - 1)], plan)
+    return sub, take, i + take.astype(jnp.int32), count
+
+
+def demo_next(env, executor, est, i, s, ep, active=True):
+    """The demonstration driver: ``executor`` (the scripted executor's ``begin(est, subgoal, state)``)
+    is handed the plan's next item when ``next_item`` takes one. Returns (executor state, next
+    index, items in the plan)."""
+    sub, take, i, count = next_item(env, est, i, ep, active)
+    est = jax.tree.map(lambda a, b: jnp.where(take, a, b), executor.begin(est, sub, s), est)
+    return est, i, count
+
+
+def demo_over(env, ep, est, i, count, s):
+    """The plan is done (every item taken, the last one finished) and so are the task's live events
+    (``s``: the state after the step)."""
+    return (i >= count) & est.done & env.task.demo_finished(ep, s.task, s.obs)
+
+
+def run_demo(env, ep, s, executor, frames: bool = False, steps: int | None = None):
     """(EnvState after the demonstration, DemoRecord). Single episode; vmap at the call site.
+    ``executor``: the demonstration robot (the scripted executor, ``policies.scripted.Executor``).
     ``steps`` shortens the scan (tests); the state is then left in the demonstration phase."""
-    from policies.scripted import Executor
     task = env.task
-    ex = executor if executor is not None else Executor(env)
-    plan, count = task.demo_plan(ep)
-    est = ex.init(s)
+    est = executor.init(s)
 
     def body(carry, _):
         s, est, i, length = carry
-        take = est.done & (i < count)
-        nxt = jax.tree.map(lambda p: p[jnp.minimum(i, plan.tid.shape[0] - 1)], plan)
-        est = jax.tree.map(lambda a, b: jnp.where(take, a, b), ex.begin(est, nxt, s), est)
-        i = i + take.astype(jnp.int32)
-        action, est = ex.act(est, s)
+        est, i, count = demo_next(env, executor, est, i, s, ep)
+        action, est = executor.act(est, s)
         s = env.step(ep, s, action)
-        over = (i >= count) & est.done & task.demo_finished(ep, s.task, s.obs)
+        over = demo_over(env, ep, est, i, count, s)
         length = jnp.where((length < 0) & over, s.task.demo_t, length)
         o = s.obs
         rec = dict(q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos, obj_quat=o.obj_quat,

@@ -3,7 +3,7 @@
     env = envs.make("VideoUnmask", backend="cpu")
     ep = env.episode("test", seed=0, index=3)          # Episode pytree (jit/vmap over index)
     s = env.reset(ep)                                  # EnvState (demo phase if the task has one)
-    s, rec = env.demo(ep, s)                           # scripted demonstration (Video* tasks)
+    s, rec = env.demo(ep, s, executor)                 # the demonstration (Video* tasks), executor the robot
     s = env.step(ep, s, action)                        # action f32[8]: 7 joint targets + gripper
     sub, objs = env.oracle(ep, s)                      # ground-truth next subgoal, <y, x> filled
 
@@ -142,6 +142,6 @@ class Env:
         return sub.replace(yx=yx, obj=jnp.full((2,), -1, jnp.int32)), objs
 
     # ---- demonstration
-    def demo(self, ep: Episode, s: EnvState, executor=None, frames: bool = False, steps: int | None = None):
+    def demo(self, ep: Episode, s: EnvState, executor, frames: bool = False, steps: int | None = None):
         from envs.tasks.demo import run_demo
         return run_demo(self, ep, s, executor, frames, steps)

@@ -35,7 +35,7 @@ def main(argv=None) -> int:
     import envs
     from envs.physics import enable_compilation_cache
     from ledger_jax.harness import RunTiming
-    from envs.rollout import Runner, run_episodes
+    from policies.rollout import Runner, run_episodes
     from envs.tasks import base
     enable_compilation_cache()
     names = list(envs.TASKS) if args.tasks == "all" else [t.strip() for t in args.tasks.split(",") if t.strip()]

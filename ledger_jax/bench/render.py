@@ -24,8 +24,6 @@ import time
 
 import numpy as np
 
-# Object library scene of the benchmark when no task is named (capacities like the larger tasks).
-LIBRARY = dict(cube=6, container=3, button=1, target=2, bin=1, peg=1, box_hole=1)
 
 
 def _check_scene_name(name: str) -> None:  # host
@@ -34,58 +32,6 @@ def _check_scene_name(name: str) -> None:  # host
     if name not in valid:
         close = difflib.get_close_matches(name, valid, n=len(valid), cutoff=0.0)
         raise SystemExit(f"error: --scene {name!r} unknown (valid: {', '.join(close)})")
-
-
-def _scene(name: str):  # host
-    """(scene, qpos-poser) for ``library`` (envs.scene), ``demo`` (renderer's own MJCF) or a task
-    (``main`` has checked the name with ``_check_scene_name``)."""
-    if name == "demo":
-        from envs.render.demo_scene import demo_scene
-        return demo_scene()
-    from envs.scene import SceneSpec, build_scene
-    if name == "library":
-        return build_scene(SceneSpec(**LIBRARY))
-    from envs import TASKS
-    return TASKS[name].scene
-
-
-def library_states(scene, worlds: int, seed: int = 0):  # host
-    """Per world (qpos, mocap_pos, mocap_quat): every object slot placed in a jittered grid on the
-    table (random yaw), arm at home. Scenes without object slots keep their model defaults."""
-    m = scene.mj_model
-    rng = np.random.default_rng(seed)
-    if not hasattr(scene, "obj_qpos_adr"):
-        return [(m.qpos0.copy(), m.body_pos[m.body_mocapid >= 0].copy(),
-                 m.body_quat[m.body_mocapid >= 0].copy())] * worlds
-    from envs.scene import default_state, place_objects
-    qpos0, mp0, mq0 = default_state(scene)
-    n = scene.nobj
-    cols = int(np.ceil(np.sqrt(n)))
-    grid = np.array([[-0.25 + 0.5 * (i // cols) / max(cols - 1, 1), -0.3 + 0.6 * (i % cols) / max(cols - 1, 1)]
-                     for i in range(n)], np.float32)
-    out = []
-    for _ in range(worlds):
-        xy = grid + rng.uniform(-0.02, 0.02, grid.shape)
-        pos = np.concatenate([xy, scene.obj_rest_z[:, None]], -1).astype(np.float32)
-        yaw = rng.uniform(-np.pi, np.pi, n)
-        quat = np.stack([np.cos(yaw / 2), 0 * yaw, 0 * yaw, np.sin(yaw / 2)], -1).astype(np.float32)
-        out.append(tuple(map(np.asarray, place_objects(scene, qpos0, mp0, mq0, pos, quat, np.ones(n, bool)))))
-    return out
-
-
-def forward(scene, qpos, mocap_pos, mocap_quat):  # host
-    """C MuJoCo forward kinematics -> MjData (xpos, xquat, cameras) of one world."""
-    import mujoco
-    d = mujoco.MjData(scene.mj_model)
-    d.qpos[:], d.mocap_pos[:], d.mocap_quat[:] = qpos, mocap_pos, mocap_quat
-    mujoco.mj_forward(scene.mj_model, d)
-    return d
-
-
-def world_poses(scene, worlds: int, seed: int = 0):  # host
-    """xpos [N,nbody,3], xquat [N,nbody,4] of ``library_states``."""
-    ds = [forward(scene, *st) for st in library_states(scene, worlds, seed)]
-    return (np.stack([d.xpos for d in ds]).astype(np.float32), np.stack([d.xquat for d in ds]).astype(np.float32))
 
 
 def _batch_frac(text: str):  # host: argparse type of --batch-frac
@@ -202,7 +148,8 @@ def _one_scene(args, scene_name, device):  # host: build, time and compare one s
     from envs.render import Renderer
     from envs.render.renderer import BATCH_PATHS
 
-    scene = _scene(scene_name)
+    from envs.render.scenes import scene_by_name, world_poses
+    scene = scene_by_name(scene_name)
     try:
         tile = {} if args.tile is None else {"tile": args.tile}
         def make(impl):

@@ -7,7 +7,7 @@ jits each as one program (``ledger_jax.harness.scheduler``):
   ``fresh(loop, ep, cand, key) -> Slot``   a new episode: reset, the policy's state, first-frame
                                             enumeration of the tracked objects, boundary detector
   ``step(loop, sl) -> (Slot, record)``      one 20 Hz control step: the demonstration robot
-                                            (Video* tasks) or the policy acts -> physics substeps +
+                                            (Video* tasks; ``envs.tasks.demo.demo_next``) or the policy acts -> physics substeps +
                                             live events + checks -> perception (tracks, ledger) ->
                                             step-boundary detection. A slot that waits for a decision,
                                             or is finished, is frozen (its state is not advanced), so
@@ -31,6 +31,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from envs.tasks import base as TB
+from envs.tasks.demo import demo_next, demo_over
 from ledger_jax import sharding as SH
 from ledger_jax.ledger import boundaries as BD
 from ledger_jax.ledger import tracker as TR
@@ -101,27 +102,17 @@ def fresh(loop: Loop, ep, cand, key) -> Slot:
                 active=jnp.bool_(True), waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, n_fallback=z)
 
 
-def demo_begin(loop: Loop, est, demo_i, s, ep):
-    """The demonstration robot takes the next item of the task's demonstration plan once the previous
-    one is done. Returns (executor state, next item index, items in the plan)."""
-    plan, count = loop.task.demo_plan(ep)
-    take = s.task.in_demo & est.done & (demo_i < count)
-    nxt = jax.tree.map(lambda p: p[jnp.minimum(demo_i, plan.tid.shape[0] - 1)], plan)
-    est = _where(take, loop.demo_ex.begin(est, nxt, s), est)
-    return est, demo_i + take.astype(jnp.int32), count
-
-
 def step(loop: Loop, sl: Slot):
     env, task, policy = loop.env, loop.task, loop.policy
     s, ep = sl.s, sl.ep
     in_demo = s.task.in_demo
     pol, demo, demo_i = sl.pol, sl.demo, sl.demo_i
     if task.has_demo and loop.shared:          # one executor step serves the demonstration and the rollout
-        pol, demo_i, count = demo_begin(loop, pol, demo_i, s, ep)
+        pol, demo_i, count = demo_next(env, loop.demo_ex, pol, demo_i, s, ep, active=in_demo)
         action, pol, done = policy.act(pol, s, ep)
         robot = pol
     elif task.has_demo:
-        demo, demo_i, count = demo_begin(loop, demo, demo_i, s, ep)
+        demo, demo_i, count = demo_next(env, loop.demo_ex, demo, demo_i, s, ep, active=in_demo)
         demo_action, demo = loop.demo_ex.act(demo, s, ep)
         action, pol, done = policy.act(pol, s, ep)
         action = jnp.where(in_demo, demo_action, action)
@@ -130,8 +121,7 @@ def step(loop: Loop, sl: Slot):
         action, pol, done = policy.act(pol, s, ep)
     s2 = env.step(ep, s, action)
     if task.has_demo:
-        over = in_demo & (((demo_i >= count) & robot.done & task.demo_finished(ep, s2.task, s2.obs))
-                          | (s2.task.demo_t >= task.demo_steps))
+        over = in_demo & (demo_over(env, ep, robot, demo_i, count, s2) | (s2.task.demo_t >= task.demo_steps))
         s2 = _where(over, env.end_demo(ep, s2), s2)
     else:
         over = jnp.bool_(False)

@@ -1,0 +1,170 @@
+"""Run B episodes of a task with the scripted executor: demonstration, then oracle subgoals.
+
+One jitted, vmapped chunk function per task serves the whole episode: the scan body takes
+its subgoals from the task's demonstration plan while ``in_demo`` (the demo robot: the plan's
+items from ``envs.tasks.demo.next_item``, as in every demonstration), leaves
+the demonstration when ``task.demo_steps`` ticks have passed (``Env.end_demo``), and from
+then on hands the executor the oracle's next subgoal (``mode="oracle"``, the pixels filled
+from the front camera, exactly what the harness's oracle planner does) or the empty
+subgoal (``mode="privileged"``: the executor's own privileged-expert fallback, counted in
+``n_privileged``) whenever the previous step completed. Finished episodes are frozen.
+The host loops over chunks of ``chunk`` steps until every episode is decided.
+
+    res = run_episodes("VideoUnmask", indices=range(50), backend="cpu")
+    res["status"], res["reason"], res["steps"], res["episodes_per_s"]
+"""
+from __future__ import annotations
+
+import time
+from typing import Dict, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from envs.tasks import base
+from envs.tasks import subgoal as sg
+from envs.tasks.demo import demo_over, next_item
+from policies.scripted import Executor
+
+MODES = ("oracle", "privileged")
+
+
+@struct.dataclass
+class Carry:
+    s: object            # EnvState
+    est: object          # ExecState
+    plan_i: jax.Array
+    demo_len: jax.Array
+    mode: jax.Array      # 0 oracle, 1 privileged (after the demonstration)
+    fixed: object        # SubgoalArray handed instead of the oracle's when use_fixed (tests, probes)
+    use_fixed: jax.Array
+
+
+class Runner:
+    """Compiled episode runner of one ``Env`` (single-episode body, vmapped at ``chunk_fn``)."""
+
+    def __init__(self, env, executor=None, chunk: int = 100):
+        self.env = env
+        self.ex = executor if executor is not None else Executor(env)
+        self.chunk = int(chunk)
+        self._chunk_fn = jax.jit(jax.vmap(self._chunk))
+        self._init_fn = jax.jit(jax.vmap(self.init))
+        self._init_fixed_fn = jax.jit(jax.vmap(self.init))
+
+    # ---- single episode (device)
+    def init(self, ep, mode, fixed=None) -> Carry:
+        s = self.env.reset(ep)
+        use = fixed is not None
+        return Carry(s=s, est=self.ex.init(s), plan_i=jnp.int32(0), demo_len=jnp.int32(-1),
+                     mode=jnp.asarray(mode, jnp.int32), fixed=sg.empty() if fixed is None else fixed,
+                     use_fixed=jnp.bool_(use))
+
+    def _body(self, ep, c: Carry, _):
+        env, ex, task = self.env, self.ex, self.env.task
+        s, est = c.s, c.est
+        demo = s.task.in_demo
+        running = s.task.status == base.RUNNING
+        plan_sub, take_plan, plan_i, count = next_item(env, est, c.plan_i, ep, active=demo)
+        orc_sub, _ = env.oracle(ep, s)
+        roll_sub = jax.tree.map(lambda e, o: jnp.where(c.mode == 1, e, o), sg.empty(), orc_sub)
+        roll_sub = jax.tree.map(lambda f, r: jnp.where(c.use_fixed, f, r), c.fixed, roll_sub)
+        sub = jax.tree.map(lambda p, r: jnp.where(demo, p, r), plan_sub, roll_sub)
+        new = jnp.where(demo, take_plan, est.done & running)
+        est = jax.tree.map(lambda a, b: jnp.where(new, a, b), ex.begin(est, sub, s, ep), est)
+        action, est = ex.act(est, s)
+        s2 = env.step(ep, s, action)
+        over = demo & demo_over(env, ep, est, plan_i, count, s2)
+        demo_len = jnp.where((c.demo_len < 0) & over, s2.task.demo_t, c.demo_len)
+        switch = demo & (s2.task.demo_t >= task.demo_steps)
+        s2 = jax.tree.map(lambda a, b: jnp.where(switch, a, b), env.end_demo(ep, s2), s2)
+        est = est.replace(done=est.done | switch)
+        frozen = ~demo & ~running
+        s2 = jax.tree.map(lambda a, b: jnp.where(frozen, a, b), s, s2)
+        rec = dict(in_demo=demo, status=s2.task.status, stage=s2.task.stage, tcp_pos=s2.obs.tcp_pos,
+                   grip=s2.obs.grip, obj_pos=s2.obs.obj_pos, grasped=s2.obs.grasped,
+                   button_depth=s2.obs.button_depth, action=est.cur.action, phase=est.phase)
+        demo_len = jnp.where(switch & (demo_len < 0), task.demo_steps, demo_len)
+        return c.replace(s=s2, est=est, plan_i=plan_i, demo_len=demo_len), rec
+
+    def _chunk(self, ep, c: Carry):
+        return jax.lax.scan(lambda cc, x: self._body(ep, cc, x), c, None, length=self.chunk)
+
+    # ---- batch (host loop over compiled chunks)
+    def compile(self, eps, mode: str = "oracle") -> Dict[str, float]:
+        """Compile ``run``'s programs for this batch without running an episode (host). With JAX's
+        persistent cache on, a later ``run`` of the same batch shape (in any process) loads them
+        instead of compiling. Returns the seconds spent initialising and compiling."""
+        if mode not in MODES:
+            raise ValueError(f"mode: unknown mode {mode!r} (valid: {', '.join(MODES)})")
+        t0 = time.time()
+        modes = jnp.full((int(np.shape(eps.index)[0]),), MODES.index(mode), jnp.int32)
+        c = self._init_fn(eps, modes)
+        jax.block_until_ready(c)
+        t1 = time.time()
+        self._chunk_fn.lower(eps, c).compile()
+        return dict(init_s=round(t1 - t0, 2), chunk_compile_s=round(time.time() - t1, 2))
+
+    def run(self, eps, mode: str = "oracle", max_steps: int | None = None, record: bool = False, fixed=None):
+        """Run a batch of episodes (``eps`` batched Episode) to the end. Returns a dict of numpy
+        arrays: status, reason, steps, stage, demo_len, n_privileged (+ ``trace`` if record)."""
+        if mode not in MODES:
+            raise ValueError(f"mode: unknown mode {mode!r} (valid: {', '.join(MODES)})")
+        task = self.env.task
+        B = int(np.shape(eps.index)[0])
+        total = task.demo_steps + (base.EPISODE_LIMIT if max_steps is None else int(max_steps))
+        modes = jnp.full((B,), MODES.index(mode), jnp.int32)
+        c = self._init_fn(eps, modes) if fixed is None else self._init_fixed_fn(eps, modes, fixed)
+        traces = []
+        done_steps = 0
+        while done_steps < total:
+            c, rec = self._chunk_fn(eps, c)
+            done_steps += self.chunk
+            if record:
+                traces.append(jax.device_get(rec))
+            st = np.asarray(c.s.task.status)
+            in_demo = np.asarray(c.s.task.in_demo)
+            if not in_demo.any() and (st != base.RUNNING).all():
+                break
+        s = jax.device_get(c.s)
+        status = np.asarray(s.task.status).copy()
+        if max_steps is not None:
+            status = np.where(status == base.RUNNING, base.TIMEOUT, status)
+        out = dict(status=status, reason=np.asarray(s.task.reason), steps=np.asarray(s.task.t),
+                   stage=np.asarray(s.task.stage), n_stages=np.asarray(eps.n_stages),
+                   demo_len=np.asarray(c.demo_len), n_privileged=np.asarray(c.est.n_privileged),
+                   difficulty=np.asarray(eps.difficulty), index=np.asarray(eps.index))
+        if record:
+            out["trace"] = {k: np.concatenate([np.asarray(t[k]) for t in traces], axis=1) for k in traces[0]}
+        return out
+
+
+_RUNNERS: Dict = {}
+
+
+def cached_runner(task: str, backend: str = "auto", chunk: int = 100) -> Runner:  # host
+    """One compiled Runner per (task, backend, chunk) in this process (tests share them)."""
+    key = (task, backend, chunk)
+    if key not in _RUNNERS:
+        import envs
+        _RUNNERS[key] = Runner(envs.make(task, backend=backend), chunk=chunk)
+    return _RUNNERS[key]
+
+
+def run_episodes(task: str, indices: Sequence[int] = range(50), split: str = "test", seed: int = 0,
+                 backend: str = "auto", mode: str = "oracle", chunk: int = 100, runner: Runner | None = None,
+                 record: bool = False) -> Dict:
+    """Host entry point: B episodes of ``task`` with the scripted executor. Adds timing."""
+    import envs
+    if runner is None:
+        runner = Runner(envs.make(task, backend=backend), chunk=chunk)
+    env = runner.env
+    eps = env.episodes(split, seed, np.asarray(list(indices), np.int32))
+    t0 = time.time()
+    out = runner.run(eps, mode=mode, record=record)
+    out["wall_s"] = time.time() - t0
+    out["episodes_per_s"] = len(out["status"]) / out["wall_s"]
+    out["success_rate"] = float(np.mean(out["status"] == base.SUCCESS))
+    out["reasons"] = [env.task.reasons[int(r)] for r in out["reason"]]
+    return out

@@ -405,7 +405,7 @@ def test_pair_capacity_holds_the_busiest_task_scene(video_unmask):
     sized per scene (``PAIRS_PER_GEOM``), so nothing is dropped (front camera, at reset and with the
     arm reaching); the old fixed default dropped ~1,100 items there (whole container walls missing
     from the picture)."""
-    from envs.render.renderer import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
+    from envs.render.capacity import DEFAULT_PAIR_CAP, PAIRS_PER_GEOM
     scene, rend, xpos, xquat, rgba, _ = video_unmask
     nbox = sum(len(g.gids) for g in rend.groups if g.culled and G.TYPE_NAMES[g.gtype] == "box")
     caps = rend.pair_caps("front")

@@ -11,7 +11,7 @@ per-world tables and the outputs.
 Same scene, cameras and culling as the XLA path, so the pictures agree with it (tests/test_render.py):
 - Per world (XLA, ``_world_tables``): geoms in the camera frame, the screen overlap [tiles, geoms]
   of ``Renderer._frame_setup``, and per culled geom type a work list in (tile, geom) order with the
-  per-world capacity ``Renderer.pair_caps`` (the same ``_compact``). The list is sorted by tile, so
+  per-world capacity ``Renderer.pair_caps`` (the same ``worklists.compact``). The list is sorted by tile, so
   each tile reads its own range [start, end) of it (CSR); items past the capacity are dropped and
   counted, as in the XLA path.
 - Per tile (the kernel): unculled geoms (the table) at every pixel, then the tile's range of
@@ -42,6 +42,7 @@ from jax import lax
 from jax.experimental import pallas as pl
 
 from envs.render import geometry as G
+from envs.render.worklists import compact, light_basis
 
 # Fields of one geom in the per-world table (float32): centre c (camera frame), rotation r
 # (row-major, local -> camera), size, colour, visible, entity.
@@ -68,7 +69,6 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
     """One world -> (world params [NW], geom table [G*NF], light-space rows [sum of NL * _pad(Gg)],
     per culled group (list [cap] of compact geom ids, ranges [T*2] (start, end)), dropped int32,
     items per type)."""
-    from envs.render.renderer import _compact, light_basis
     _, rgba, vis, crot, c, r, overlap, _ = rend._frame_setup(xpos, xquat, geom_rgba, cam)
     light = crot.T @ jnp.asarray(rend.to_light)
     basis = light_basis(light)                       # the shadow culling's frame, as _light_overlap's
@@ -86,7 +86,7 @@ def _world_tables(rend, cam, caps, xpos, xquat, geom_rgba):
         k = G.TYPE_NAMES[grp.gtype]
         ov = overlap[:, grp.gids]                                                     # [T, Gg]
         ntiles, ngg = ov.shape
-        item, _, n = _compact(ov, caps[k], 0)
+        item, _, n = compact(ov, caps[k], 0)
         per_tile = jnp.sum(ov, -1, dtype=jnp.int32)
         start = jnp.cumsum(per_tile) - per_tile
         rng = jnp.stack([jnp.minimum(start, caps[k]), jnp.minimum(start + per_tile, caps[k])], -1)

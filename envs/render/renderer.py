@@ -12,7 +12,7 @@ Design (why it is fast and memory-bounded):
   ``pair_caps``: a camera on the moving hand sees near geoms large), so the work follows what each
   tile really overlaps (the lists' unused slots point one past the last tile, so the scatters that
   merge the items' hits skip them without evaluating their ray tests; the compaction counts per tile,
-  then across tiles, not over the flat overlaps: see ``_compact``). A geom overlaps a tile if both its
+  then across tiles, not over the flat overlaps: see ``worklists.compact``). A geom overlaps a tile if both its
   screen rectangle and the image of a
   swept sphere containing it reach the tile (``_swept_overlap``); shadow rays test each geom's exact
   extent across the light (``_light_overlap``). Overflowing items are dropped and counted
@@ -38,14 +38,16 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Any, Dict, Optional, Sequence, Union
+from typing import Dict, Optional, Sequence, Union
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from envs.render import capacity as CAP
 from envs.render import geometry as G
+from envs.render.worklists import compact, light_basis
 
 CORNERS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float32)
 EDGES = np.array([(i, i | bit) for bit in (1, 2, 4) for i in range(8) if not i & bit], np.int32)   # 12 box edges
@@ -105,10 +107,10 @@ class Renderer:
                  light_dir: Optional[Sequence[float]] = None, background=(0.55, 0.62, 0.72),
                  far: float = 10.0, tile_chunk: int = 64, samples_per_entity: int = 24,
                  cull: str = "pairs", pair_cap: Union[int, Dict[str, int], None] = None,
-                 batch_frac: Union[float, Dict[str, float], None] = None, legacy_lists: bool = False,
+                 batch_frac: Union[float, Dict[str, float], None] = None,
                  impl: str = "xla", num_warps: int = 4):
         m, geom_entity, names = _source_tables(source)
-        k_cull = _k_per_type(k_cull)
+        k_cull = CAP.k_per_type(k_cull)
         for field, val in (("width", width), ("height", height), ("tile", tile), ("k_shadow", k_shadow),
                            ("tile_chunk", tile_chunk), *((f"k_cull[{t!r}]", v) for t, v in k_cull.items())):
             if int(val) != val or val <= 0:
@@ -132,9 +134,6 @@ class Renderer:
                 raise ValueError(f"Renderer(impl='fused'): needs cull='pairs', got cull={cull!r}")
         self.impl = impl
         self.num_warps = int(num_warps)   # impl="fused" on a GPU: warps per (world, tile) program
-        # the work-list layout before session 9 (same pictures, slower on GPU: see _pairs_legacy);
-        # kept only so the bench can time both in one process (--legacy-lists)
-        self.legacy_lists = bool(legacy_lists)
         self.entity_names = names
         self.nentity = max(len(names), int(geom_entity.max()) + 1)
 
@@ -170,8 +169,8 @@ class Renderer:
         self.groups = tuple(groups_)
         self._culled_counts = {G.TYPE_NAMES[g.gtype]: len(g.gids) for g in self.groups if g.culled}
         self._pair_cap_arg = pair_cap
-        _pair_caps(pair_cap, self.tile, self._culled_counts)   # checks the overrides now, cameras or not
-        self.batch_frac = _batch_fracs(batch_frac)
+        CAP.pair_caps(pair_cap, self.tile, self._culled_counts)   # checks the overrides now, cameras or not
+        self.batch_frac = CAP.batch_fracs(batch_frac)
 
         self.cameras: Dict[str, Camera] = {}
         for c in range(m.ncam):
@@ -223,13 +222,13 @@ class Renderer:
         return False
 
     def _caps_for(self, cam: Camera) -> Dict[str, int]:
-        base = MOVING_PAIR_CAP if self.camera_moves(cam) else DEFAULT_PAIR_CAP
-        return _pair_caps(self._pair_cap_arg, self.tile, self._culled_counts, base)
+        base = CAP.MOVING_PAIR_CAP if self.camera_moves(cam) else CAP.DEFAULT_PAIR_CAP
+        return CAP.pair_caps(self._pair_cap_arg, self.tile, self._culled_counts, base)
 
     def pair_caps(self, camera) -> Dict[str, int]:
         """Per-world work-list capacities of ``cull="pairs"`` for ``camera`` (host, static): per
         culled type and ``shadow_<type>``, from ``DEFAULT_PAIR_CAP`` (cameras fixed in the world)
-        or ``MOVING_PAIR_CAP`` (``camera_moves``), see ``_pair_caps``; ``pair_cap`` overrides both."""
+        or ``MOVING_PAIR_CAP`` (``camera_moves``), see ``capacity.pair_caps``; ``pair_cap`` overrides both."""
         cam = self.camera(camera)
         return dict(self._caps[cam.name] if self.cameras.get(cam.name) is cam else self._caps_for(cam))
 
@@ -502,7 +501,7 @@ class Renderer:
         # [T,P,3]; elementwise, not p @ basis: a batched matmul with K = 3 was a GEMM kernel of its own
         # on the GPU (reading and writing every hit point; TF32 there, too) instead of fusing into the
         # min / max below
-        pp = p @ basis if self.legacy_lists else G.mtv(basis, p)
+        pp = G.mtv(basis, p)
         big = 1e9
         lo = jnp.min(jnp.where(active[..., None], pp, big), 1)             # [T,3]
         hi = jnp.max(jnp.where(active[..., None], pp, -big), 1)
@@ -542,25 +541,9 @@ class Renderer:
         items, in (tile, geom) order: (tile [cap], local geom [cap], valid [cap], entries n; the
         ``max(n - cap, 0)`` past the capacity are dropped). Unused slots get tile ``T``, one past the
         last: the scatters into [T, P] skip them (out of bounds), on the GPU without evaluating their
-        ray tests (see ``_compact``). ``legacy_lists``: the earlier layout (unused slots on tile 0)."""
-        if self.legacy_lists:
-            return self._pairs_legacy(overlap, cap)
+        ray tests (see ``worklists.compact``)."""
         ntiles, ng = overlap.shape
-        item, valid, n = _compact(overlap, cap, ntiles * ng)
-        return item // ng, item % ng, valid, n
-
-    @staticmethod
-    def _pairs_legacy(overlap, cap):
-        """``_pairs`` before session 9 (kept to time against, ``legacy_lists``): one prefix count
-        over the flat [T * Gg] overlaps (on GPU a multi-pass scan), unused slots on item 0, so
-        their ray tests ran and their scatter updates all landed on tile 0's pixels."""
-        ng = overlap.shape[1]
-        flat = overlap.reshape(-1)
-        pos = jnp.cumsum(flat) - 1
-        n = pos[-1] + 1
-        slot = jnp.where(flat & (pos < cap), pos, cap)
-        item = jnp.zeros(cap + 1, jnp.int32).at[slot].set(jnp.arange(flat.shape[0], dtype=jnp.int32))[:cap]
-        valid = jnp.arange(cap) < n
+        item, valid, n = compact(overlap, cap, ntiles * ng)
         return item // ng, item % ng, valid, n
 
     def _pack(self, t, g):
@@ -693,20 +676,7 @@ class Renderer:
         exactly ``cap`` work items: (row [cap], local geom [cap], valid [cap]). As ``_pairs`` (the
         caller checked that the count fits ``cap``); unused slots get row ``R``, out of bounds of the
         [R, P] scatters, which skip them."""
-        if self.legacy_lists:
-            return self._batch_pairs_legacy(overlap, cap)
         return self._pairs(overlap, cap)[:3]
-
-    @staticmethod
-    def _batch_pairs_legacy(overlap, cap):
-        """``_batch_pairs`` before session 9 (``legacy_lists``): a flat prefix count, unused slots on row 0."""
-        ng = overlap.shape[1]
-        flat = overlap.reshape(-1)
-        pos = jnp.cumsum(flat, dtype=jnp.int32) - 1
-        slot = jnp.where(flat, pos, cap)
-        item = jnp.zeros(cap, jnp.int32).at[slot].set(jnp.arange(flat.shape[0], dtype=jnp.int32), mode="drop")
-        valid = jnp.arange(cap) <= pos[-1]
-        return item // ng, item % ng, valid
 
     def batch_caps(self, batch: int, camera) -> Dict[str, int]:
         """Static work-list capacities of ``render_batch`` for ``batch`` worlds seen by ``camera``
@@ -876,151 +846,7 @@ class Renderer:
         return a[: self.height, : self.width]
 
 
-def light_basis(light):
-    """[3,3] whose columns are two unit axes across the unit ``light`` direction and ``light`` itself
-    (the frame of the shadow-ray culling, ``Renderer._light_overlap``; also ``envs.render.fused``)."""
-    a = jnp.where(jnp.abs(light[0]) < 0.9, jnp.array([1.0, 0, 0]), jnp.array([0, 1.0, 0]))
-    u = jnp.cross(light, a)
-    u = u / jnp.linalg.norm(u)
-    v = jnp.cross(light, u)
-    return jnp.stack([u, v, light], -1)
-
-
-def _compact(overlap, cap: int, fill: int):
-    """The True entries of ``overlap`` [R, Gg] as flat indices ``row * Gg + col`` in row-major order, in
-    a list of static length ``cap``: (item int32 [cap], ``fill`` in the unused slots; valid [cap];
-    entries n int32, of which those past ``cap`` are dropped).
-
-    Why not one prefix count over the flat [R * Gg] entries: XLA rewrites a long cumsum into a
-    hierarchical scan (slices, pads and adds, several passes over the whole array; probably part of
-    the slice kernels of the profiled GPU frame, not verified). Here each row's count is reduced
-    first, the running count is taken over the R rows only, and the rank inside a row over its Gg
-    entries (a short axis); the positions are the same. Entries that get no slot (False, or past
-    ``cap``) are scattered out of bounds and skipped, not all onto one spare slot (every one of them
-    a write to the same address).
-
-    Why unused slots point out of bounds (``fill``, chosen by the caller one past the last row): the
-    [R, P] scatters that merge the items' hits skip an update whose index is out of bounds, and XLA's
-    GPU scatter emitter tests the index before it evaluates the fused update (the item's ray tests),
-    so an unused slot costs one index read. Before, they all pointed at row 0: their ray tests ran
-    and their atomics all hit row 0's pixels (on the bench scene 87% of the primary and 84% of the
-    shadow slots are unused)."""
-    nrows, ng = overlap.shape
-    per_row = jnp.sum(overlap, -1, dtype=jnp.int32)                                   # [R]
-    start = jnp.cumsum(per_row) - per_row                                              # exclusive
-    pos = start[:, None] + jnp.cumsum(overlap, -1, dtype=jnp.int32) - 1                # [R, Gg]
-    n = start[-1] + per_row[-1]
-    slot = jnp.where(overlap & (pos < cap), pos, cap).reshape(-1)
-    item = jnp.full(cap, fill, jnp.int32).at[slot].set(jnp.arange(nrows * ng, dtype=jnp.int32), mode="drop")
-    return item, jnp.arange(cap) < n, n
-
-
-DEFAULT_K_CULL = {"box": 8, "capsule": 6, "cylinder": 4, "sphere": 4, "ellipsoid": 4}
-
-
-def _k_per_type(k_cull) -> Dict[str, int]:
-    """Candidate capacity per culled geom type from None (defaults), an int (all types) or a dict."""
-    if k_cull is None:
-        return dict(DEFAULT_K_CULL)
-    if isinstance(k_cull, (int, np.integer)):
-        return {t: int(k_cull) for t in DEFAULT_K_CULL}
-    bad = [t for t in k_cull if t not in DEFAULT_K_CULL]
-    if bad:
-        close = difflib.get_close_matches(bad[0], list(DEFAULT_K_CULL), n=len(DEFAULT_K_CULL), cutoff=0.0)
-        raise ValueError(f"k_cull: unknown geom type {bad[0]!r} (valid: {', '.join(close)})")
-    return {**DEFAULT_K_CULL, **{t: int(v) for t, v in k_cull.items()}}
-
-
-# Work items (tile, geom) per world for cull="pairs" at tile 8 (scaled by (8 / tile)**2; sized at
-# 256x256), per camera kind. Shadow work is keyed ``shadow_<type>``. Measured (CPU) on the 16 task
-# scenes at 256x256, test episodes 38 and 0, at reset and with the arm reaching (gripper pointing
-# down): the TCP at each on-table object's origin and 5 / 15 cm above it, and towards the front camera
-# at x 0.165 m and 0.2 m (reached to within 1 cm), 12 cm up; 840 worlds. Most items any world needed,
-# tile 8 / 16:
-# * DEFAULT_PAIR_CAP, cameras fixed in the world (the front camera): boxes 1,214 / 481 (VideoUnmask,
-#   whose 95 boxes get PAIRS_PER_GEOM), the arm's capsules 1,603 / 440 (reaching towards the camera,
-#   x ~0.19 m; 1,300 at x 0.165 m: hence 2,048, not 1,024), cylinders 417 / 158 (PatternLock), shadow
-#   boxes 1,667 / 1,030 (VideoUnmask), shadow capsules 719 / 300, shadow cylinders 451 / 275.
-# * MOVING_PAIR_CAP, cameras on a moving body (the wrist camera on the hand, looking down past the
-#   fingers at what the arm reaches for): near geoms fill its view. Boxes 2,504 / 796 (VideoUnmask's
-#   containers), capsules 660 / 187 (RouteStick's stick), cylinders 1,294 / 417 (PatternLock), shadow
-#   boxes 1,835 / 980 (VideoUnmask), shadow capsules 2,528 / 665 (the arm between the light and what
-#   the camera sees), shadow cylinders 650 / 292. Its capacities also cover the larger counts an
-#   earlier, wider sample reported (random and IK poses all over the table, tile 8: boxes 4,309,
-#   cylinders 2,096, shadow boxes 2,302, shadow capsules 2,968; not re-run).
-# No task scene has culled spheres or ellipsoids. Every scene gets at least PAIRS_PER_GEOM items per
-# geom of a type (tile 8; scaled by 8 / tile): VideoUnmask's hard episodes (15 containers, 95 boxes)
-# get 3,040 box items on the front camera; 32 leaves the object-library scene's 37 boxes at the
-# default. A list that still overflows drops its last items and counts them (``render_debug`` /
-# ``render_batch_debug``: dropped, info["overflow"]; the bench's JSON).
-PAIRS_PER_GEOM = 32
-DEFAULT_PAIR_CAP = {"box": 1280, "capsule": 2048, "cylinder": 1536, "sphere": 256, "ellipsoid": 128,
-                    "shadow_box": 1536, "shadow_capsule": 1536, "shadow_cylinder": 1536, "shadow_sphere": 384,
-                    "shadow_ellipsoid": 128}
-MOVING_PAIR_CAP = {"box": 6144, "capsule": 1536, "cylinder": 3072, "sphere": 256, "ellipsoid": 128,
-                   "shadow_box": 3072, "shadow_capsule": 4096, "shadow_cylinder": 1536, "shadow_sphere": 384,
-                   "shadow_ellipsoid": 128}
-
-
-def _pair_caps(cap, tile: int, counts: Optional[Dict[str, int]] = None,
-               base: Dict[str, int] = DEFAULT_PAIR_CAP) -> Dict[str, int]:
-    """Per culled type (and ``shadow_<type>``) the work-item capacity of ``cull="pairs"``: the
-    camera's defaults ``base`` (``DEFAULT_PAIR_CAP`` or ``MOVING_PAIR_CAP``), raised to
-    ``PAIRS_PER_GEOM`` items per geom of the type for scenes with many of them (``counts``: culled
-    geoms per type), both scaled to the tile size; ``cap``: one int for all, or a dict overriding some."""
-    # a geom of s pixels overlaps ~(s / tile + 1)^2 tiles: the defaults (sized on large scene totals)
-    # scale with the tile area, the per-geom allowance (small geoms, ~ one tile wide) with its side
-    scale = (8.0 / tile) ** 2
-    counts = counts or {}
-    out = {t: max(16, int(np.ceil(v * scale)),
-                  int(np.ceil(PAIRS_PER_GEOM * counts.get(t.removeprefix("shadow_"), 0) * 8.0 / tile)))
-           for t, v in base.items()}
-    out = _override(out, cap, "pair_cap", int)
-    for t, v in out.items():
-        if v <= 0:
-            raise ValueError(f"pair_cap[{t!r}]={v}: must be a positive integer")
-    return out
-
-
-def _override(base: Dict[str, Any], value, field: str, cast) -> Dict[str, Any]:
-    """``base`` with ``value`` applied: None keeps it, a number replaces every entry, a dict some
-    (its keys checked against ``base``'s; ``field`` names the argument in the error)."""
-    if isinstance(value, (int, float, np.integer, np.floating)):
-        return {k: cast(value) for k in base}
-    if value is None:
-        return dict(base)
-    bad = [k for k in value if k not in base]
-    if bad:
-        close = difflib.get_close_matches(bad[0], list(base), n=len(base), cutoff=0.0)
-        raise ValueError(f"{field}: unknown key {bad[0]!r} (valid: {', '.join(close)})")
-    return {**base, **{k: cast(v) for k, v in value.items()}}
-
-
-# Fraction of the per-world capacity that ``render_batch`` reserves per world in its batch work lists
-# (``Renderer.batch_caps``); a batch that needs more falls back to the per-world lists. Sized on the
-# most any task scene (and the bench's object library) uses on average per world, front camera, tile 8
-# and 16, arm at home or reaching 0.12-0.4 m over the table, with ~20% headroom: boxes 0.44 (library),
-# capsules 0.49 (arm reaching; 0.02 at home), cylinders 0.18 (PatternLock), shadow boxes 0.62, shadow
-# capsules 0.65 (tile 16: 0.96, which falls back), shadow cylinders 0.32. No scene has culled spheres
-# or ellipsoids. Those were measured with the earlier capacities (capsules 1,024) and culling (the
-# screen rectangle alone, bounding spheres across the light), which kept a superset of today's items
-# (but for the 10 um rounding margin), so no more items are needed now. The capsule fraction was 0.6
-# of 1,024: 0.3 of 2,048 keeps the front camera's batch lists the same size. Cameras on a moving body
-# take the same fractions of their larger capacities (not measured there; the fallback covers it).
-DEFAULT_BATCH_FRAC = {"box": 0.55, "capsule": 0.3, "cylinder": 0.25, "sphere": 0.5, "ellipsoid": 0.5,
-                      "shadow_box": 0.75, "shadow_capsule": 0.8, "shadow_cylinder": 0.4, "shadow_sphere": 0.5,
-                      "shadow_ellipsoid": 0.5}
 BATCH_PATHS = ("batch", "per_world", "batch_primary", "fused")   # render_batch_debug's info["path"]
-
-
-def _batch_fracs(frac) -> Dict[str, float]:
-    """Per key of ``pair_cap`` the ``render_batch`` fraction: None (defaults), one float for all or a
-    dict overriding some."""
-    out = _override(DEFAULT_BATCH_FRAC, frac, "batch_frac", float)
-    for k, v in out.items():
-        if not v > 0:
-            raise ValueError(f"batch_frac[{k!r}]={v}: must be a positive fraction of pair_cap (at most 1 is useful)")
-    return out
 
 
 def _swept_spheres(gtype, size, half):

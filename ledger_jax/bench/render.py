@@ -93,9 +93,6 @@ def main(argv=None) -> int:
                     help="render_batch's work lists: this fraction of the per-world pair capacities per world, "
                     "for every type (F) or for some (e.g. capsule=0.1,shadow_capsule=0.6; keys as pair_cap); "
                     "default: the renderer's DEFAULT_BATCH_FRAC")
-    ap.add_argument("--legacy-lists", action="store_true",
-                    help="the pair work lists in their earlier layout (unused slots scattered onto tile 0, "
-                    "flat prefix count, light-space matmul): same pictures, to time against the current layout")
     ap.add_argument("--impl", choices=("xla", "fused", "both"), default="xla",
                     help="xla: the renderer's XLA program; fused: one Pallas kernel per image tile "
                     "(envs.render.fused; batch path only, needs --cull pairs and a power-of-two --tile); "
@@ -155,7 +152,7 @@ def _one_scene(args, scene_name, device):  # host: build, time and compare one s
         def make(impl):
             return Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
                             tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                            cull=args.cull, batch_frac=args.batch_frac, legacy_lists=args.legacy_lists,
+                            cull=args.cull, batch_frac=args.batch_frac,
                             impl=impl, num_warps=args.num_warps)
         rend = make("fused" if args.impl == "both" else args.impl)
         rend_xla = make("xla") if args.impl == "both" else None
@@ -236,7 +233,7 @@ def _one_scene(args, scene_name, device):  # host: build, time and compare one s
         "device_kind": getattr(device, "device_kind", device.platform), "scene": scene_name,
         "camera": args.camera, "worlds": args.worlds, "res": args.res, "ngeom_drawn": int(len(rend.geom_ids)),
         "shadows": not args.no_shadows, "tile": rend.tile, "k_cull": args.k_cull, "k_shadow": args.k_shadow,
-        "tile_chunk": args.tile_chunk, "cull": args.cull, "legacy_lists": args.legacy_lists, "impl": args.impl,
+        "tile_chunk": args.tile_chunk, "cull": args.cull, "impl": args.impl,
         **({"num_warps": args.num_warps} if args.impl in ("fused", "both") else {}), **first,
     }
     if rend_xla is not None:

@@ -12,7 +12,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs.render import Renderer, annotate, mask_centroid_yx, write_mp4
+from envs.render import RenderConfig, Renderer, annotate, mask_centroid_yx, write_mp4
 from envs.render import geometry as G
 from envs.render.demo_scene import demo_poses, demo_scene
 
@@ -30,7 +30,7 @@ def demo():
     """The renderer's own MJCF: every primitive type, a hidden cube, an alpha-0 highlight patch."""
     scene = demo_scene()
     xpos, xquat, data = demo_poses(scene)
-    rend = Renderer(scene, 256, 256)
+    rend = Renderer(scene, RenderConfig(256, 256))
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, ("front",))
 
 
@@ -42,7 +42,7 @@ def library():
     scene = scene_mod.build_scene(scene_mod.SceneSpec(**LIBRARY, stick=1))
     data = forward(scene, *library_states(scene, 1, seed=1)[0])
     xpos, xquat = data.xpos.astype(np.float32), data.xquat.astype(np.float32)
-    rend = Renderer(scene, 256, 256, cull="tiles")
+    rend = Renderer(scene, RenderConfig(256, 256, cull="tiles"))
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
@@ -50,7 +50,7 @@ def library():
 def library_pairs(library):
     """The library scene drawn with pair-list culling (cull="pairs")."""
     scene, xpos, xquat, data, _, _ = library
-    rend = Renderer(scene, 256, 256, cull="pairs")
+    rend = Renderer(scene, RenderConfig(256, 256, cull="pairs"))
     return scene, xpos, xquat, data, rend, _frames(rend, xpos, xquat, scene.geom_rgba, CAMERAS)
 
 
@@ -255,7 +255,8 @@ def test_bad_input_errors(demo):
     with pytest.raises(ValueError, match="geom_rgba"):
         rend.render(xpos, xquat, scene.geom_rgba[:3], "front")
     with pytest.raises(ValueError, match="width"):
-        Renderer(scene, width=0)
+        Renderer(scene, RenderConfig(width=0))
+    assert RenderConfig().resolved_impl() == "xla" and rend.impl == "xla"      # 'auto' off a GPU
     m = mujoco.MjModel.from_xml_string(
         '<mujoco><asset><mesh name="t" vertex="0 0 0 1 0 0 0 1 0 0 0 1"/></asset>'
         '<worldbody><geom name="tet" type="mesh" mesh="t"/></worldbody></mujoco>')
@@ -295,7 +296,7 @@ def test_pair_culling_equals_tile_culling(library, library_pairs):
     """Both culling schemes draw the same picture (tile culling with enough shadow candidates,
     k_shadow=16, so neither drops a shadow caster); too small a pair capacity is counted."""
     scene, xpos, xquat, _, _, pairs = library_pairs
-    tiles = _frames(Renderer(scene, 256, 256, cull="tiles", k_shadow=16), xpos, xquat, scene.geom_rgba, CAMERAS)
+    tiles = _frames(Renderer(scene, RenderConfig(256, 256, cull="tiles", k_shadow=16)), xpos, xquat, scene.geom_rgba, CAMERAS)
     for cam in CAMERAS:
         (r0, d0, s0, o0), (r1, d1, s1, o1) = tiles[cam], pairs[cam]
         assert int(o0) == 0 and int(o1) == 0
@@ -303,14 +304,14 @@ def test_pair_culling_equals_tile_culling(library, library_pairs):
         same = s0 == s1
         np.testing.assert_allclose(d1[same], d0[same], rtol=2e-4, atol=1e-6)
         assert (np.abs(r0.astype(int) - r1).max(-1)[same] > 2).mean() < 1e-3, cam
-    small = Renderer(scene, 256, 256, cull="pairs", pair_cap={"box": 8})
+    small = Renderer(scene, RenderConfig(256, 256, cull="pairs", pair_cap={"box": 8}))
     *_, dropped, info = jax.device_get(jax.jit(lambda p, q, c: small.render_debug(p, q, c, "front"))(
         xpos, xquat, scene.geom_rgba))
     assert int(dropped) == int(info["box"]) - 8 > 0 and bool(info["overflow"])     # counted and flagged
     with pytest.raises(ValueError, match="pair_cap: unknown key 'boxes'"):
-        Renderer(scene, cull="pairs", pair_cap={"boxes": 8})
+        Renderer(scene, RenderConfig(cull="pairs", pair_cap={"boxes": 8}))
     with pytest.raises(ValueError, match="cull='pair'"):
-        Renderer(scene, cull="pair")
+        Renderer(scene, RenderConfig(cull="pair"))
 
 
 def _episode_states(name, indices):
@@ -397,7 +398,7 @@ def video_unmask():
                        for k in ("container", "cube"))
     targets = [obj[container] + [0.0, 0.0, 0.05], obj[cube], [0.19, 0.0, 0.12]]
     labels = ("reset", "above a container", "at a cube", "towards the front camera")
-    return (scene, Renderer(scene, 256, 256), *_poses(scene, [state] + _reach(scene, state, targets)), labels)
+    return (scene, Renderer(scene, RenderConfig(256, 256)), *_poses(scene, [state] + _reach(scene, state, targets)), labels)
 
 
 def test_pair_capacity_holds_the_busiest_task_scene(video_unmask):
@@ -463,7 +464,7 @@ def test_wrist_camera_lists_hold_the_arm_reaching(video_unmask):
 def _batch_vs_vmap(rend, xpos, xquat, rgba, cam="front", ref=None):
     """render_batch_debug against jax.vmap(render_debug) (``ref``: its output, if already computed):
     same pictures and dropped counts -> (path name, info, dropped, ref)."""
-    from envs.render.renderer import BATCH_PATHS
+    from envs.render.batch import BATCH_PATHS
     per_world, batch = _jitted(rend, cam)
     if ref is None:
         ref = jax.device_get(per_world(xpos, xquat, rgba))
@@ -500,7 +501,7 @@ def test_render_batch_equals_vmap_render_library(library):
     xpos, xquat = (np.stack([getattr(d, k) for d in ds]).astype(np.float32) for k in ("xpos", "xquat"))
     rgba = np.stack([scene.geom_rgba] * 3).astype(np.float32)
     rgba[1, scene.geom_entity == int(scene.obj_entity[0]), 3] = 0.0       # per-world colours are honoured
-    fast = Renderer(scene, 64, 64)
+    fast = Renderer(scene, RenderConfig(64, 64))
     path, info, _, ref = _batch_vs_vmap(fast, xpos, xquat, rgba)
     assert path == "batch" and info["box"] > 0 and info["shadow_box"] > 0
     assert all(0 <= info[k] <= fast.batch_caps(3, "front")[k] for k in info if k != "path")
@@ -515,8 +516,8 @@ def test_render_batch_equals_vmap_render_library(library):
     nbox = np.asarray(overlap)[:, :, boxes].sum((1, 2))
     assert 3 * (nbox[0] - 1) >= nbox.sum() and nbox.max() == nbox[0], nbox
     shadow_only = {k: 1e-3 for k in fast.pair_caps("front") if k.startswith("shadow_")}
-    small = Renderer(scene, 64, 64, pair_cap={"box": int(nbox[0]) - 1}, batch_frac={**{k: 1.0 for k in fast.pair_caps(
-        "front")}, **shadow_only})
+    small = Renderer(scene, RenderConfig(64, 64, pair_cap={"box": int(nbox[0]) - 1}, batch_frac={**{k: 1.0 for k in fast.pair_caps(
+        "front")}, **shadow_only}))
     path, _, dropped, _ = _batch_vs_vmap(small, xpos, xquat, hidden)
     assert path == "per_world" and dropped.shape == (3,) and dropped[0] >= 1
     # every object hidden: the primary lists hold the batch, the shadow lists (1e-3 of the per-world
@@ -532,7 +533,7 @@ def test_render_batch_equals_vmap_render_task_scenes(task, indices):
     cylinders): the batch lists (default batch_frac) and the fallback (a crowded batch: the batch
     lists overflow) both equal vmap(render), one compiled program each."""
     scene, xpos, xquat, rgba = _task_worlds(task, indices)
-    rend = Renderer(scene, 64, 64)
+    rend = Renderer(scene, RenderConfig(64, 64))
     path, info, _, _ = _batch_vs_vmap(rend, xpos, xquat, rgba)
     assert path == "batch" and max(v for k, v in info.items() if k != "path") > 0
     assert _batch_vs_vmap(rend, _crowded(rend, xpos, xquat), xquat, rgba)[0] == "per_world"
@@ -540,24 +541,24 @@ def test_render_batch_equals_vmap_render_task_scenes(task, indices):
 
 def test_render_batch_bad_inputs(library):
     scene, xpos, xquat, _, _, _ = library
-    rend = Renderer(scene, 32, 32)
+    rend = Renderer(scene, RenderConfig(32, 32))
     with pytest.raises(ValueError, match=r"render_batch\(xpos\): expected shape \(B, "):
         rend.render_batch(xpos, xquat[None], scene.geom_rgba[None], "front")
     with pytest.raises(ValueError, match="batch sizes differ"):
         rend.render_batch(xpos[None], np.stack([xquat, xquat]), scene.geom_rgba[None], "front")
     with pytest.raises(ValueError, match="render_batch needs cull='pairs'"):
-        Renderer(scene, 32, 32, cull="tiles").render_batch(xpos[None], xquat[None], scene.geom_rgba[None], "front")
+        Renderer(scene, RenderConfig(32, 32, cull="tiles")).render_batch(xpos[None], xquat[None], scene.geom_rgba[None], "front")
     with pytest.raises(ValueError, match="batch_frac: unknown key 'boxes'"):
-        Renderer(scene, batch_frac={"boxes": 0.5})
+        Renderer(scene, RenderConfig(batch_frac={"boxes": 0.5}))
     with pytest.raises(ValueError, match=r"batch_frac\['box'\]=0.0"):
-        Renderer(scene, batch_frac={"box": 0.0})
+        Renderer(scene, RenderConfig(batch_frac={"box": 0.0}))
 
 
 def _fused_vs_xla(scene, xpos, xquat, rgba, cam, res, tile, **kw):
     """impl="fused" against the XLA pair-list path (same tile, capacities) on one batch: (xla, fused)
     outputs (rgb, depth, seg, dropped) as numpy."""
-    xla = Renderer(scene, res, res, tile=tile, **kw)
-    fused = Renderer(scene, res, res, tile=tile, impl="fused", **kw)
+    xla = Renderer(scene, RenderConfig(res, res, tile=tile, **kw))
+    fused = Renderer(scene, RenderConfig(res, res, tile=tile, impl="fused", **kw))
     ref = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: xla.render_debug(p, q, c, cam)[:4]))(xpos, xquat, rgba))
     out = jax.device_get(jax.jit(lambda p, q, c: fused.render_batch_debug(p, q, c, cam)[:4])(xpos, xquat, rgba))
     return ref, out
@@ -618,17 +619,17 @@ def test_fused_kernel_equals_xla_path(library):
     assert int(stats["seg_pixels_differ"]) == 6 and float(stats["seg_frac_differ"]) == 6 / seg.size
     assert int(stats["rgb_pixels_over_8"]) == 1 and int(stats["rgb_max_abs_same_id"]) >= 128
     # the single-world API (a batch of one; under vmap Pallas adds a grid axis) draws the same
-    fused = Renderer(scene, 32, 32, tile=16, impl="fused", pair_cap={"box": 4})
+    fused = Renderer(scene, RenderConfig(32, 32, tile=16, impl="fused", pair_cap={"box": 4}))
     per_world = jax.device_get(jax.jit(jax.vmap(lambda p, q, c: fused.render_debug(p, q, c, "front")[:4]))(
         xpos, xquat, rgba))
     for a, b in zip(per_world, out):
         np.testing.assert_array_equal(a, b)
     with pytest.raises(ValueError, match="power-of-two tile"):
-        Renderer(scene, 64, 64, tile=12, impl="fused")
+        Renderer(scene, RenderConfig(64, 64, tile=12, impl="fused"))
     with pytest.raises(ValueError, match=r"impl='fused'\): needs cull='pairs'"):
-        Renderer(scene, 64, 64, impl="fused", cull="tiles")
+        Renderer(scene, RenderConfig(64, 64, impl="fused", cull="tiles"))
     with pytest.raises(ValueError, match="valid: xla, fused"):
-        Renderer(scene, 64, 64, impl="triton")
+        Renderer(scene, RenderConfig(64, 64, impl="triton"))
 
 
 @pytest.mark.gpu

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import envs
-from envs.render import Renderer
+from envs.render import RenderConfig, Renderer
 from envs.render.scenes import forward
 from test_render import CAMERAS, GROUPS_012, _episode_states, _frames, assert_matches_mujoco_renderer
 
@@ -57,7 +57,7 @@ def test_task_scene_matches_mujoco(task):
     q, mp, mq, rgba = state
     data = forward(scene, q, mp, mq)
     xpos, xquat = data.xpos.astype(np.float32), data.xquat.astype(np.float32)
-    rend = Renderer(scene, 256, 256)
+    rend = Renderer(scene, RenderConfig(256, 256))
     frames = _frames(rend, xpos, xquat, rgba, CAMERAS)
     ties = coplanar_overlaps(scene, data, rgba)
     assert ties or task != "RouteStick"              # its route of discs overlap (PatternLock's grid too)

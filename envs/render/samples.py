@@ -44,7 +44,7 @@ def main(argv=None) -> int:  # host
     ap.add_argument("--scenes", nargs="*", default=["library", "demo"])
     ap.add_argument("--res", type=int, default=256)
     args = ap.parse_args(argv)
-    from envs.render import Renderer
+    from envs.render import RenderConfig, Renderer
     from envs.render.scenes import scene_by_name, world_poses
     os.makedirs(args.out, exist_ok=True)
     for name in args.scenes:
@@ -60,7 +60,7 @@ def main(argv=None) -> int:  # host
             env = envs.make(name, backend="cpu")
             state = env.reset(env.episode("test", 0, 0))
             xpos, xquat, rgba = (np.asarray(a) for a in (state.phys.xpos, state.phys.xquat, state.rgba))
-        rend = Renderer(scene, args.res, args.res)
+        rend = Renderer(scene, RenderConfig(args.res, args.res))
         for cam in rend.cameras:
             img = panels(rend, scene, xpos, xquat, rgba, cam)
             path = os.path.join(args.out, f"{name}_{cam}.png")

@@ -3,7 +3,8 @@
 A and B are sweep output directories (their ``episodes.jsonl`` and any part files) or episode
 files (``.jsonl``, or ``.jsonl.gz`` as kept in docs/bench). Over the episodes both hold (same task, split, seed, index), per task: how many differ in
 anything the closed loop decided (status, reason, steps, the subgoals given, the completed
-steps), how many changed status, and each side's success rate on those common episodes.
+steps, the plans and prompt hashes, privileged steps), how many changed status, and each side's
+success rate on those common episodes.
 
 Why: the sweep promises that an episode's result depends only on (task, split, seed, index). On a
 CPU the tests check that exactly (batch sizes, device counts, workers). On a GPU, MJX's float32
@@ -40,9 +41,13 @@ def load(path: str) -> Dict[Tuple, Dict[str, Any]]:
 
 
 def outcome(rec: Mapping[str, Any]) -> Tuple:
-    """What the closed loop decided in an episode (wall times and token counts left out)."""
-    return (rec["status"], rec.get("reason"), rec["steps"],
-            tuple(d.get("subgoal") for d in rec.get("decisions", [])),
+    """What the closed loop decided in an episode (wall times and token counts left out): status,
+    reason, steps, demonstration steps, privileged steps, fallback boundaries, every decision's
+    prompt hash, plan and subgoal, and the completed steps."""
+    return (rec["status"], rec.get("reason"), rec["steps"], rec.get("demo_steps"), rec.get("privileged_steps"),
+            rec.get("fallback_boundaries"),
+            tuple((d.get("prompt_sha"), json.dumps(d.get("plan"), sort_keys=True), d.get("subgoal"))
+                  for d in rec.get("decisions", [])),
             tuple((c.get("subgoal"), c.get("obj"), c.get("t")) for c in rec.get("completed", [])))
 
 

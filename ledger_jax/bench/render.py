@@ -142,18 +142,18 @@ def main(argv=None) -> int:
 def _one_scene(args, scene_name, device):  # host: build, time and compare one scene -> the JSON row
     import jax
     import jax.numpy as jnp
-    from envs.render import Renderer
-    from envs.render.renderer import BATCH_PATHS
+    from envs.render import RenderConfig, Renderer
+    from envs.render.batch import BATCH_PATHS
 
     from envs.render.scenes import scene_by_name, world_poses
     scene = scene_by_name(scene_name)
     try:
         tile = {} if args.tile is None else {"tile": args.tile}
         def make(impl):
-            return Renderer(scene, args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
-                            tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
-                            cull=args.cull, batch_frac=args.batch_frac,
-                            impl=impl, num_warps=args.num_warps)
+            return Renderer(scene, RenderConfig(args.res, args.res, **tile, k_cull=args.k_cull, k_shadow=args.k_shadow,
+                                                tile_chunk=args.tile_chunk, shadows=not args.no_shadows,
+                                                cull=args.cull, batch_frac=args.batch_frac,
+                                                impl=impl, num_warps=args.num_warps))
         rend = make("fused" if args.impl == "both" else args.impl)
         rend_xla = make("xla") if args.impl == "both" else None
         rend.camera(args.camera)  # validates the name

@@ -1,4 +1,5 @@
-"""The scripted executor (policy ``scripted``): executes ONE subgoal at the pixel it is given.
+"""The scripted executor (policy ``scripted``: ``ScriptedPolicy``, the ``policies.base`` protocol over
+``Executor``): executes ONE subgoal at the pixel it is given.
 
 Contract
 - The host turns a sentence into a ``SubgoalArray`` (``envs.tasks.subgoal.encode``); on device

@@ -68,7 +68,7 @@ class Env:
         indices traced; op by op, a task's sampler compiled ~270 small programs, ~10 s on a CPU)."""
         fn = self._episodes_fns.get(split)
         if fn is None:
-            # default XLA options (not the harness's CPU _jit_kw): the same floats as ``episode`` op by op
+            # default XLA options (not the harness's CPU jit_options): the same floats as ``episode`` op by op
             fn = self._episodes_fns[split] = jax.jit(jax.vmap(lambda s, i: self.task.episode(split, s, i)))
         idx = jnp.asarray(indices, jnp.int32)
         return fn(jnp.full(idx.shape, seed, jnp.int32), idx)

@@ -92,10 +92,10 @@ class TaskRunner:
         from ledger_jax import export_cache as EC
         if EC.directory() is None or env is not None or not self.policy.exportable or self.n_dev != 1:
             return None
-        c = self.cfg
-        return (__name__, self.task.name, c.backend, self.B, self.n_dev, self.K, c.split, c.decision_loop, c.planner,
-                self.policy.key, self.record_video, repr(self.perception.cfg), repr(self.loop.bcfg),
-                jax.default_backend())
+        p = self.perception
+        return (__name__, self.task.name, self.B, self.n_dev, self.K, *(getattr(self.cfg, f) for f in RUNNER_FIELDS),
+                self.policy.key, self.record_video, f"{type(p).__module__}.{type(p).__qualname__}", repr(p.cfg),
+                repr(self.loop.bcfg), jax.default_backend())
 
     def _program(self, name, fn, donate=()):
         """``fn`` jitted: through the traced-program cache when this runner may use it."""
@@ -288,6 +288,9 @@ class TaskRunner:
 
 
 _RUNNERS: Dict[tuple, TaskRunner] = {}
+# The sweep config's fields a runner is built from (with batch, devices, chunk, videos and the
+# policy's key): the runner cache's key and the traced programs'. A field the runner reads goes here.
+RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner")
 
 
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None,
@@ -299,8 +302,7 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     queue = list(queue)
     n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
     B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
-    key = (task.name, cfg.backend, B, n_dev, cfg.chunk, cfg.split, cfg.decision_loop, cfg.planner, cfg.videos > 0,
-           policy.key)
+    key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key)
     runner = _RUNNERS.get(key) if env is None else None
     if runner is None:
         runner = TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy, env=env)

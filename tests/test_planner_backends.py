@@ -13,6 +13,11 @@ from test_planner_prompt import APPENDIX_PROMPT
 
 def test_registry_names_and_helpful_errors():
     assert set(PLANNERS) == {"ledger", "tracker-only", "oracle", "openai", "anthropic"}
+    from ledger_jax.planner import planner_label
+    assert [planner_label(n) for n in ("ledger", "tracker-only", "oracle", "openai", "mine")] == \
+        ["Ledger", "Tracker", "Oracle", "openai", "mine"]
+    assert [n for n, c in PLANNERS.items() if c.takes_options] == ["openai", "anthropic"]
+    assert [n for n, c in PLANNERS.items() if c.needs_oracle] == ["oracle"]
     with pytest.raises(KeyError, match=r"unknown planner 'leger'; valid: ledger, "):
         make_planner("leger")
     with pytest.raises(KeyError, match=r"valid: tracker-only"):
@@ -91,7 +96,7 @@ def test_async_planner_loop_closes_cleanly():
     import threading
     import time
 
-    from ledger_jax.harness import _AsyncPlanner
+    from ledger_jax.harness.planning import AsyncPlanner
     done = threading.Event()
 
     class Slow:
@@ -101,7 +106,7 @@ def test_async_planner_loop_closes_cleanly():
                 return await loop.run_in_executor(None, lambda: (time.sleep(0.3), done.set()))
             await asyncio.sleep(60)
 
-    ap = _AsyncPlanner(Slow())
+    ap = AsyncPlanner(Slow())
     stuck, blocking = ap.submit(["stuck"]), ap.submit(["executor"])
     time.sleep(0.05)
     ap.close()

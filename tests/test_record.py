@@ -27,8 +27,8 @@ SETTINGS = Settings(tasks=(TASK,), split="train", episodes=2, seeds=(0,), res=RE
 @pytest.fixture(scope="module")
 def runner_for():
     import envs
-    from envs.render import Renderer
-    from envs.rollout import Runner
+    from envs.render import RenderConfig, Renderer
+    from policies.rollout import Runner
     env = envs.make(TASK, backend="cpu")
     runner = Runner(env, chunk=CHUNK, states=True, live_poses=True)    # logs keep every body's live pose
     return lambda task: runner
@@ -45,11 +45,11 @@ def recorded(tmp_path_factory, runner_for):
 @pytest.fixture(scope="module")
 def live(recorded):
     """The frames the episodes showed: every body's live pose and colours through a jitted vmap of the
-    renderer, as the pi0.5 runner draws its policy's frames (harness_pi05, ``_before_chunk``)."""
+    renderer, as the pi0.5 runner draws its policy's frames (``policies.pi05.closed_loop``, ``before_chunk``)."""
     import jax
-    from envs.render import Renderer
+    from envs.render import RenderConfig, Renderer
     from envs.tasks import TASKS
-    r = Renderer(TASKS[TASK].scene, width=RES, height=RES)
+    r = Renderer(TASKS[TASK].scene, RenderConfig(width=RES, height=RES))
     fn = jax.jit(lambda p, q, c: {cam: jax.vmap(lambda a, b, g: r.render(a, b, g, cam)[0])(p, q, c)
                                   for cam in ("front", "wrist")})
     out = []

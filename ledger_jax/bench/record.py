@@ -50,7 +50,7 @@ def main(argv=None) -> int:
 
     import jax
     from envs.physics import enable_compilation_cache
-    from envs.rollout import cached_runner
+    from policies.rollout import cached_runner
     from envs.tasks.base import SPLITS
     from ledger_jax.data.device import scene_render
     from ledger_jax.record import Settings, record

@@ -2,7 +2,7 @@
 
 A frame is a pure function of the poses of the bodies the renderer reads and the per-geom colours
 (``envs.render.Renderer.render(xpos, xquat, rgba, camera)``), so a dataset keeps exactly those
-(``envs.rollout.render_bodies``; the other bodies are never read, their rows here are zeros) and
+(``policies.rollout.render_bodies``; the other bodies are never read, their rows here are zeros) and
 the same renderer draws any (episode, frame) again, bit for bit.
 
     frames = ds.device_source()                  # DeviceFrames: every episode's state on the device
@@ -45,12 +45,12 @@ class SceneRender:
 
     def __init__(self, task: str, res: int):
         import envs
-        from envs.render import Renderer
-        from envs.rollout import render_bodies
+        from envs.render import RenderConfig, Renderer
+        from policies.rollout import render_bodies
         scene = envs.TASKS[task].scene
         self.task, self.res = task, int(res)
         # the renderer a policy is shown (Env's, at the dataset's size): same options, same pictures
-        self.renderer = Renderer(scene, width=self.res, height=self.res)
+        self.renderer = Renderer(scene, RenderConfig(width=self.res, height=self.res))
         self.bodies = render_bodies(self.renderer)
         self.nbody = int(scene.mj_model.nbody)
         self.ngeom = int(scene.mj_model.ngeom)

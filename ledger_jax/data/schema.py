@@ -65,7 +65,7 @@ STATE_ARRAYS = {
     "sub_slots": ("int8", ("T", "slots")),           # envs.tasks.subgoal.SLOT_NAMES value indices
     "sub_yx": ("float32", ("T", 2, 2)),              # <y, x> of the coordinate slots
     "is_demo": ("bool", ("T",)),
-    "flags": ("uint8", ("T",)),                      # envs.rollout.FLAG_BITS
+    "flags": ("uint8", ("T",)),                      # policies.rollout.FLAG_BITS
 }
 
 

@@ -29,7 +29,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ledger_jax.planner.backends import Planner, _finish
+from ledger_jax.planner.base import Planner, accounted
 from ledger_jax.planner.prompt import reprompt_message, system_message
 from ledger_jax.planner.types import STATUS_ERROR, STATUS_INVALID, STATUS_OK, Decision, PlanResult
 from ledger_jax.planner.validate import PlanError, validate
@@ -112,6 +112,7 @@ class DiskCache:
 
 
 class LLMPlanner(Planner):
+    takes_options = True
     provider = "llm"
     sdk = ""            # the official SDK's module (the ``llm`` extra)
     key_env = "API_KEY"
@@ -138,6 +139,11 @@ class LLMPlanner(Planner):
         self.cache = DiskCache(self.cfg.cache_dir) if self.cfg.cache_dir else None
         self._sem: Optional[asyncio.Semaphore] = None
         self._sem_loop = None
+
+    @property
+    def wants_image(self) -> bool:
+        """Multimodal: the annotated front frame goes with every decision (``images`` option)."""
+        return self.cfg.images
 
     def _semaphore(self) -> asyncio.Semaphore:
         """One limit per planner and event loop, shared by overlapping ``decide_batch`` calls."""
@@ -192,7 +198,7 @@ class LLMPlanner(Planner):
             except PlannerCallError as e:
                 r.status = STATUS_ERROR
                 r.errors.append(f"{self.name}: {e}")
-                return _finish(d, r)
+                return accounted(d, r)
             r.replies.append(text)
             try:
                 r.steps = validate(text, d.tracked_ids, d.gripper)
@@ -201,8 +207,8 @@ class LLMPlanner(Planner):
                 messages += [{"role": "assistant", "content": text}, {"role": "user", "content": reprompt_message(str(e))}]
                 continue
             r.status = STATUS_OK
-            return _finish(d, r)
-        return _finish(d, r)
+            return accounted(d, r)
+        return accounted(d, r)
 
     def cache_key(self, system: str, messages: List[dict], png: Optional[bytes]) -> str:
         blob = json.dumps({"provider": self.provider, "model": self.model, "system": system, "messages": messages,
@@ -262,7 +268,7 @@ def _status_retryable(sdk, e: BaseException) -> bool:
 
 class OpenAIPlanner(LLMPlanner):
     """``openai``: any OpenAI-compatible chat-completions server; set ``base_url`` for vLLM/SGLang/Ollama."""
-    name = "openai"
+    name = label = "openai"
     provider = "openai"
     sdk = "openai"
     key_env = "OPENAI_API_KEY"
@@ -297,7 +303,7 @@ class OpenAIPlanner(LLMPlanner):
 
 class AnthropicPlanner(LLMPlanner):
     """``anthropic``: the Messages API (``base_url`` for a proxy or a compatible server)."""
-    name = "anthropic"
+    name = label = "anthropic"
     provider = "anthropic"
     sdk = "anthropic"
     key_env = "ANTHROPIC_API_KEY"

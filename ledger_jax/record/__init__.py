@@ -1,7 +1,7 @@
 """Demonstration datasets: ``python -m ledger_jax.record`` (see docs/DATASETS.md).
 
 Episodes of any tasks and seeds of the train or val split run with oracle subgoals and the
-scripted executor (``envs.rollout.Runner``, one jit(vmap) chunk function per task, demonstration
+scripted executor (``policies.rollout.Runner``, one jit(vmap) chunk function per task, demonstration
 included); only successful episodes are kept (failures are counted, with their reasons, in
 ``meta/attempts.jsonl``). Each kept episode is committed whole (``ledger_jax.record.store``) as a
 LeRobot v2.1 episode (parquet + one mp4 per camera, re-rendered from the recorded state), a
@@ -130,7 +130,7 @@ def record(settings: Settings, out: str, resume: bool = False, progress: bool = 
     ``runner_for(task)`` replaces the cached ``Runner(env, states=True)`` (e.g. one with
     ``live_poses=True``, whose logs keep every body's pose to check the re-render against)."""
     import envs
-    from envs.rollout import cached_runner
+    from policies.rollout import cached_runner
     from ledger_jax.data.device import scene_render
     from ledger_jax.record.collect import collect_batch
     from ledger_jax.record.writers import episode_meta, stage_lerobot, stage_states

@@ -1,4 +1,4 @@
-"""Per-episode frame arrays from ``envs.rollout.Runner``'s per-step records (host, between chunks).
+"""Per-episode frame arrays from ``policies.rollout.Runner``'s per-step records (host, between chunks).
 
 ``collect_batch(runner, eps)`` runs a batch of episodes with oracle subgoals and the scripted
 executor and returns one ``EpisodeLog`` per episode: the arrays of ``schema.STATE_ARRAYS`` over
@@ -25,7 +25,7 @@ _Obs = namedtuple("_Obs", "q grip")
 @jax.jit
 def _robot_state(q, grip):
     """The pi0.5 runner's robot state of every [B, K] step (the same function, on the device)."""
-    from ledger_jax.harness_pi05 import robot_state
+    from policies.pi05.closed_loop import robot_state
     return jax.vmap(jax.vmap(lambda a, b: robot_state(_Obs(a, b))))(q, grip)
 
 

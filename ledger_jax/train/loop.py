@@ -144,10 +144,10 @@ def compiled(tcfg: TC.TrainConfig, cfg: Pi05Config, render: Optional[Callable], 
     state_sh = SH.state_shardings(abstract, mesh, tcfg.fsdp, fsdp_min_bytes)
     metrics_sh = {"loss": rep, "grad_norm": rep, "lr": rep, "per_sample_loss": bsh}
     batch_sh = jax.tree.map(lambda _: bsh, batch_structure)
-    from ledger_jax.harness import _jit_kw  # CPU: cheaper XLA code generation (compile time dominates)
+    from ledger_jax.harness.device import jit_options  # CPU: cheaper XLA code generation (compile time dominates)
     j_init = jax.jit(init, out_shardings=state_sh)
     j_step = jax.jit(ST.make_step(tcfg, cfg, render), in_shardings=(state_sh, batch_sh, rep),
-                     out_shardings=(state_sh, metrics_sh), donate_argnums=(0,), **_jit_kw())
+                     out_shardings=(state_sh, metrics_sh), donate_argnums=(0,), **jit_options())
     return abstract, state_sh, j_init, j_step
 
 

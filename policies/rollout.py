@@ -1,7 +1,8 @@
 """Run B episodes of a task with the scripted executor: demonstration, then oracle subgoals.
 
 One jitted, vmapped chunk function per task serves the whole episode: the scan body takes
-its subgoals from the task's demonstration plan while ``in_demo`` (the demo robot), leaves
+its subgoals from the task's demonstration plan while ``in_demo`` (the demo robot: the plan's
+items from ``envs.tasks.demo.next_item``, as in every demonstration), leaves
 the demonstration when ``task.demo_steps`` ticks have passed (``Env.end_demo``), and from
 then on hands the executor the task's next ground-truth subgoal (``mode="oracle"``: ``env.expert``,
 the oracle's subgoal with the pixels filled from the front camera, what the harness's oracle
@@ -37,6 +38,8 @@ from flax import struct
 
 from envs.tasks import base
 from envs.tasks import subgoal as sg
+from envs.tasks.demo import demo_over, next_item
+from policies.scripted import Executor
 
 MODES = ("oracle", "privileged")
 # bits of the record's ``flags``: a new subgoal began at this step, the executor reported the step
@@ -68,7 +71,6 @@ class Runner:
     """Compiled episode runner of one ``Env`` (single-episode body, vmapped at ``chunk_fn``)."""
 
     def __init__(self, env, executor=None, chunk: int = 100, states: bool = False, live_poses: bool = False):
-        from policies.scripted import Executor
         self.env = env
         self.ex = executor if executor is not None else Executor(env)
         self.chunk = int(chunk)
@@ -89,12 +91,10 @@ class Runner:
 
     def _body(self, ep, c: Carry, _):
         env, ex, task = self.env, self.ex, self.env.task
-        plan, count = task.demo_plan(ep)
         s, est = c.s, c.est
         demo = s.task.in_demo
         running = s.task.status == base.RUNNING
-        take_plan = demo & est.done & (c.plan_i < count)
-        plan_sub = jax.tree.map(lambda p: p[jnp.minimum(c.plan_i, p.shape[0] - 1)], plan)
+        plan_sub, take_plan, plan_i, count = next_item(env, est, c.plan_i, ep, active=demo)
         orc_sub, _ = env.expert(ep, s)       # the oracle's subgoal, timed by the task where it defers
         roll_sub = jax.tree.map(lambda e, o: jnp.where(c.mode == 1, e, o), sg.empty(), orc_sub)
         roll_sub = jax.tree.map(lambda f, r: jnp.where(c.use_fixed, f, r), c.fixed, roll_sub)
@@ -103,7 +103,7 @@ class Runner:
         est = jax.tree.map(lambda a, b: jnp.where(new, a, b), ex.begin(est, sub, s, ep), est)
         action, est = ex.act(est, s)
         s2 = env.step(ep, s, action)
-        over = demo & (c.plan_i + take_plan >= count) & est.done & task.demo_finished(ep, s2.task, s2.obs)
+        over = demo & demo_over(env, ep, est, plan_i, count, s2)
         demo_len = jnp.where((c.demo_len < 0) & over, s2.task.demo_t, c.demo_len)
         switch = demo & (s2.task.demo_t >= task.demo_steps)
         s2 = jax.tree.map(lambda a, b: jnp.where(switch, a, b), env.end_demo(ep, s2), s2)
@@ -116,7 +116,7 @@ class Runner:
         demo_len = jnp.where(switch & (demo_len < 0), task.demo_steps, demo_len)
         if self.states:
             rec.update(self._state_record(ep, s, est, new, action, demo | running))
-        return c.replace(s=s2, est=est, plan_i=c.plan_i + take_plan, demo_len=demo_len), rec
+        return c.replace(s=s2, est=est, plan_i=plan_i, demo_len=demo_len), rec
 
     def _state_record(self, ep, s, est, new, action, live):
         """What re-renders the frame before this step and what was done in it (``STATE_FIELDS``)."""

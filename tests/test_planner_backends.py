@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from llm_server import Behaviour, FakeLLMServer
+from llm_server import API_KEY, Behaviour, FakeLLMServer
 from ledger_jax.planner import (DECISION_LOOPS, PLANNERS, Decision, Step, check_decision_loop, make_planner)
 from ledger_jax.planner.__main__ import main
 from test_planner_prompt import APPENDIX_PROMPT
@@ -70,7 +70,7 @@ def test_cli_invalid_plan_exits_non_zero(tmp_path, capsys):
     s.start()
     try:
         rc = main(["--planner", "openai", "--prompt-file", str(f), "--option", f"base_url={s.openai_url}",
-                   "--option", "api_key=k", "--option", "max_reprompts=1", "--option", "backoff_s=0"])
+                   "--option", f"api_key={API_KEY}", "--option", "max_reprompts=1", "--option", "backoff_s=0"])
     finally:
         s.stop()
     cap = capsys.readouterr()

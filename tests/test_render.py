@@ -437,8 +437,8 @@ def test_wrist_camera_lists_hold_the_arm_reaching(video_unmask):
     dropped), which also checks that the swept-sphere and light-extent culling lose no hit."""
     scene, rend, xpos, xquat, rgba, labels = video_unmask
     ntiles = len(rend._tile_rect)
-    brute = _Unculled(scene, 256, 256, pair_cap={
-        pre + G.TYPE_NAMES[g.gtype]: ntiles * len(g.gids) for g in rend.groups if g.culled for pre in ("", "shadow_")})
+    brute = _Unculled(scene, RenderConfig(256, 256, pair_cap={
+        pre + G.TYPE_NAMES[g.gtype]: ntiles * len(g.gids) for g in rend.groups if g.culled for pre in ("", "shadow_")}))
     info = {}
     for cam in ("wrist", "front"):
         rgb, depth, seg, dropped, *more = jax.device_get(_jitted(rend, cam)[0](xpos, xquat, rgba))

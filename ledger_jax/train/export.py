@@ -3,7 +3,7 @@
 ``python -m ledger_jax.train.export export RUN_OR_STEP DIR [--max-bytes N] [--budget N]
 [--optimizer auto|yes|no]`` writes ``DIR/checkpoint.json`` (the step, the configs, the assets, and
 every array's path, dtype, shape and place in the stream) and ``DIR/checkpoint.part-000 ...``,
-each at most ``--max-bytes`` (16 MiB): the trainable and frozen parameters in bfloat16, and, when
+each at most ``--max-bytes`` (16 MB): the trainable and frozen parameters in bfloat16, and, when
 the whole export stays within ``--budget`` bytes (or ``--optimizer yes``), the AdamW state and the
 EMA in float32. ``import RUN_DIR DIR`` checks every part's sha256, rejoins them and writes an
 orbax checkpoint at ``RUN_DIR/checkpoints/<step>/`` (with ``RUN_DIR/train_config.json`` and the
@@ -28,7 +28,7 @@ import numpy as np
 
 MANIFEST = "checkpoint.json"
 PART = "checkpoint.part-{:03d}"
-MAX_BYTES = 16 * 2 ** 20
+MAX_BYTES = 16_000_000   # 16 MB, decimal: what file-size limits of transfers count
 BUDGET = 6 * MAX_BYTES
 
 

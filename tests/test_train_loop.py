@@ -156,6 +156,13 @@ def test_dataset_of_other_shapes_names_the_feature(tmp_path):
         L.train(_tcfg(), str(tmp_path / "r"), dataset=SevenDimActions(n_episodes=2))
 
 
+def test_dataset_without_finished_episodes_says_so(tmp_path):
+    """A recording stopped before its first chunk was committed: the error says what happened
+    (before the check, a dataset of no episodes reached the sampler)."""
+    with pytest.raises(D.DatasetMismatch, match="the dataset has no finished episodes"):
+        L.train(_tcfg(), str(tmp_path / "r"), dataset=FixtureDataset(n_episodes=0))
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(runs, tmp_path):
     """An episode of NaN actions: the first step whose batch holds it stops training."""
     ds = FixtureDataset()

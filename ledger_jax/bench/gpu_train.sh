@@ -34,7 +34,11 @@ if has train && [ -n "${TRAIN_DATA:-}" ]; then
       --steps "${TRAIN_STEPS:-20000}" --out "$RUN" $RESUME --no-progress > "$OUT/train_small.log" 2>&1
     echo "rc=$? (130: stopped at the deadline with a checkpoint)" | tee -a "$OUT/summary.txt"
     [ -f "$RUN/metrics.jsonl" ] && cp "$RUN/metrics.jsonl" "$OUT/train_metrics.log" && tail -1 "$RUN/metrics.jsonl" | tee -a "$OUT/summary.txt"
-    python3 -m ledger_jax.train.export export "$RUN" "$OUT/ckpt" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
+    if ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then
+      python3 -m ledger_jax.train.export export "$RUN" "$OUT/ckpt" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
+    else
+      echo "no checkpoint to export (see train_small.log)" | tee -a "$OUT/summary.txt"
+    fi
   fi
 fi
 python3 - "$OUT/summary.txt" <<'EOF' | tee -a "$OUT/summary.txt"

@@ -62,6 +62,9 @@ def check_dataset(ds, tcfg: TrainConfig, cfg: Pi05Config, host_images: bool = Tr
             _check(name, feats[name]["shape"], want, where)
     if cfg.action_horizon != CHUNK:
         raise DatasetMismatch(f"model {cfg.name!r}: action_horizon {cfg.action_horizon} != the dataset's chunk {CHUNK}")
+    if not getattr(ds, "episodes", True):
+        raise DatasetMismatch(f"--data {getattr(ds, 'root', ds)}: the dataset has no finished episodes (a recording "
+                              f"stopped before its first chunk was committed? resume it with --resume)")
     samples = np.asarray(ds.samples())
     if samples.ndim != 2 or samples.shape[1] != 2 or len(samples) == 0:
         raise DatasetMismatch(f"ds.samples(): expected a non-empty int [N, 2] of (episode, frame), got {samples.shape}")

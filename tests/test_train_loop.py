@@ -54,7 +54,8 @@ def runs(tmp_path_factory):
     a = L.train(_tcfg(), str(root / "A"), dataset=ds, eval_runner=sweep)
 
     def stop_at(step):
-        if step == SAVE:
+        if step == SAVE:   # the loop's handler must be in place, else the signal ends this process
+            assert callable(signal.getsignal(signal.SIGTERM)), signal.getsignal(signal.SIGTERM)
             signal.raise_signal(signal.SIGTERM)
     b1 = L.train(_tcfg(images="host"), str(root / "B"), dataset=ds, eval_runner=FakeSweep(), on_step=stop_at)
     b2 = L.train(_tcfg(images="host"), str(root / "B"), dataset=ds, eval_runner=FakeSweep(), resume=True)

@@ -6,8 +6,8 @@ task after another and stepping latency-bound chunks. N processes on the same de
 their compiles (on the host's cores) with each other's device work. Their kernels share the
 device by time slicing unless CUDA MPS runs their kernels at once (``field 'mps'``, default
 ``auto``: ``ledger_jax.mps``). On an H100 (BENCHMARKS.md): time-sliced, 8 workers hid the compile
-time but did not add device throughput (run 4); under MPS, 4 processes of the 150-world physics
-step ran 2.3x the steps/s of time slicing (run 6).
+time but did not add device throughput; under MPS, 4 processes of the 150-world physics
+step ran 2.3x the steps/s of time slicing.
 
 How: the sweep process becomes a scheduler. It prepares the job as ``sweep.run`` does
 (``ledger_jax.job.prepare``: tasks, planner and policy checks, resume, pending episodes; the
@@ -55,7 +55,7 @@ POLL_S = 0.5
 # the paper protocol on one H100 (docs/bench/h100-2026-12-13-paper-repro-batch4096/paper_warm_results.json, 2026-12-13: 8
 # workers under CUDA MPS, warm compile cache, 150 episodes per task, start to end of the child).
 # A task's child lasts about as long as its longest episodes (all its slots start at once),
-# which the static estimate below cannot see: run 6's static order started the Button* tasks
+# which the static estimate below cannot see: a static order started the Button* tasks
 # (no demonstration) late, and ButtonUnmaskSwap, the slowest, finished 170 s after every other task.
 MEASURED_S_PER_EPISODE: Dict[str, float] = {
     "BinFill": 1.989, "PickXtimes": 0.961, "SwingXtimes": 0.447, "StopCube": 1.081,

@@ -9,7 +9,7 @@ os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 os.environ.setdefault("MUJOCO_GL", "egl")
 # One persistent compilation cache for the whole test session and its subprocesses (a fresh folder
 # unless $LEDGER_JAX_CACHE_DIR names one): tests building the same task's programs again (new
-# runners, sweep subprocesses) load them instead of compiling. Removed at the end of the session.
+# runners, sweep subprocesses) load them instead of compiling. Removed at the end of the test run.
 _OWN_CACHE = None
 if not os.environ.get("LEDGER_JAX_CACHE_DIR"):
     import tempfile

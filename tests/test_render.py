@@ -83,7 +83,7 @@ def mujoco_seg_depth(scene, data, cam, size=256, rgba=None):
 
 
 def assert_matches_mujoco_renderer(scene, data, cam, depth, seg, min_entities, rgba=None, ties=()):
-    """The issue's check against ``mujoco.Renderer``: every entity of >= 50 pixels in MuJoCo's picture
+    """The acceptance check against ``mujoco.Renderer``: every entity of >= 50 pixels in MuJoCo's picture
     (at least ``min_entities``) has segmentation IoU >= 0.97, and depth is within 2 mm on 99.9% of
     the pixels where both name the same geom entity (> 99% of MuJoCo's geom pixels). ``ties``:
     entities exempt from the IoU bound because they are coplanar with another (the z-buffer picks

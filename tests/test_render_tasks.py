@@ -49,7 +49,7 @@ def mj_ray_picture(scene, data, rend, cam, xpos, xquat, rgba):
 
 @pytest.mark.parametrize("task", list(envs.TASKS))
 def test_task_scene_matches_mujoco(task):
-    """Each task's scene: against ``mujoco.Renderer`` the issue's bounds (per-object IoU >= 0.97,
+    """Each task's scene: against ``mujoco.Renderer`` the acceptance bounds (per-object IoU >= 0.97,
     depth within 2 mm) for every object but coplanar overlapping discs, where the two z-buffers may
     each show either disc (RouteStick, PatternLock; on RouteStick MuJoCo's IoU falls to ~0.7); against ``mj_multiRay``
     (exact, no z-buffer) the entity of 99.9% of all pixels, and IoU >= 0.97 for those discs too."""

@@ -1,7 +1,7 @@
 """A sweep's episode records do not depend on how it ran: hard kills and batch neighbours (CPU).
 
 Two cheap tasks without a demonstration (PickXtimes, SwingXtimes), the ledger planner, batch 1:
-the settings test_workers.py runs, so their XLA programs are shared through the session's compile
+the settings test_workers.py runs, so their XLA programs are shared through the test run's compile
 cache. One uninterrupted in-process sweep (module fixture, 2 tasks x 3 episodes) is the reference
 for both tests; its batch-1 runners are reused in-process by the resume.
 

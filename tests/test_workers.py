@@ -257,7 +257,7 @@ def test_most_expensive_tasks_start_first():
     import envs
     pending = {t: [(7, 0)] for t in ("PickXtimes", "InsertPeg", "VideoUnmask", "SwingXtimes")}
     pending["BinFill"] = []
-    # measured seconds per episode (run 7): InsertPeg 2.20, VideoUnmask 1.17, PickXtimes 0.96, SwingXtimes 0.45
+    # measured seconds per episode (MEASURED_S_PER_EPISODE): InsertPeg 2.20, VideoUnmask 1.17, PickXtimes 0.96, SwingXtimes 0.45
     assert W.schedule(pending, envs.TASKS) == ["InsertPeg", "VideoUnmask", "PickXtimes", "SwingXtimes"]
     pending["SwingXtimes"] = [(7, i) for i in range(10)]          # ten episodes outweigh one
     assert W.schedule(pending, envs.TASKS)[0] == "SwingXtimes"

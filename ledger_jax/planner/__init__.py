@@ -1,4 +1,4 @@
-"""Step-boundary planners (issue 7): the prompt, strict reply validation, and the backends.
+"""Step-boundary planners: the prompt, strict reply validation, and the backends.
 
 Public API (docs/ARCHITECTURE.md, section Planner):
 - ``build_prompt(memory, completed, remaining, gripper, instruction) -> str``; ``system_message()``;

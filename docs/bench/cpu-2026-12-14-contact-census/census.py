@@ -1,7 +1,7 @@
 """Most contacts active at once (C MuJoCo, dist < 0, per condim) per task over the embedded default sweep.
 
 Wraps the cpu backend's mj_step so every substep is counted; C MuJoCo keeps only active contacts,
-which is what MJX's max_contact_points cap must hold. Scratch (session 9), not in the repo."""
+which is what MJX's max_contact_points cap must hold. A measurement script, kept beside its log."""
 import collections, json, sys, threading
 import mujoco as _mj
 import numpy as np

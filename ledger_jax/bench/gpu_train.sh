@@ -1,11 +1,16 @@
 #!/usr/bin/env bash
 # Training on one GPU in one device call (at most ~9 minutes), from the repo root:
-#   bash ledger_jax/bench/gpu_train.sh [bench_small] [bench_pi05] [bench_pi05_full] [train]
-# (no names: all of them; 'train' runs only when TRAIN_DATA is set)
+#   bash ledger_jax/bench/gpu_train.sh [bench_small] [bench_pi05] [bench_pi05_full] [record] [train]
+# (no names: all of them; 'record' runs only when TRAIN_RECORD is set, 'train' only when TRAIN_DATA is set
+# or 'record' made it)
 #   bench_small      python -m ledger_jax.bench train --config small --batch ${SMALL_BATCH:-256}
 #   bench_pi05       ... --config pi05 --batch 32 --lora --remat (frozen Gemma weights in bf16: fits 80 GB)
 #   bench_pi05_full  ... --config pi05 --batch 32 --no-lora --remat --no-ema (full fine-tune; may not fit)
-#   train            python -m ledger_jax.train --config small on the dataset directory $TRAIN_DATA until the
+#   record           (with TRAIN_RECORD=TASKS) python -m ledger_jax.record of those tasks' train split into
+#                    /tmp/demos (states, ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx}
+#                    --batch ${RECORD_BATCH:-256}) for at most ${RECORD_S:-240} s; the episodes committed by then
+#                    stay readable and become TRAIN_DATA (a fresh machine keeps no dataset between calls)
+#   train            python -m ledger_jax.train --config ${TRAIN_CONFIG:-small} on the dataset directory $TRAIN_DATA until the
 #                    deadline (SIGTERM saves a checkpoint), resuming from the exported checkpoint in
 #                    $TRAIN_FROM (default checkpoints/small, when it holds checkpoint.json); then the
 #                    checkpoint is exported to $OUT/ckpt/ as files of at most 16 MB (bf16 parameters; the
@@ -22,15 +27,23 @@ B="python3 -m ledger_jax.bench train --json"
 has bench_small && run bench_train_small 150 $B --config small --batch "${SMALL_BATCH:-256}"
 has bench_pi05 && run bench_train_pi05 240 $B --config pi05 --batch 32 --lora --remat
 has bench_pi05_full && run bench_train_pi05_full 200 $B --config pi05 --batch 32 --no-lora --remat --no-ema
+if has record && [ -n "${TRAIN_RECORD:-}" ]; then
+  rm -rf /tmp/demos
+  run record_demos "${RECORD_S:-240}" python3 -m ledger_jax.record --tasks "$TRAIN_RECORD" --split train --seeds 0 \
+    --episodes "${RECORD_EPISODES:-64}" --format states --backend "${RECORD_BACKEND:-mjx}" --batch "${RECORD_BATCH:-256}" \
+    --out /tmp/demos --no-progress
+  python3 -m ledger_jax.data info /tmp/demos 2>&1 | tail -3 | tee -a "$OUT/summary.txt"
+  TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
+fi
 if has train && [ -n "${TRAIN_DATA:-}" ]; then
   RUN=/tmp/train_small; FROM=${TRAIN_FROM:-checkpoints/small}; rm -rf "$RUN"; RESUME=""
   if [ -f "$FROM/checkpoint.json" ]; then
     python3 -m ledger_jax.train.export import "$RUN" "$FROM" 2>&1 | tail -1 | tee -a "$OUT/summary.txt" && RESUME="--resume"
   fi
   left=$(( DEADLINE - SECONDS - 75 ))   # leave time for the export
-  echo "=== train_small: ${left}s on $TRAIN_DATA $RESUME" | tee -a "$OUT/summary.txt"
+  echo "=== train_${TRAIN_CONFIG:-small}: ${left}s on $TRAIN_DATA $RESUME" | tee -a "$OUT/summary.txt"
   if [ "$left" -gt 60 ]; then
-    timeout --signal=TERM --kill-after=45 "$left" python3 -m ledger_jax.train --config small --data "$TRAIN_DATA" \
+    timeout --signal=TERM --kill-after=45 "$left" python3 -m ledger_jax.train --config "${TRAIN_CONFIG:-small}" --data "$TRAIN_DATA" \
       --steps "${TRAIN_STEPS:-20000}" --out "$RUN" $RESUME --no-progress > "$OUT/train_small.log" 2>&1
     echo "rc=$? (130: stopped at the deadline with a checkpoint)" | tee -a "$OUT/summary.txt"
     [ -f "$RUN/metrics.jsonl" ] && cp "$RUN/metrics.jsonl" "$OUT/train_metrics.log" && tail -1 "$RUN/metrics.jsonl" | tee -a "$OUT/summary.txt"

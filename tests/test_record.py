@@ -159,6 +159,15 @@ def test_open_dataset_fields_match_numpy_references(recorded, live):
     np.testing.assert_array_equal(pics["memory"][1], live[0]["front"][fs["memory_index"][1]])
 
 
+def test_cli_res_is_any_side_the_recorder_renders(tmp_path, capsys):
+    """``--res`` takes what ``record`` takes (CPU runs record small frames); too small names the field."""
+    from ledger_jax.record.__main__ import parse_args, settings_from
+    assert settings_from(parse_args(["--out", "x", "--res", "32"])).res == 32
+    assert main(["--tasks", TASK, "--res", "4", "--backend", "cpu", "--no-progress", "--out", str(tmp_path / "r")]) == 2
+    assert "field 'res': 4 px is too small" in capsys.readouterr().err
+    assert not os.path.exists(tmp_path / "r")
+
+
 def test_bad_input_is_refused(recorded, tmp_path, capsys):
     out, _, _ = recorded
     base = ["--tasks", TASK, "--episodes", "2", "--seeds", "0", "--backend", "cpu", "--no-progress"]

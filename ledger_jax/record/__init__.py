@@ -48,7 +48,8 @@ def check_settings(s: Settings) -> Settings:
     if not s.seeds:
         raise C.ConfigError("field 'seeds': needs at least one seed")
     if s.res < 8:
-        raise C.ConfigError(f"field 'res': {s.res} px is too small (the datasets are {', '.join(map(str, schema.RESOLUTIONS))})")
+        raise C.ConfigError(f"field 'res': {s.res} px is too small (at least 8; RoboMME's datasets are "
+                            f"{' or '.join(map(str, schema.RESOLUTIONS))})")
     for field in ("chunk",):
         if getattr(s, field) < 1:
             raise C.ConfigError(f"field {field!r}: must be >= 1, got {getattr(s, field)}")

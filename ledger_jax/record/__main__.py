@@ -10,7 +10,6 @@ import argparse
 import sys
 
 from ledger_jax import config as C
-from ledger_jax.data import schema
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -24,7 +23,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--backend", default="auto", help="physics backend: auto, cpu, mjx")
     p.add_argument("--out", required=True, help="dataset folder")
     p.add_argument("--format", default="both", help="lerobot, states or both")
-    p.add_argument("--res", type=int, default=256, help="image side: 224 or 256")
+    p.add_argument("--res", type=int, default=256,
+                   help="image side in pixels: RoboMME's 224 or 256; smaller for CPU runs (at least 8)")
     p.add_argument("--batch", type=int, default=0, help="episodes stepped at once (default: cpu 16, mjx 1024)")
     p.add_argument("--chunk", type=int, default=100, help="control steps per compiled chunk")
     p.add_argument("--resume", action="store_true", help="continue the dataset in --out (same settings)")
@@ -35,9 +35,6 @@ def parse_args(argv=None) -> argparse.Namespace:
 def settings_from(args):
     from envs.tasks.base import SPLITS
     from ledger_jax.record import Settings
-    if args.res not in schema.RESOLUTIONS:
-        raise C.ConfigError(f"field 'res': {args.res}{C.suggest(str(args.res), [str(r) for r in schema.RESOLUTIONS])} "
-                            f"(valid: {', '.join(map(str, schema.RESOLUTIONS))})")
     try:
         seeds = tuple(int(x) for x in args.seeds.split(",") if x.strip())
     except ValueError:

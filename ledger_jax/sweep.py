@@ -173,6 +173,8 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
             "deterministic": DETERMINISTIC_FLAG in os.environ.get("XLA_FLAGS", "").split()}
     if cluster.multi:
         meta.update(host_index=cluster.host_index, num_hosts=cluster.num_hosts)
+    if job.policy is not None and job.policy.weights():
+        meta["checkpoint"] = job.policy.weights()     # each episode's record names its own too
     n_before = len(records)
     method = planner_label(cfg.planner)
     bar = J.Progress.of(job, progress)

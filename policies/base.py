@@ -17,8 +17,10 @@ host (between device chunks)
                                                device state of every slot (a learned policy
                                                renders the slots and queries its action chunk here)
 
-and one read-out for the episode record: ``privileged_steps(state) -> int32`` (steps the
-task's privileged expert issued for this episode).
+and two read-outs for the episode record: ``privileged_steps(state) -> int32`` (steps the
+task's privileged expert issued for this episode) and, on the host, ``weights() -> dict`` (where
+the policy's weights came from, the record's ``checkpoint``: path, step, model and training
+config; empty for a policy without weights).
 
 Static attributes the harness reads: ``name``; ``chunk`` (control steps per device chunk the
 policy needs, None: the sweep's ``chunk``); ``early_exit`` (a chunk may end as soon as some of
@@ -34,7 +36,7 @@ options: two bound policies of equal ``key`` trace the same device programs.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, Optional, Sequence, Tuple
+from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -63,6 +65,10 @@ class Policy:
     reports_done = True
     exportable = True
     executor = None
+
+    def weights(self) -> Dict[str, Any]:
+        """# host: where the weights came from (the episode record's ``checkpoint``); none here."""
+        return {}
 
     def options(self) -> Tuple[Tuple[str, Any], ...]:
         """What the policy was built with (a dataclass's fields, ``unkeyed`` ones left out)."""

@@ -157,6 +157,20 @@ def model_config(step_dir: str, name: Optional[str]):
     return get_config(name or "pi05")
 
 
+def provenance(step_dir: str, cfg) -> Dict[str, Any]:
+    """# host: what the episode record names about a checkpoint's weights: the step directory, its
+    step (a numbered directory, as orbax and ``python -m ledger_jax.train`` write them; else None),
+    the model config and, for a training run's checkpoint, the training config."""
+    import json
+    base = os.path.basename(os.path.normpath(step_dir))
+    out = {"path": step_dir, "step": int(base) if base.isdigit() else None, "model": cfg.name}
+    saved = os.path.join(step_dir, "assets", "train_config.json")
+    if os.path.isfile(saved):
+        with open(saved) as f:
+            out["train_config"] = json.load(f).get("name")
+    return out
+
+
 def load(checkpoint: str):
     """# host: the ``Pi05Policy`` a ``--checkpoint`` string names (see the module docstring)."""
     import jax.numpy as jnp
@@ -180,7 +194,8 @@ def load(checkpoint: str):
             tok = PromptTokenizer(_tokenizer_path([], opts["tokenizer"]), cfg.max_token_len)
         fused = opts.get("fused", False)
         pol = Pi05Policy.random(cfg, dtype=dtype, tokenizer=tok, num_steps=opts.get("num_steps", 10),
-                                fused_denoise=fused, unroll_expert=fused)
+                                fused_denoise=fused, unroll_expert=fused,
+                                source={"path": head, "step": None, "model": cfg.name})
         if pol.tokenizer is None:
             pol.tokenizer = ByteTokenizer(cfg.vocab_size, cfg.max_token_len)
         return pol
@@ -203,7 +218,7 @@ def load(checkpoint: str):
             cfg = cfg.replace(modulator=dataclasses.replace(cfg.modulator, capacity=opts["capacity"]))
         params = load_params(params_dir, cfg, dtype=jnp.dtype(dtype), modulator=kw["use_modulator"])
         return Pi05Policy(cfg, params, NormStats.load(norm), PromptTokenizer(tok, cfg.max_token_len),
-                          dtype=dtype, **kw)
+                          dtype=dtype, source=provenance(step_dir, cfg), **kw)
     except CheckpointError:
         raise
     except (KeyError, TypeError, FileNotFoundError, OSError) as e:

@@ -67,6 +67,7 @@ def test_episode_recorded_with_status(loop):
     out, res, runner, _ = loop
     (rec,) = R.read_episodes(str(out / "episodes.jsonl"))
     assert rec["policy"] == "pi05" and rec["task"] == TASK
+    assert rec["checkpoint"] == {"path": CKPT, "step": None, "model": "small"}
     assert (rec["status"], rec["reason"], rec["steps"]) == ("timeout", "timeout", LIMIT)
     assert rec["demo_steps"] > 0 and rec["decisions"] and rec["decisions"][0]["status"] == "ok"
     assert rec["privileged_steps"] == 0 and rec["fallback_boundaries"] == 0

@@ -99,8 +99,10 @@ class EndState:
     difficulty: int
 
 
-def episode_record(task, cfg, h: RunningEpisode, end: EndState) -> Dict[str, Any]:
-    """The episode's line of ``episodes.jsonl``."""
+def episode_record(task, cfg, h: RunningEpisode, end: EndState, weights: Optional[Dict[str, Any]] = None
+                   ) -> Dict[str, Any]:
+    """The episode's line of ``episodes.jsonl``; ``weights``: the policy's ``weights()`` (its
+    ``checkpoint``: path, step, model, training config; None for a policy without weights)."""
     if h.end_reason is not None:
         status_name, reason = "fail", h.end_reason
     else:
@@ -111,7 +113,7 @@ def episode_record(task, cfg, h: RunningEpisode, end: EndState) -> Dict[str, Any
         "task": task.name, "suite": task.suite, "split": cfg.split, "seed": h.seed,
         "index": h.index, "difficulty": TB.DIFFICULTIES[end.difficulty], "status": status_name,
         "reason": reason, "steps": end.steps, "demo_steps": end.demo_steps,
-        "instruction": h.instruction, "planner": cfg.planner, "policy": cfg.policy,
+        "instruction": h.instruction, "planner": cfg.planner, "policy": cfg.policy, "checkpoint": weights or None,
         "decision_loop": cfg.decision_loop, "decisions": h.decisions, "planner_calls": acc.decisions,
         "llm_requests": acc.calls,
         "cache_hits": acc.cache_hits, "tokens_in": acc.tokens_in, "tokens_out": acc.tokens_out,

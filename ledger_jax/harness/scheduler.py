@@ -278,7 +278,7 @@ class TaskRunner:
                              self._jit_privileged(slots), slots.n_fallback, slots.ep.difficulty))
         for i in idx:
             h = host[i]
-            on_done(episode_record(self.task, self.cfg, h, EndState(*(int(x[i]) for x in st))))
+            on_done(episode_record(self.task, self.cfg, h, EndState(*(int(x[i]) for x in st)), self.policy.weights()))
             if h.video:
                 self.frames.write(h, self.cfg.out)
             host[i] = None

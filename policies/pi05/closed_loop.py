@@ -114,6 +114,10 @@ class Pi05LoopPolicy(Policy):
     def options(self):
         return (("checkpoint", self.checkpoint),)
 
+    def weights(self):
+        """# host: the loaded checkpoint's step directory, step, model and training config."""
+        return dict(self.model.source) or {"path": self.checkpoint}
+
     def bind(self, env, task, split, mesh) -> "Pi05LoopPolicy":
         cap = self.model.cfg.modulator.capacity
         need = frames_needed(task.demo_steps, self.chunk)

@@ -64,6 +64,8 @@ class Pi05Policy:
     attn_impl: str = "xla"       # "cudnn": jax.nn.dot_product_attention's fused kernel (GPU)
     presplit: bool = False       # with fused_denoise: per-layer slices once per call (model.denoise_fused)
     split_attn: bool = False     # with fused_denoise: attention without the prefix-KV concatenation
+    source: dict = dataclasses.field(default_factory=dict, compare=False)  # where the weights came from
+    # (``policies.pi05_spec.provenance``: the episode record's ``checkpoint``)
 
     def __post_init__(self):
         if self.cfg.action_horizon != CHUNK:

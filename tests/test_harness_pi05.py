@@ -73,6 +73,7 @@ def test_episode_recorded_with_status(loop):
     assert rec["privileged_steps"] == 0 and rec["fallback_boundaries"] == 0
     assert json.load(open(out / "results.json"))["tasks"][TASK]["episodes"] == 1
     assert runner.K == 16                          # the executed part of the 20-step chunk
+    assert runner._jit_chunk._cache_size() == 1    # the policy's new chunks keep the slots' placement
 
 
 def test_one_query_per_rollout_chunk_and_actions_reach_physics(loop):

@@ -1,16 +1,18 @@
 """The learned-policy pipeline end to end on CPU, through the three command lines' entry functions in
-one process: ``python -m ledger_jax.record`` (2 VideoUnmask train episodes, states format, 32x32),
+one process: ``python -m ledger_jax.record`` (2 VideoUnmask train episodes, states format, 64x64),
 ``python -m ledger_jax.train`` (config ``tiny``, 2 steps of batch 2 on that dataset, read from disk)
 and ``python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner oracle`` (1 test episode).
 Success is not expected; each stage's files are checked against independent readers (the ``.npz``
 arrays with NumPy, the weights with orbax), and the sweep's policy against the saved weights.
 
 Cost: settings that repeat other files' programs, which the test session's persistent compilation
-cache then compiles once: the recorder's episode sampler and the host re-render of
-``tests/test_record.py`` (VideoUnmask, batch 2, 32x32; training takes its images from that
-re-render, ``--images host``), and the sweep's renders and physics chunk of
+cache then compiles once: the recorder's episode sampler of ``tests/test_record.py`` (VideoUnmask,
+train, batch 2); the training step of ``tests/test_train_loop.py`` (``tiny``, batch 2, 64x64 host
+images: ``--images host`` re-renders the frames on the host, and its learning-rate schedule decays
+over 40 steps, ``--decay-steps 40``); the sweep's renders and physics chunk of
 ``tests/test_harness_pi05.py`` (VideoUnmask, seed 7, batch 1, the rollout cut to ``LIMIT`` control
-steps by patching ``envs.tasks.base.EPISODE_LIMIT`` for this module's one sweep).
+steps by patching ``envs.tasks.base.EPISODE_LIMIT`` for this module's one sweep). 64 is the smallest
+side of those that the micro model's 56x56 input does not upsample.
 """
 import json
 import os
@@ -23,7 +25,7 @@ from envs.tasks import base as TB
 from ledger_jax import job as J
 from ledger_jax.harness import scheduler
 
-TASK, RES, STEPS, LIMIT = "VideoUnmask", 32, 2, 48
+TASK, RES, STEPS, LIMIT = "VideoUnmask", 64, 2, 48
 
 
 @pytest.fixture(scope="module")
@@ -37,7 +39,7 @@ def pipeline(tmp_path_factory):
                    "--backend", "cpu", "--res", str(RES), "--batch", "2", "--chunk", "50", "--no-progress",
                    "--out", ds]) == 0
     assert train(["--config", "tiny", "--data", ds, "--steps", str(STEPS), "--batch", "2", "--images", "host",
-                  "--no-progress", "--out", run]) == 0
+                  "--decay-steps", "40", "--no-progress", "--out", run]) == 0
     loaded = {}
 
     def make_policy(cfg, load=True):          # the policy the sweep loads, kept for the weight check
@@ -121,6 +123,7 @@ def test_sweep_wrote_its_table_and_the_record_names_the_checkpoint(pipeline):
     assert "| Oracle |" in table
 
 
+@pytest.mark.filterwarnings("ignore:Sharding info not provided:UserWarning")
 def test_the_sweep_ran_the_trained_weights(pipeline):
     """Every parameter the sweep's policy holds equals the checkpoint's saved value (read with orbax),
     cast to the policy's bfloat16; a random draw of the same model does not."""

@@ -191,7 +191,10 @@ class Pi05LoopPolicy(Policy):
             actions, self.mem = self.model.act(self.mem, front, wrist, np.asarray(state), instr, subs, keys)
             self.stats["queries"] += 1
             self.last_actions = actions
-            pol = _set_chunks(jnp.asarray(actions[:, :self.CHUNK]))
+            # placed as the harness's state was: the chunk program sees the same input shardings
+            # every chunk (a new placement would compile it a second time)
+            pol = jax.tree.map(lambda x, like: jax.device_put(x, like.sharding),
+                               _set_chunks(jnp.asarray(actions[:, :self.CHUNK])), pol)
         elif add.any():
             self.mem = self.model.add_frames(self.mem, np.asarray(front)[:, None], add[:, None])
         self.stats["demo_frames"] += int((add & in_demo).sum())

@@ -67,11 +67,13 @@ def test_episode_recorded_with_status(loop):
     out, res, runner, _ = loop
     (rec,) = R.read_episodes(str(out / "episodes.jsonl"))
     assert rec["policy"] == "pi05" and rec["task"] == TASK
+    assert rec["checkpoint"] == {"path": CKPT, "step": None, "model": "small"}
     assert (rec["status"], rec["reason"], rec["steps"]) == ("timeout", "timeout", LIMIT)
     assert rec["demo_steps"] > 0 and rec["decisions"] and rec["decisions"][0]["status"] == "ok"
     assert rec["privileged_steps"] == 0 and rec["fallback_boundaries"] == 0
     assert json.load(open(out / "results.json"))["tasks"][TASK]["episodes"] == 1
     assert runner.K == 16                          # the executed part of the 20-step chunk
+    assert runner._jit_chunk._cache_size() == 1    # the policy's new chunks keep the slots' placement
 
 
 def test_one_query_per_rollout_chunk_and_actions_reach_physics(loop):

@@ -157,6 +157,22 @@ def test_dataset_of_other_shapes_names_the_feature(tmp_path):
         L.train(_tcfg(), str(tmp_path / "r"), dataset=SevenDimActions(n_episodes=2))
 
 
+def test_a_signal_after_the_save_decision_still_leaves_the_last_step_saved(runs, tmp_path, monkeypatch):
+    """SIGTERM while step 5's metrics are written (after that step's save decision): the run takes
+    one more step, saves it and stops there, so the step it reports is the checkpoint it leaves."""
+    write = MET.MetricsLog.write
+
+    def write_then_signal(self, rec):
+        write(self, rec)
+        if rec["step"] == 5:
+            signal.raise_signal(signal.SIGTERM)
+    monkeypatch.setattr(MET.MetricsLog, "write", write_then_signal)
+    r = L.train(_tcfg(images="host").replace(eval_every=0), str(tmp_path / "C"), dataset=runs["ds"])
+    assert (r.status, r.step) == ("interrupted", 6), (r.status, r.step, r.message)
+    assert r.checkpoint == os.path.join(str(tmp_path / "C"), "checkpoints", "6")
+    assert sorted(os.listdir(tmp_path / "C" / "checkpoints")) == ["6"]
+
+
 def test_dataset_without_finished_episodes_says_so(tmp_path):
     """A recording stopped before its first chunk was committed: the error says what happened
     (before the check, a dataset of no episodes reached the sampler)."""

@@ -273,8 +273,9 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
                     win.update(t=time.perf_counter(), wait=pre.wait_s)
                 if on_step is not None:
                     on_step(step)
+                stopping = bool(stop.requested)   # read once: a signal arriving later stops after the next step's save
                 is_eval = bool(tcfg.eval_every) and step % tcfg.eval_every == 0
-                is_save = step % tcfg.save_every == 0 or is_eval or step == tcfg.steps or bool(stop.requested)
+                is_save = step % tcfg.save_every == 0 or is_eval or step == tcfg.steps or stopping
                 if step % tcfg.log_every == 0 or is_save:
                     rec = _drain(pending, out, last_ckpt, tcfg, win, pre, su.flops_per_sample, peak, su.mesh, t0)
                     if is_save:
@@ -287,7 +288,7 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
                     if log is not None:
                         log.write(rec)
                         _bar(bar, rec, step)
-                if stop.requested:
+                if stopping:
                     status, message = "interrupted", f"{stop.requested}: stopped at step {step}, checkpoint saved"
                     break
     except NanLoss as e:

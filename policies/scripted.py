@@ -14,8 +14,11 @@ Contract
   last waypoint is reached and the verb's terminating event holds (pick: fingers stopped
   apart = something held; place/put down: fingers open; press: the TCP went below the cap
   top and came back up; remain: 10 still steps). A missed grasp is retried twice.
-- Empty subgoal (tid -1): the executor asks the task's privileged expert (the oracle) for
-  each next step and flags ``privileged`` (counted per episode in ``n_privileged``).
+- Empty subgoal (tid -1), what ``on_defer`` says (:data:`ON_DEFER`): ``"oracle"`` (default) asks
+  the task's privileged expert (the oracle) for each next step and flags ``privileged``
+  (counted per episode in ``n_privileged``: such an episode is *assisted*); ``"hold"`` holds
+  still instead (the arm keeps its pose, the gripper its state, the step never completes), so
+  a deferral with no policy memory behind it does nothing, as it should.
 
 Extension point (tasks-B, ``policies/scripted_motion.py``): ``register_verb(action, fn,
 done=None)`` where ``fn(ex, est, obs) -> Waypoints`` and ``done(ex, est, obs) -> bool``;
@@ -46,6 +49,8 @@ PAD_BELOW_TCP = 0.0086         # finger pads reach this far below the tool-centr
 CAP_TOP = 0.027                # button cap top above the table (objects.BUTTON_BASE_H + CAP_H)
 VERB_MODULES = ("policies.scripted_motion",)
 DT = 0.05
+ON_DEFER = ("oracle", "hold")  # what the empty subgoal starts: the privileged expert, or holding still
+HOLD_FLAG = 5                  # aux index: 1.0 while holding still on an empty subgoal (never done)
 
 
 class Waypoints(NamedTuple):
@@ -209,7 +214,13 @@ def _unsupported(ex, est, obs):
 class Executor:
     """Scripted low-level policy bound to one ``envs.Env`` (static tables, renderer)."""
 
-    def __init__(self, env, ik_iters: int = 12):
+    def __init__(self, env, ik_iters: int = 12, on_defer: str = "oracle"):
+        if on_defer not in ON_DEFER:
+            import difflib
+            close = difflib.get_close_matches(str(on_defer), ON_DEFER, n=1, cutoff=0.0)
+            raise ValueError(f"on_defer: unknown value {on_defer!r}; valid: {', '.join(ON_DEFER)}"
+                             + (f" (did you mean {close[0]!r}?)" if close else ""))
+        self.on_defer = on_defer
         for mod in VERB_MODULES:
             try:
                 importlib.import_module(mod)
@@ -271,11 +282,16 @@ class Executor:
                          n_privileged=z, aux=jnp.zeros(8))
 
     def begin(self, est: ExecState, sub: sg.SubgoalArray, state, ep=None) -> ExecState:
-        """Hand over a new subgoal (the empty one starts the privileged expert)."""
-        est = est.replace(sub=sub, privileged=sub.tid == sg.EMPTY)
-        cur = jax.tree.map(lambda e, s: jnp.where(sub.tid == sg.EMPTY, e, s),
-                           self._expert(ep, state), sub) if ep is not None else sub
-        est = est.replace(n_privileged=est.n_privileged + (sub.tid == sg.EMPTY))
+        """Hand over a new subgoal. The empty one starts the privileged expert (``on_defer="oracle"``,
+        needs ``ep``) or holds still (``on_defer="hold"``)."""
+        empty = sub.tid == sg.EMPTY
+        if self.on_defer == "hold":
+            cur = jax.tree.map(lambda h, s: jnp.where(empty, h, s), sg.by_template("remain static"), sub)
+            est = self._start(est.replace(sub=sub, privileged=jnp.bool_(False)), cur, state)
+            return est.replace(aux=est.aux.at[HOLD_FLAG].set(empty.astype(jnp.float32)))
+        est = est.replace(sub=sub, privileged=empty)
+        cur = jax.tree.map(lambda e, s: jnp.where(empty, e, s), self._expert(ep, state), sub) if ep is not None else sub
+        est = est.replace(n_privileged=est.n_privileged + empty)
         return self._start(est, cur, state)
 
     def _expert(self, ep, state):
@@ -358,7 +374,7 @@ class Executor:
         ok = self._done_check(est.replace(aux=aux), obs)
         retry = finished & ~ok & (est.cur.action == sg.A["pick"]) & (est.retries < MAX_RETRIES)
         phase = jnp.where(retry, 0, jnp.minimum(phase, wp.n))
-        done = est.done | (finished & ~retry)
+        done = est.done | (finished & ~retry & (aux[HOLD_FLAG] < 0.5))
         quat = quat_mul(yaw_quat(wp.yaw), jnp.asarray(self.down_quat))
         q = controller.ik(self.scene, est.q_cmd, cmd, quat, iters=self.ik_iters)
         action = jnp.concatenate([q, grip[None]])

@@ -74,3 +74,38 @@ def test_empty_subgoal_uses_privileged_expert(runner):
     res, _ = _run(runner, mode="privileged")
     assert int(res["status"][0]) == base.SUCCESS
     assert int(res["n_privileged"][0]) >= 1
+
+
+def test_empty_subgoal_holds_still_with_on_defer_hold(runner):
+    """``on_defer="hold"``: an empty subgoal handed mid-motion stops the arm where it is (no expert
+    step, never done); the gripper keeps its state."""
+    from policies.scripted import Executor
+    env = runner.env
+    with pytest.raises(ValueError, match="valid: oracle, hold"):
+        Executor(env, on_defer="expert")
+    ex = Executor(env, on_defer="hold")
+    ep = env.episode("test", 0, EASY)
+    target = int(jax.device_get(ep.p["stage_obj"][0]))
+
+    @jax.jit
+    def run(ep):
+        s = env.reset(ep, demo=False)
+        yx = env.pixel_of(s, target)
+        sub = sg.by_template("pick up the container at <> that hides the {color} cube", color=0)
+        est = ex.begin(ex.init(s), sub.replace(yx=jnp.stack([yx, yx])), s, ep)
+
+        def step(c, _):
+            s, est = c
+            a, est = ex.act(est, s, ep)
+            s = env.step(ep, s, a)
+            return (s, est), (s.obs.tcp_pos, s.obs.grip)
+        (s, est), _ = jax.lax.scan(step, (s, est), None, length=12)     # reaching: the arm moves
+        est = ex.begin(est, sg.empty(), s, ep)
+        (s, est), (tcp, grip) = jax.lax.scan(step, (s, est), None, length=40)
+        return tcp, grip, est
+    tcp, grip, est = jax.device_get(run(ep))
+    assert int(est.n_privileged) == 0 and not bool(est.privileged) and not bool(est.done)
+    assert int(est.cur.action) == sg.A["remain"]
+    # the arm was moving when the empty subgoal came (it was 12 steps into a reach), then stays put
+    assert np.linalg.norm(tcp[-1] - tcp[-20]) < 2e-3, tcp[[-20, -1]]
+    assert abs(float(grip[-1]) - float(grip[0])) < 1e-3

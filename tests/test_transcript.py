@@ -2,8 +2,9 @@
 import numpy as np
 import pytest
 
-from ledger_jax.ledger.transcript import (PRESS_HEADER, Captioner, Demonstration, EventLogCaptioner,
-                                          VideoVLMCaptioner, inject_errors, transcribe, validate_events)
+from ledger_jax.ledger.transcript import (ERROR_KINDS, PRESS_HEADER, Captioner, Demonstration, EventLogCaptioner,
+                                          OpenAICompatibleVLM, VideoVLMCaptioner, episode_seed, inject_errors,
+                                          transcribe, validate_events)
 
 OBJS = {"A": "red cube (small red cube)", "B": "red cube (small red cube)", "C": "green cube (small green cube)",
         "D": "purple target (flat purple target)", "E": "button (round red button)"}
@@ -41,7 +42,7 @@ def test_no_press_and_no_events():
 def test_error_injection_confuses_identical_objects():
     clean = validate_events(EVENTS, OBJS)
     assert inject_errors(clean, OBJS, 0.0) == clean
-    wrong = inject_errors(clean, OBJS, 1.0, seed=3)
+    wrong = inject_errors(clean, OBJS, 1.0, seed=3, kinds=("wrong_letter",))
     # A and B are both "red cube": every mention of one becomes the other; others change to anything else
     for c, w in zip(clean, wrong):
         for f in ("obj", "onto"):
@@ -51,7 +52,7 @@ def test_error_injection_confuses_identical_objects():
                 assert w[f] != c[f]
     # rate ~ fraction of fields changed
     many = [{"t": t, "kind": "grasp", "obj": "C"} for t in range(2000)]
-    changed = np.mean([e["obj"] != "C" for e in inject_errors(many, OBJS, 0.25, seed=1)])
+    changed = np.mean([e["obj"] != "C" for e in inject_errors(many, OBJS, 0.25, seed=1, kinds=("wrong_letter",))])
     assert 0.21 < changed < 0.29
     assert EventLogCaptioner(error_rate=1.0, seed=3).caption(Demonstration(OBJS, EVENTS)) != \
         EventLogCaptioner().caption(Demonstration(OBJS, EVENTS))
@@ -66,6 +67,55 @@ def test_bad_events_name_the_field():
         validate_events([{"t": 5, "kind": "grasp", "obj": "A"}, {"t": 4, "kind": "grasp", "obj": "A"}], OBJS)
     with pytest.raises(ValueError, match="rate"):
         inject_errors(EVENTS, OBJS, 1.5)
+    with pytest.raises(ValueError, match="transcript_error_rate"):
+        EventLogCaptioner(error_rate=-0.1)
+    with pytest.raises(ValueError, match="'missed_press'"):
+        inject_errors(EVENTS, OBJS, 0.1, kinds=("missed_presses",))
+
+
+def _long_log(n):
+    """n distinct events (tick, object and kind tell them apart), every third a press."""
+    kinds = ("grasp", "place", "press")
+    return [{"t": t, "kind": kinds[t % 3], "obj": "ABCDE"[t % 5], "onto": None} for t in range(n)]
+
+
+def test_error_kinds_at_their_rates_seeded_per_episode():
+    log = _long_log(3000)
+    r = 0.2
+    errors = []
+    out = inject_errors(log, OBJS, r, seed=11, log=errors)
+    n_kind = {k: sum(e["kind"] == k for e in errors) for k in ERROR_KINDS}
+    presses = sum(e["kind"] == "press" for e in log)
+    # missed presses: each press left out with probability r
+    assert 0.16 < n_kind["missed_press"] / presses < 0.24
+    assert len(out) == len(log) - n_kind["missed_press"]
+    assert sum(e["kind"] == "press" for e in out) == presses - n_kind["missed_press"]
+    # wrong letters: each object field (one per event here) changed with probability r
+    assert 0.17 < n_kind["wrong_letter"] / len(out) < 0.23
+    # swapped order: each event not already swapped is exchanged with the next with probability r
+    draws = len(out) - 1 - n_kind["swapped_order"]
+    assert 0.17 < n_kind["swapped_order"] / draws < 0.23
+    ticks = [e["t"] for e in out]
+    assert ticks == sorted(ticks)                       # ticks stay in order, contents move
+    # the log says what happened: each swapped pair is two neighbours' contents exchanged, the rest unmoved
+    swaps = []
+    only_swaps = inject_errors(log, OBJS, r, seed=11, kinds=("swapped_order",), log=swaps)
+    what = lambda e: (e["kind"], e["obj"])  # noqa: E731
+    pairs = {e["index"] for e in swaps} | {e["index"] + 1 for e in swaps}
+    assert all(what(only_swaps[i]) == what(log[i + 1]) and what(only_swaps[i + 1]) == what(log[i])
+               for i in (e["index"] for e in swaps))
+    assert all(what(only_swaps[i]) == what(log[i]) for i in range(len(log)) if i not in pairs)
+    # one seed, one answer; the streams are independent: turning a kind off leaves the others as they were
+    assert inject_errors(log, OBJS, r, seed=11) == out
+    assert inject_errors(log, OBJS, r, seed=12) != out
+    no_order = inject_errors(log, OBJS, r, seed=11, kinds=("missed_press", "wrong_letter"))
+    assert inject_errors(no_order, OBJS, r, seed=11, kinds=("swapped_order",)) == out
+    # per-episode seeds: stable, different per episode, and the captioner reports its errors
+    assert episode_seed("VideoRepick", "test", 7, 3) == episode_seed("VideoRepick", "test", 7, 3)
+    assert len({episode_seed("VideoRepick", "test", 7, i) for i in range(50)}) == 50
+    cap = EventLogCaptioner(error_rate=0.5, seed=episode_seed("VideoRepick", "test", 7, 3))
+    text = cap.caption(Demonstration(OBJS, EVENTS))
+    assert cap.errors and text == EventLogCaptioner(0.5, cap.seed).caption(Demonstration(OBJS, EVENTS))
 
 
 def test_video_vlm_adapter():
@@ -82,3 +132,29 @@ def test_video_vlm_adapter():
     assert seen[0][0] == (8, 4, 4, 3) and "A = red cube" in seen[0][1]
     with pytest.raises(ValueError, match="frames"):
         cap.caption(Demonstration(OBJS))
+
+
+def test_openai_compatible_vlm_sends_the_frames():
+    from llm_server import Behaviour, FakeLLMServer
+    srv = FakeLLMServer(Behaviour(reply="the robot arm picks up the red cube (A)")).start()
+    try:
+        vlm = OpenAICompatibleVLM(model="qwen3-vl", base_url=srv.openai_url)
+        frames = np.random.default_rng(0).integers(0, 255, (50, 16, 16, 3), dtype=np.uint8)
+        cap = VideoVLMCaptioner(vlm, max_frames=6)
+        text = cap.caption(Demonstration(OBJS, frames=frames))
+        assert text == f"the robot arm picks up the red cube (A)\n\n{PRESS_HEADER} the robot arm picks up the red cube (A)"
+        assert len(srv.requests) == 2
+        content = srv.requests[0]["body"]["messages"][0]["content"]
+        assert content[0]["type"] == "text" and "A = red cube" in content[0]["text"]
+        images = [c for c in content if c["type"] == "image_url"]
+        assert len(images) == 6 and all(c["image_url"]["url"].startswith("data:image/png;base64,") for c in images)
+        import base64
+
+        import cv2
+        png = base64.b64decode(images[-1]["image_url"]["url"].split(",", 1)[1])
+        last = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+        np.testing.assert_array_equal(last, frames[-1])          # the last frame, RGB, unchanged
+        with pytest.raises(ValueError, match="frames"):
+            vlm(frames[0], "x")
+    finally:
+        srv.stop()

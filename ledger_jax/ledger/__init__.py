@@ -18,5 +18,5 @@ from ledger_jax.ledger.memory import memory_dict, memory_text
 from ledger_jax.ledger.tracker import (APPEARANCE_KINDS, FaultModel, HostGate, SegmentationTracker, SimTracker,
                                        TrackerConfig, TrackObs, TrackState, describe, enumerate_tracks, observe,
                                        tracker_init, tracker_step, tracker_view)
-from ledger_jax.ledger.transcript import (Captioner, Demonstration, EventLogCaptioner, VideoVLMCaptioner,
-                                          transcribe)
+from ledger_jax.ledger.transcript import (ERROR_KINDS, Captioner, Demonstration, EventLogCaptioner,
+                                          OpenAICompatibleVLM, VideoVLMCaptioner, episode_seed, transcribe)

@@ -4,9 +4,20 @@ The paper's transcript is written by a video VLM from annotated demonstration fr
 Here the default captioner writes it from the simulator's event log of the
 demonstration, in the appendix's style: an ordered account of grasps, placements,
 presses and swaps naming objects by description and letter, then a paragraph
-``Press timing, answered separately: ...``. Real transcripts are wrong about identical
-objects; ``error_rate`` reproduces that by confusing an event's object with a
-look-alike (same description when one exists, else any other object).
+``Press timing, answered separately: ...``. The event log is ground truth; real
+transcripts are not. ``error_rate`` r makes it as wrong as a captioner is, with three
+kinds of error (:data:`ERROR_KINDS`), each at rate r, drawn from independent streams of
+one seed (seed it per episode with :func:`episode_seed`):
+
+- ``swapped_order``: an event and the next exchange places in the account (their ticks
+  stay in order), each event with probability r (a swapped pair is not drawn again);
+- ``wrong_letter``: an event's object (and the object it went onto) becomes another one,
+  a look-alike (same description) when there is one, else any other, each field with
+  probability r (real transcripts are wrong about identical objects);
+- ``missed_press``: a press is left out, each with probability r.
+
+A real video VLM plugs in through :class:`VideoVLMCaptioner` (frames + prompt -> text);
+:class:`OpenAICompatibleVLM` is that callable for an OpenAI-compatible server.
 
 Event log entries (dicts, ordered by tick): ``{"t": tick, "kind": kind, "obj": letter,
 "onto": letter or None}`` with kind one of :data:`EVENT_KINDS` (``envs.tasks.demo.
@@ -20,12 +31,19 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-from typing import Callable, List, Mapping, Optional, Protocol, Sequence, runtime_checkable
+import zlib
+from typing import Callable, Dict, List, Mapping, Optional, Protocol, Sequence, Tuple, runtime_checkable
 
 import numpy as np
 
 EVENT_KINDS = ("grasp", "place", "release", "drop", "press", "swap", "lift", "lower", "highlight")
 PRESS_HEADER = "Press timing, answered separately:"
+ERROR_KINDS = ("swapped_order", "wrong_letter", "missed_press")
+
+
+def episode_seed(task: str, split: str, seed: int, index: int) -> int:
+    """The transcript-error seed of one episode (stable across processes and batch layouts)."""
+    return zlib.crc32(f"transcript/{task}/{split}/{int(seed)}/{int(index)}".encode())
 
 
 @dataclasses.dataclass
@@ -72,27 +90,53 @@ def validate_events(events: Sequence[Mapping], objects: Mapping[str, str]) -> Li
     return out
 
 
-def inject_errors(events: Sequence[Mapping], objects: Mapping[str, str], rate: float, seed: int = 0) -> List[dict]:
-    """Replace each event's ``obj``/``onto`` with a look-alike at probability ``rate``.
+def inject_errors(events: Sequence[Mapping], objects: Mapping[str, str], rate: float, seed: int = 0,
+                  kinds: Sequence[str] = ERROR_KINDS, log: Optional[List[Dict]] = None) -> List[dict]:
+    """The event log with captioner errors of ``kinds`` (module docstring), each at ``rate``.
 
-    A look-alike is another object with the same short description (identical objects);
-    when none exists, any other object. Deterministic for a seed."""
+    Deterministic for a seed; each kind draws from its own stream, so turning one kind off does
+    not change the others. ``log`` (a list) receives one ``{"kind", "index", ...}`` per error made
+    (``index``: position in the log as that kind saw it)."""
     if not 0.0 <= rate <= 1.0:
         raise ValueError(f"error_rate: expected 0..1, got {rate}")
-    rng = np.random.default_rng(seed)
-    letters = list(objects)
-    out = []
-    for e in events:
-        e = dict(e)
-        for f in ("obj", "onto"):
-            v = e.get(f)
-            if v is None or rng.uniform() >= rate:
-                continue
-            twins = [l for l in letters if l != v and _short(objects[l]) == _short(objects[v])]
-            pool = twins or [l for l in letters if l != v]
-            if pool:
-                e[f] = pool[int(rng.integers(len(pool)))]
-        out.append(e)
+    for k in kinds:
+        if k not in ERROR_KINDS:
+            close = difflib.get_close_matches(str(k), ERROR_KINDS, n=1)
+            hint = f"; did you mean {close[0]!r}?" if close else ""
+            raise ValueError(f"kinds: unknown error kind {k!r}{hint} (valid: {', '.join(ERROR_KINDS)})")
+    log = [] if log is None else log
+    rng_press, rng_letter, rng_order = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(3))
+    out = [dict(e) for e in events]
+    if "missed_press" in kinds:
+        kept = []
+        for i, e in enumerate(out):
+            if e["kind"] == "press" and rng_press.uniform() < rate:
+                log.append({"kind": "missed_press", "index": i, "t": e["t"]})
+            else:
+                kept.append(e)
+        out = kept
+    if "wrong_letter" in kinds:
+        letters = list(objects)
+        for i, e in enumerate(out):
+            for f in ("obj", "onto"):
+                v = e.get(f)
+                if v is None or rng_letter.uniform() >= rate:
+                    continue
+                twins = [l for l in letters if l != v and _short(objects[l]) == _short(objects[v])]
+                pool = twins or [l for l in letters if l != v]
+                if pool:
+                    e[f] = pool[int(rng_letter.integers(len(pool)))]
+                    log.append({"kind": "wrong_letter", "index": i, "field": f, "was": v, "now": e[f]})
+    if "swapped_order" in kinds:
+        i = 0
+        while i < len(out) - 1:
+            if rng_order.uniform() < rate:
+                a, b = out[i], out[i + 1]
+                out[i], out[i + 1] = {**b, "t": a["t"]}, {**a, "t": b["t"]}
+                log.append({"kind": "swapped_order", "index": i})
+                i += 2
+            else:
+                i += 1
     return out
 
 
@@ -178,14 +222,21 @@ def press_paragraph(events: Sequence[Mapping], objects: Mapping[str, str]) -> st
 class EventLogCaptioner:
     """Default captioner: narrates the simulator's event log (frames unused).
 
-    error_rate: probability that an event's object is confused with a look-alike."""
+    error_rate: the rate of each kind of captioner error (:func:`inject_errors`); seed: one per
+    episode (:func:`episode_seed`). ``errors`` holds what the last caption got wrong."""
     error_rate: float = 0.0
     seed: int = 0
+    errors: List[Dict] = dataclasses.field(default_factory=list, compare=False, repr=False)
+
+    def __post_init__(self):
+        if not 0.0 <= float(self.error_rate) <= 1.0:
+            raise ValueError(f"transcript_error_rate: expected 0..1, got {self.error_rate}")
 
     def caption(self, demo: Demonstration) -> str:
         events = validate_events(demo.events, demo.objects)
+        self.errors = []
         if self.error_rate > 0:
-            events = inject_errors(events, demo.objects, self.error_rate, self.seed)
+            events = inject_errors(events, demo.objects, self.error_rate, self.seed, log=self.errors)
         return narrate(events, demo.objects)
 
 
@@ -193,8 +244,11 @@ class EventLogCaptioner:
 class VideoVLMCaptioner:
     """Adapter for a video VLM (e.g. Qwen3-VL): ``generate(frames, prompt) -> text``.
 
-    ``frames`` are the annotated demonstration frames subsampled to ``max_frames``; two
-    questions are asked (the account, then press timing) and joined in the ledger's form."""
+    ``generate(frames uint8[F, H, W, 3], prompt: str) -> str`` is any callable (a local model, an
+    HTTP client: :class:`OpenAICompatibleVLM`). ``frames`` are the demonstration's front frames,
+    annotated with the tracks' letters (``envs.render.video.annotate``) by the caller, subsampled
+    here to ``max_frames`` evenly spaced ones; two questions are asked (the account, then press
+    timing) and joined in the ledger's form."""
     generate: Callable[[np.ndarray, str], str]
     max_frames: int = 32
 
@@ -212,6 +266,44 @@ class VideoVLMCaptioner:
         account = self.generate(frames, self.ACCOUNT.format(objs=objs)).strip()
         press = self.generate(frames, self.PRESS.format(objs=objs)).strip()
         return f"{account}\n\n{PRESS_HEADER} {press}"
+
+
+@dataclasses.dataclass
+class OpenAICompatibleVLM:
+    """# host: ``generate`` for :class:`VideoVLMCaptioner` through an OpenAI-compatible chat-completions
+    server (vLLM, SGLang, Ollama, a hosted API): one request per question, the frames as PNG data URLs
+    in one user message after the question.
+
+        vlm = OpenAICompatibleVLM(model="Qwen/Qwen3-VL-30B-A3B-Instruct", base_url="http://localhost:8000/v1")
+        captioner = VideoVLMCaptioner(vlm, max_frames=32)
+
+    The key comes from ``api_key_env`` (any value for a local server)."""
+    model: str
+    base_url: Optional[str] = None
+    api_key_env: str = "OPENAI_API_KEY"
+    max_tokens: int = 1024
+    timeout_s: float = 300.0
+    temperature: Optional[float] = 0.0
+
+    def __call__(self, frames: np.ndarray, prompt: str) -> str:
+        import base64
+        import os
+
+        import openai
+
+        from ledger_jax.planner.llm import encode_png
+        frames = np.asarray(frames)
+        if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+            raise ValueError(f"frames: expected uint8[F, H, W, 3], got {frames.dtype}{list(frames.shape)}")
+        content = [{"type": "text", "text": prompt}] + [
+            {"type": "image_url", "image_url": {"url": "data:image/png;base64," + base64.b64encode(encode_png(f)).decode()}}
+            for f in frames]
+        client = openai.OpenAI(api_key=os.environ.get(self.api_key_env) or "none", base_url=self.base_url,
+                               timeout=self.timeout_s)
+        extra = {} if self.temperature is None else {"temperature": self.temperature}
+        resp = client.chat.completions.create(model=self.model, messages=[{"role": "user", "content": content}],
+                                              max_tokens=self.max_tokens, **extra)
+        return resp.choices[0].message.content or ""
 
 
 def transcribe(demo: Optional[Demonstration], captioner: Optional[Captioner] = None) -> Optional[str]:

@@ -12,13 +12,26 @@ from test_planner_prompt import APPENDIX_PROMPT
 
 
 def test_registry_names_and_helpful_errors():
-    assert set(PLANNERS) == {"ledger", "tracker-only", "oracle", "openai", "anthropic"}
+    assert set(PLANNERS) == {"ledger", "tracker-only", "none", "oracle", "openai", "anthropic"}
     with pytest.raises(KeyError, match=r"unknown planner 'leger'; valid: ledger, "):
         make_planner("leger")
     with pytest.raises(KeyError, match=r"valid: tracker-only"):
         make_planner("tracker_only")
     with pytest.raises(TypeError, match="takes no options"):
         make_planner("ledger", model="x")
+
+
+def test_none_never_grounds():
+    """``none`` (the FrameSamp row): the empty plan for every decision, counted, no LLM request."""
+    from ledger_jax.planner import Accounting
+    p = make_planner("none")
+    assert p.never_grounds and p.answers_at_once and not make_planner("ledger").never_grounds
+    acc = Accounting()
+    rs = p.decide_batch_sync([Decision(i, APPENDIX_PROMPT, ["A", "B", "C"], None, accounting=acc) for i in range(3)])
+    assert [(r.episode_id, r.status, r.steps) for r in rs] == [(0, "ok", []), (1, "ok", []), (2, "ok", [])]
+    assert (acc.decisions, acc.calls) == (3, 0)
+    with pytest.raises(TypeError, match="takes no options"):
+        make_planner("none", model="x")
 
 
 def test_decision_loop_names():

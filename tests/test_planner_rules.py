@@ -153,6 +153,13 @@ def test_defers_on_motion_pattern_route_manner_timing(instruction, planner):
     assert decide(planner, PX_MEM, instruction) == []
 
 
+@pytest.mark.parametrize("memory,instruction", [(BIN_MEM, BIN_INSTR), (PX_MEM, PX_INSTR)])
+def test_tracker_only_gives_no_subgoals_on_counting(memory, instruction):
+    """The paper's tracker-only row: on Counting the policy acts from its own memory (the ledger plans)."""
+    assert decide("ledger", memory, instruction)
+    assert decide("tracker-only", memory, instruction) == []
+
+
 # ----------------------------------------------------------------------------- Permanence
 def _appendix_memory():
     from test_planner_prompt import APPENDIX_PROMPT

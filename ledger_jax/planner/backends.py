@@ -20,12 +20,15 @@ from ledger_jax.planner.validate import PlanError, steps_json, validate
 class Planner:
     """Base class. Subclasses implement ``decide_batch``; ``check`` fails fast on bad configuration.
 
+    ``never_grounds``: every plan is empty (``none``), whatever the prompt says.
+
     ``answers_at_once``: the backend answers on this host within milliseconds (no network); the
     harness then applies its plans before the next device chunk instead of letting the waiting
     episodes sit one chunk out. Waiting episodes are frozen (world, clock, RNG), so this changes
     wall time only, never an episode's result."""
     name = "planner"
     answers_at_once = False
+    never_grounds = False
 
     def check(self) -> None:
         """Raise a clear error now (before a sweep starts) if this backend cannot run."""
@@ -78,9 +81,22 @@ class LedgerPlanner(RulePlanner):
 
 
 class TrackerOnlyPlanner(RulePlanner):
-    """``tracker-only``: the same rules shown current positions only (the paper's Tracker row)."""
+    """``tracker-only``: the paper's Tracker row. Permanence and Reference: the same rules shown the
+    current tracks only (positions, no history); Counting and Imitation: no subgoals (defers)."""
     name = "tracker-only"
     history = False
+
+
+class NonePlanner(Planner):
+    """``none``: never grounds (the paper's FrameSamp row): every decision is the empty plan, so the
+    policy acts from its own memory for the whole episode. ``never_grounds``: the harness may skip
+    building the prompt (no ledger is read)."""
+    name = "none"
+    answers_at_once = True
+    never_grounds = True
+
+    async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
+        return [_finish(d, PlanResult(d.episode_id, STATUS_OK, [], [steps_json([])], [])) for d in decisions]
 
 
 def _as_step(s, i: int) -> Step:
@@ -120,6 +136,7 @@ def _llm(kind: str) -> Callable[..., Planner]:
 PLANNERS: Dict[str, Callable[..., Planner]] = {
     "ledger": LedgerPlanner,
     "tracker-only": TrackerOnlyPlanner,
+    "none": NonePlanner,
     "oracle": OraclePlanner,
     "openai": _llm("openai"),
     "anthropic": _llm("anthropic"),
@@ -132,6 +149,6 @@ def make_planner(name: str = DEFAULT_PLANNER, **cfg) -> Planner:
     if name not in PLANNERS:
         ranked = sorted(PLANNERS, key=lambda n: -difflib.SequenceMatcher(None, name, n).ratio())
         raise KeyError(f"unknown planner {name!r}; valid: {', '.join(ranked)} (closest first)")
-    if name in ("ledger", "tracker-only", "oracle") and cfg:
+    if name in ("ledger", "tracker-only", "none", "oracle") and cfg:
         raise TypeError(f"planner {name!r} takes no options, got {sorted(cfg)}")
     return PLANNERS[name](**cfg)

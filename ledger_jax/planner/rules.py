@@ -13,6 +13,10 @@ truth. The rules are the paper's:
 - it defers (empty plan) when the instruction asks to reproduce a motion, a pattern, a route, a
   manner or a timing, and when nothing is left to do.
 
+``history=False`` is the paper's tracker-only row: on Permanence and Reference it chooses among the
+current tracks (positions only: no rests, covers, events or transcript); on Counting and Imitation it
+gives no subgoals (the counting families defer too, ``TRACKER_DEFER_RULES``).
+
 Instruction families follow the paper's instruction table (colours, counts, ordinals vary).
 """
 from __future__ import annotations
@@ -39,6 +43,15 @@ DEFER_RULES: Tuple[Tuple[re.Pattern, str], ...] = tuple((re.compile(p, re.I), wh
     (r"back-and-forth|swing", "a motion to repeat"),
     (r"just as it|reaches the target for the|at the right (?:time|moment)", "a timing"),
     (r"same end|same side of the box|insert it", "a grasp and insertion to reproduce"),
+))
+
+
+# The tracker-only row (the paper's "Tracker"): on Counting and Imitation the policy acts from its own
+# memory with no subgoal. Imitation (and SwingXtimes, StopCube) defer under DEFER_RULES already; these
+# are the counting families the ledger plans from its completed steps.
+TRACKER_DEFER_RULES: Tuple[Tuple[re.Pattern, str], ...] = tuple((re.compile(p, re.I), why) for p, why in (
+    (r"into the bin", "a count to keep"),
+    (r"repeating this action|place it on the target", "a count to keep"),
 ))
 
 
@@ -458,7 +471,7 @@ def plan(view: PromptView, *, history: bool = True) -> Tuple[List[Step], List[st
     transcript = ev.parse_transcript(memory.get("demonstration") if history else None)
     sc = Scene(view, objs, float(memory.get("near_px") or ev.DEFAULT_NEAR_PX), transcript, history)
     instr = " ".join(view.instruction.lower().split())
-    for rx, why in DEFER_RULES:
+    for rx, why in DEFER_RULES + (() if history else TRACKER_DEFER_RULES):
         if rx.search(instr):
             return [], [f"the instruction asks for {why}: deferring to the policy's own memory"]
     for rx, handler in FAMILIES:

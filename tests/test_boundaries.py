@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from ledger_jax.ledger.boundaries import (ARRIVE, GRASP, NONE, PRESS, RELEASE, BoundaryConfig, begin_step,
-                                          boundary_init, boundary_step, detect_events)
+from ledger_jax.ledger.boundaries import (ARRIVE, GRASP, HOLD, NONE, PRESS, RELEASE, BoundaryConfig, begin_step,
+                                          boundary_init, boundary_step, detect_events, gripper_now)
 
 CFG = BoundaryConfig(move_speed=0.06, settle_speed=0.02)
 MAX_AP = 0.08
@@ -273,3 +273,36 @@ def test_release_step_reports_a_dropped_object():
     assert bool(s.done) and not bool(s.dropped)
     s = begin_step(s, RELEASE)
     assert not bool(s.dropped)
+
+
+def test_gripper_now_from_the_aperture_regime():
+    """GRIPPER NOW from proprioception: on the simulator traces the confirmed regime is hold while
+    the object is grasped (within the detector's confirmation delay), and the held letter is the last
+    completed pick's while no release completed after it."""
+    from ledger_jax.planner import Completed, Step
+    data = np.load(TRACES)
+    cfg = BoundaryConfig()
+    step = jax.jit(functools.partial(boundary_step, cfg))
+    agree = total = 0
+    for e in data["episodes"]:
+        grip, tcp, grasped = data[f"grip_{e}"], data[f"tcp_{e}"], data[f"grasped_{e}"].astype(bool)
+        s = boundary_init(cfg, grip[0], tcp[0])
+        held = []
+        for a, p in zip(grip[1:], tcp[1:]):
+            s, _ = step(s, a, p)
+            held.append(int(s.regime) == HOLD)
+        held, truth = np.asarray(held), grasped[1:]
+        settled = np.ones_like(truth)               # a few steps after each change the detector may lag
+        for k in np.flatnonzero(np.diff(truth.astype(int)) != 0):
+            settled[k - 2:k + 8] = False
+        agree += int(np.sum(held[settled] == truth[settled]))
+        total += int(settled.sum())
+    assert total > 500 and agree / total > 0.99, agree / total
+    pick = Completed(Step("pick", "B", "pick up the red cube at <> for the first time", "grasp"), 30)
+    place = Completed(Step("place", "D", "place the red cube onto the target at <>", "release"), 60)
+    press = Completed(Step("press", "E", "press the button at <> to stop", "press"), 90)
+    assert gripper_now(HOLD, [pick]) == "B"
+    assert gripper_now(HOLD, [pick, press]) == "B"           # a press with the object in hand keeps it
+    assert gripper_now(HOLD, [pick, place]) is None          # held, but no completed step names it
+    assert gripper_now(HOLD - 1, [pick]) is None and gripper_now(HOLD + 1, [pick]) is None
+    assert gripper_now(HOLD, []) is None

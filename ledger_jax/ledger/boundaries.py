@@ -27,6 +27,11 @@ Event codes follow ``envs.vocab.EVENTS`` (grasp 0, release 1, press 2, arrive 3,
 the state's ``done``/``done_t`` report when it happened.
 
 Single-episode pure functions over :class:`BoundaryState`; batch with ``vmap``.
+
+GRIPPER NOW for the planner comes from the same regimes (:func:`gripper_now`, host): the
+hold regime means an object is held, and which one is the object of the last confirmed
+pick with no confirmed release after it (proprioception and the execution log; no
+contact physics, no object identity from the simulator).
 """
 from __future__ import annotations
 
@@ -188,3 +193,24 @@ def event_ticks(fired) -> dict:
     import numpy as np
     fired = np.asarray(fired)
     return {EVENTS[k]: [int(t) for t in np.flatnonzero(fired[:, k])] for k in range(N_EVENTS)}
+
+
+RELEASING_ACTIONS = ("place", "put down", "insert")     # steps that end with the held object let go
+
+
+def gripper_now(regime, completed):
+    """# host: the GRIPPER NOW letter from proprioception: None (empty) unless the confirmed regime
+    is hold; then the object of the last completed pick when no releasing step (``RELEASING_ACTIONS``)
+    completed after it, else None (something is held that no completed step names).
+
+    ``regime``: ``BoundaryState.regime`` of one episode (SHUT/HOLD/OPEN); ``completed``: the
+    episode's completed steps in order (objects with ``.step.action`` and ``.step.objs``, as
+    ``ledger_jax.planner.Completed``)."""
+    if int(regime) != HOLD:
+        return None
+    for c in reversed(list(completed)):
+        if c.step.action in RELEASING_ACTIONS:
+            return None
+        if c.step.action == "pick":
+            return c.step.objs[0] if c.step.objs else None
+    return None

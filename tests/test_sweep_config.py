@@ -65,9 +65,9 @@ def test_resolve_tasks_expands_suites_and_rejects_unknown():
         C.resolve_tasks(["VideoUnmsk"], REG)
 
 
-def _rec(task, seed, idx, ok, calls=2):
+def _rec(task, seed, idx, ok, calls=2, **kw):
     return {"task": task, "split": "test", "seed": seed, "index": idx, "status": "success" if ok else "fail",
-            "planner_calls": calls, "decisions": [{}] * calls, "steps": 100}
+            "planner_calls": calls, "decisions": [{}] * calls, "steps": 100, "assisted": False, "assists": [], **kw}
 
 
 def test_aggregate_matches_hand_computation():
@@ -78,8 +78,8 @@ def test_aggregate_matches_hand_computation():
     res = R.aggregate(recs, suites)
     assert res["tasks"]["BinFill"]["success_rate"] == pytest.approx(0.75)
     assert res["tasks"]["BinFill"]["stderr"] == pytest.approx(math.sqrt(0.75 * 0.25 / 4))
-    assert res["tasks"]["BinFill"]["per_seed"] == {"7": {"success_rate": 0.5, "episodes": 2},
-                                                   "42": {"success_rate": 1.0, "episodes": 2}}
+    assert res["tasks"]["BinFill"]["per_seed"] == {"7": {"success_rate": 0.5, "assisted_rate": 0.0, "episodes": 2},
+                                                   "42": {"success_rate": 1.0, "assisted_rate": 0.0, "episodes": 2}}
     assert res["suites"] == {"Counting": 0.75, "Permanence": 0.5}
     assert res["avg"] == pytest.approx(0.625)
     # Seed 7: Counting .5, Permanence 1 -> Avg .75; seed 42: Counting 1, Permanence 0 -> Avg .5
@@ -90,6 +90,88 @@ def test_aggregate_matches_hand_computation():
     assert "62.5 ± 12.5" in var  # mean of .75/.5, population std .125
     table = R.main_table(res, "Ledger")
     assert "| Ledger | 75.0 | 50.0 | 75.0 | 50.0 | 62.5 |" in table
+
+
+def test_assisted_episodes_are_counted_apart():
+    """Successes with a privileged part running count in assisted_rate, not success_rate; suites and Avg
+    are over unassisted successes; the table marks the assisted share and names the run's settings."""
+    recs = [_rec("BinFill", 7, 0, True), _rec("BinFill", 7, 1, True, assisted=True, assists=["expert"]),
+            _rec("BinFill", 7, 2, False, assisted=True, assists=["expert"]), _rec("BinFill", 7, 3, False),
+            _rec("VideoUnmask", 7, 0, True, assisted=True, assists=["perception"]),
+            _rec("VideoUnmask", 7, 1, True, assisted=True, assists=["perception", "planner"])]
+    meta = {"config": {"planner": "ledger", "policy": "scripted", "perception": "pixels", "on_defer": "hold",
+                       "transcript_error_rate": 0.1}}
+    res = R.aggregate(recs, {k: v.suite for k, v in REG.items()}, meta)
+    b, u = res["tasks"]["BinFill"], res["tasks"]["VideoUnmask"]
+    assert (b["success_rate"], b["assisted_rate"], b["assisted_episodes"]) == (0.25, 0.25, 2)
+    assert (u["success_rate"], u["assisted_rate"]) == (0.0, 1.0)
+    assert u["assists"] == {"perception": 2, "planner": 1} and b["assists"] == {"expert": 2}
+    assert b["stderr"] == pytest.approx(math.sqrt(0.25 * 0.75 / 4))
+    assert res["suites"] == {"Counting": 0.25, "Permanence": 0.0} and res["avg"] == pytest.approx(0.125)
+    assert res["suites_assisted"] == {"Counting": 0.25, "Permanence": 1.0} and res["avg_assisted"] == 0.625
+    assert res["per_seed"]["7"] == {"Counting": 0.25, "Permanence": 0.0, "Avg": 0.125}
+    table = R.main_table(res, "Ledger")
+    assert "| Ledger | 25.0 (25.0 assisted) | 0.0 (100.0 assisted) | 25.0 (25.0 assisted) | 0.0 (100.0 assisted) " \
+           "| 12.5 (62.5 assisted) |" in table
+    assert ("planner ledger · policy scripted · perception pixels (rendered frames, identity-free masks) · "
+            "deferral hold still · transcript event log, error rate 0.1") in table.split("\n")[0]
+    assert "assisted: 4 of 6" in table
+    # No assisted success: plain cells.
+    plain = R.main_table(R.aggregate(recs[:1] + recs[3:4], {"BinFill": "Counting"}), "Tracker")
+    assert "| Tracker | 50.0 | 50.0 | 50.0 |" in plain
+
+
+def test_old_records_load_and_are_assisted_where_they_were():
+    """Records written before the accounting fields: every decision then read the simulator's tracks
+    (perception), the empty subgoal ran the expert (privileged_steps), the oracle planner is ground truth."""
+    old = [{"task": "BinFill", "split": "test", "seed": 7, "index": 0, "status": "success", "planner": "ledger",
+            "planner_calls": 3, "decisions": [{"tick": 1}], "privileged_steps": 0},
+           {"task": "BinFill", "split": "test", "seed": 7, "index": 1, "status": "success", "planner": "ledger",
+            "planner_calls": 0, "decisions": [], "privileged_steps": 0},
+           {"task": "BinFill", "split": "test", "seed": 7, "index": 2, "status": "success", "planner": "oracle",
+            "planner_calls": 0, "decisions": [], "privileged_steps": 4}]
+    assert [R.episode_assists(r) for r in old] == [["perception"], [], ["expert", "planner"]]
+    res = R.aggregate(old, {"BinFill": "Counting"}, {"config": {"planner": "ledger", "policy": "scripted"}})
+    t = res["tasks"]["BinFill"]
+    assert (t["success_rate"], t["assisted_rate"]) == (pytest.approx(1 / 3), pytest.approx(2 / 3))
+    # the settings an old run's config lacks are those the harness had then
+    assert res["settings"]["perception"] == "oracle" and res["settings"]["on_defer"] == "oracle"
+    assert "perception oracle (simulator tracks) · deferral oracle expert" in R.main_table(res, "Ledger")
+
+
+def test_identity_errors_count_grounded_decisions_against_the_oracle():
+    decs = [{"target_slot": 3, "oracle_slot": 3}, {"target_slot": 4, "oracle_slot": 3},
+            {"target_slot": 5, "oracle_slot": None}, {"subgoal": ""}]
+    recs = [_rec("VideoRepick", 7, 0, True, decisions=decs), _rec("VideoRepick", 7, 1, False,
+                                                                 decisions=[{"target_slot": 1, "oracle_slot": 2}])]
+    res = R.aggregate(recs, {"VideoRepick": "Reference"})
+    assert res["tasks"]["VideoRepick"]["identity_errors"] == {"decisions": 3, "errors": 2, "rate": pytest.approx(2 / 3)}
+    assert res["identity_errors"]["errors"] == 2
+    assert "Identity errors: 2 of 3 grounded decisions" in R.main_table(res, "Ledger")
+    assert R.aggregate([_rec("BinFill", 7, 0, True)], {"BinFill": "Counting"})[
+        "tasks"]["BinFill"]["identity_errors"] == {"decisions": 0, "errors": 0, "rate": None}
+
+
+def test_summary_legend_stays_off_the_bars():
+    """The legend is outside the axes (it covered RouteStick's bar when it sat inside), the assisted part
+    is drawn hatched on top of the unassisted bar, and the title names the settings."""
+    import matplotlib.pyplot as plt
+    tasks = list(R.TASK_ORDER)
+    suites = dict(zip(tasks, ["Counting"] * 4 + ["Permanence"] * 4 + ["Reference"] * 4 + ["Imitation"] * 4))
+    recs = [_rec(t, 7, 0, True, assisted=t == "RouteStick", assists=["expert"] if t == "RouteStick" else [])
+            for t in tasks]
+    res = R.aggregate(recs, suites, {"config": {"planner": "ledger", "policy": "scripted", "on_defer": "oracle"}})
+    fig, ax, legend = R.summary_figure(res, "Ledger")
+    try:
+        fig.canvas.draw()
+        r = fig.canvas.get_renderer()
+        assert legend.get_window_extent(r).x0 >= ax.get_window_extent(r).x1
+        bars = [p for p in ax.patches if p.get_height() > 0]
+        hatched = [p for p in bars if p.get_hatch()]
+        assert len(hatched) == 1 and hatched[0].get_y() == 0.0 and hatched[0].get_height() == 100.0
+        assert "deferral oracle expert" in ax.get_title()
+    finally:
+        plt.close(fig)
 
 
 def test_episode_log_survives_torn_line_and_dedups(tmp_path):

@@ -48,7 +48,9 @@ def test_outputs_are_consistent(first_run):
     on_disk = json.load(open(out / "results.json"))
     t = on_disk["tasks"][TASK]
     assert t["episodes"] == 3
-    assert t["success_rate"] == pytest.approx(sum(r["status"] == "success" for r in recs) / 3)
+    # successes with a privileged part running (R.is_assisted) count apart, in assisted_rate
+    assert t["success_rate"] == pytest.approx(sum(r["status"] == "success" and not R.is_assisted(r) for r in recs) / 3)
+    assert t["success_rate"] + t["assisted_rate"] == pytest.approx(sum(r["status"] == "success" for r in recs) / 3)
     assert on_disk["suites"]["Permanence"] == pytest.approx(t["success_rate"])
     assert on_disk["metadata"]["config"]["planner"] == "ledger"
     tm = on_disk["metadata"]["timing"][TASK]           # where the wall time went

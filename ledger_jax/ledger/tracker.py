@@ -361,8 +361,50 @@ class HostGate:
 
 
 # --------------------------------------------------------------------------- host
+class TrackLedger:
+    """# host: what every tracker hands the planner, from its state's ledger fields (``obj`` >= 0 marks
+    the used tracks, which come first; ``position``, ``visible``, ``covered_since``, ``rests``,
+    ``events``). Subclasses set ``cfg`` (``min_len``, ``near_px``)."""
+    cfg: TrackerConfig
+
+    @staticmethod
+    def letters(n: int) -> List[str]:
+        if n > len(LETTERS):
+            raise ValueError(f"n_tracks: at most {len(LETTERS)} letters, got {n}")
+        return list(LETTERS[:n])
+
+    def view_batch(self, state):
+        """Device: ``tracker_view`` (rests, events) of every episode of a batch in one call; row i
+        is what ``memory(..., view=...)`` takes for episode i (the harness asks once per chunk
+        instead of one device round trip per decision)."""
+        return _view_batch_jit(self.cfg)(state)
+
+    def memory(self, state, descriptions: Sequence[str], demonstration: Optional[str] = None,
+               view=None) -> dict:
+        """# host: the MEMORY dict of ONE episode (``state`` without a batch axis). ``view``: this
+        episode's (rests, events) row of ``view_batch``, if already computed."""
+        from ledger_jax.ledger.memory import memory_dict
+        st = jax.device_get(state)
+        rests, events = jax.device_get(view if view is not None else _view_jit(self.cfg)(state))
+        n = int(np.sum(np.asarray(st.obj) >= 0))
+        if len(descriptions) != n:
+            raise ValueError(f"descriptions: expected {n} (one per used track), got {len(descriptions)}")
+        ev = []
+        for i in range(n):
+            lst = []
+            for k, kind in enumerate(TRACK_EVENT_KINDS):
+                for s, e in zip(events.start[i, k], events.end[i, k]):
+                    if s >= 0:
+                        lst.append({"t": [int(s), int(e)], "kind": kind})
+            ev.append(sorted(lst, key=lambda x: x["t"][0]))
+        return memory_dict(ids=self.letters(n), descriptions=list(descriptions), position=st.position[:n],
+                           visible=st.visible[:n], covered_since=st.covered_since[:n],
+                           rest_start=rests.start[:n], rest_end=rests.end[:n], rest_mean=rests.mean[:n],
+                           near_px=self.cfg.near_px, demonstration=demonstration, events=ev)
+
+
 @dataclasses.dataclass
-class SimTracker:
+class SimTracker(TrackLedger):
     """# host: static tables + the jitted step over a batch of episodes.
 
     entity_obj int32[nentity]: object slot of each segmentation id (-1 background/robot);
@@ -392,41 +434,6 @@ class SimTracker:
     def step(self, state: TrackState, obs: TrackObs) -> TrackState:
         """Single episode, pure (vmap over episodes, scan over steps)."""
         return tracker_step(self.cfg, state, obs, self.entity_obj, self._gate())
-
-    @staticmethod
-    def letters(n: int) -> List[str]:
-        if n > len(LETTERS):
-            raise ValueError(f"n_tracks: at most {len(LETTERS)} letters, got {n}")
-        return list(LETTERS[:n])
-
-    def view_batch(self, state: TrackState):
-        """Device: ``tracker_view`` (rests, events) of every episode of a batch in one call; row i
-        is what ``memory(..., view=...)`` takes for episode i (the harness asks once per chunk
-        instead of one device round trip per decision)."""
-        return _view_batch_jit(self.cfg)(state)
-
-    def memory(self, state: TrackState, descriptions: Sequence[str], demonstration: Optional[str] = None,
-               view=None) -> dict:
-        """# host: the MEMORY dict of ONE episode (``state`` without a batch axis). ``view``: this
-        episode's (rests, events) row of ``view_batch``, if already computed."""
-        from ledger_jax.ledger.memory import memory_dict
-        st = jax.device_get(state)
-        rests, events = jax.device_get(view if view is not None else _view_jit(self.cfg)(state))
-        n = int(np.sum(np.asarray(st.obj) >= 0))
-        if len(descriptions) != n:
-            raise ValueError(f"descriptions: expected {n} (one per used track), got {len(descriptions)}")
-        ev = []
-        for i in range(n):
-            lst = []
-            for k, kind in enumerate(TRACK_EVENT_KINDS):
-                for s, e in zip(events.start[i, k], events.end[i, k]):
-                    if s >= 0:
-                        lst.append({"t": [int(s), int(e)], "kind": kind})
-            ev.append(sorted(lst, key=lambda x: x["t"][0]))
-        return memory_dict(ids=self.letters(n), descriptions=list(descriptions), position=st.position[:n],
-                           visible=st.visible[:n], covered_since=st.covered_since[:n],
-                           rest_start=rests.start[:n], rest_end=rests.end[:n], rest_mean=rests.mean[:n],
-                           near_px=self.cfg.near_px, demonstration=demonstration, events=ev)
 
 
 def describe(color: str, kind: str, size: str = "small") -> str:

@@ -149,29 +149,61 @@ class PixelTrackState:
 
 
 # --------------------------------------------------------------------------- device: frame features
-def pixel_classes(rgb) -> jax.Array:
-    """int32[H, W]: each pixel's colour class (index in :data:`COLOR_CLASSES`)."""
-    x = jnp.asarray(rgb, jnp.float32) / 255.0
+def _classify(x: np.ndarray) -> np.ndarray:
+    """Colour class of rgb values x [..., 3] in 0..1 (NumPy; the reference of :func:`pixel_classes`)."""
     v = x.max(-1)
-    chroma = x / jnp.maximum(v, 1e-6)[..., None]
+    chroma = x / np.maximum(v, 1e-6)[..., None]
     sat = 1.0 - chroma.min(-1)
-    d = jnp.sum(jnp.square(chroma[..., None, :] - jnp.asarray(_palette())), -1)
-    hue = jnp.argmin(d, -1).astype(jnp.int32)
-    unsat = jnp.where(v > 0.7, WHITE, GREY)
-    return jnp.where(v < 0.08, DARK, jnp.where(sat < UNSAT, unsat, hue)).astype(jnp.int32)
+    hue = np.argmin(np.square(chroma[..., None, :] - _palette()).sum(-1), -1)
+    unsat = np.where(v > 0.7, WHITE, GREY)
+    return np.where(v < 0.08, DARK, np.where(sat < UNSAT, unsat, hue)).astype(np.int8)
 
 
-def segment_features(frame, n_labels: int) -> Segments:
-    """Per-label features of one frame (single world)."""
+LUT_BITS = 6                   # per channel: the class of every 6-bit colour, looked up per pixel
+
+
+@functools.lru_cache(maxsize=None)
+def _class_table() -> np.ndarray:
+    """int8[2 ** (3 * LUT_BITS)]: the class of each quantised colour (its cell's centre)."""
+    q = (np.arange(2 ** LUT_BITS, dtype=np.float32) + 0.5) / 2 ** LUT_BITS
+    r, g, b = np.meshgrid(q, q, q, indexing="ij")
+    return _classify(np.stack([r, g, b], -1)).reshape(-1)
+
+
+def pixel_classes(rgb) -> jax.Array:
+    """int32[H, W]: each pixel's colour class (index in :data:`COLOR_CLASSES`): one table lookup per
+    pixel of its colour quantised to ``LUT_BITS`` bits a channel."""
+    q = jnp.asarray(rgb, jnp.int32) >> (8 - LUT_BITS)
+    idx = (q[..., 0] << (2 * LUT_BITS)) | (q[..., 1] << LUT_BITS) | q[..., 2]
+    return jnp.asarray(_class_table())[idx].astype(jnp.int32)
+
+
+def canonical_labels(frame, n_labels: int):
+    """(inst int32[H, W], robot bool[M]): the frame's labels renumbered by where each segment's first
+    pixel lies in raster order (labels with no pixel last). Everything the tracker computes is on
+    these, so its results cannot depend on how the frame was labelled, to the last bit."""
     H, W = frame.inst.shape
     M = n_labels
     lab = jnp.where(frame.inst >= 0, frame.inst, M).reshape(-1)
+    first = jax.ops.segment_min(jnp.arange(H * W, dtype=jnp.int32), lab, M + 1)[:M]
+    order = jnp.argsort(first).astype(jnp.int32)                 # canonical label -> frame label
+    rank = jnp.zeros(M + 1, jnp.int32).at[order].set(jnp.arange(M, dtype=jnp.int32)).at[M].set(-1)
+    return rank[lab].reshape(H, W), jnp.asarray(frame.robot, bool)[order]
+
+
+def segment_features(frame, n_labels: int):
+    """(Segments, canonical inst int32[H, W], pixel classes int32[H, W]) of one frame (single world),
+    computed on the canonical labels (:func:`canonical_labels`)."""
+    H, W = frame.inst.shape
+    M = n_labels
+    inst, robot = canonical_labels(frame, M)
+    lab = jnp.where(inst >= 0, inst, M).reshape(-1)
     ys, xs = np.mgrid[0:H, 0:W].astype(np.float32)
-    xs, ys = jnp.asarray(xs.reshape(-1)), jnp.asarray(ys.reshape(-1))
-    cls = pixel_classes(frame.rgb).reshape(-1)
-    data = jnp.concatenate([jnp.stack([jnp.ones_like(xs), xs, ys, xs * xs, ys * ys, xs * ys], -1),
-                            jax.nn.one_hot(cls, C, dtype=jnp.float32)], -1)
-    sums = jax.ops.segment_sum(data, lab, M + 1)[:M]
+    xs, ys = jnp.asarray(xs.reshape(-1) - W / 2), jnp.asarray(ys.reshape(-1) - H / 2)
+    cls = pixel_classes(frame.rgb)
+    mom = jax.ops.segment_sum(jnp.stack([jnp.ones_like(xs), xs, ys, xs * xs, ys * ys, xs * ys], -1), lab, M + 1)
+    counts = jax.ops.segment_sum(jnp.ones_like(xs), lab * C + cls.reshape(-1), (M + 1) * C).reshape(M + 1, C)
+    sums = jnp.concatenate([mom, counts], -1)[:M]                                # [M, 6 + C]
     area = sums[:, 0]
     a = jnp.maximum(area, 1.0)
     cx, cy = sums[:, 1] / a, sums[:, 2] / a
@@ -181,18 +213,18 @@ def segment_features(frame, n_labels: int) -> Segments:
     tr, det = sxx + syy, jnp.maximum(sxx * syy - sxy * sxy, 1e-9)
     disc = jnp.sqrt(jnp.maximum(tr * tr / 4 - det, 0.0))
     elong = jnp.sqrt((tr / 2 + disc) / jnp.maximum(tr / 2 - disc, 1e-6))
-    x0 = jax.ops.segment_min(xs, lab, M + 1)[:M]
-    x1 = jax.ops.segment_max(xs, lab, M + 1)[:M]
-    y0 = jax.ops.segment_min(ys, lab, M + 1)[:M]
-    y1 = jax.ops.segment_max(ys, lab, M + 1)[:M]
-    wh = jnp.where(area[:, None] > 0, jnp.stack([x1 - x0 + 1, y1 - y0 + 1], -1), 0.0)
+    grid = inst[..., None] == jnp.arange(M)
+    cols, rows = grid.any(0), grid.any(1)                                        # [W, M], [H, M]
+    wh = jnp.stack([W - jnp.argmax(cols, 0) - jnp.argmax(cols[::-1], 0),
+                    H - jnp.argmax(rows, 0) - jnp.argmax(rows[::-1], 0)], -1).astype(jnp.float32)
+    wh = jnp.where(area[:, None] > 0, wh, 0.0)
     counted = jnp.maximum(area - sums[:, 6 + DARK], 1.0)
     hist = sums[:, 6:] / counted[:, None]
     hist = hist.at[:, DARK].set(0.0)
-    xy = jnp.stack([cx, cy], -1)
-    at = _read(frame.inst, xy[:, None, :])[:, 0]
+    xy = jnp.stack([cx + W / 2, cy + H / 2], -1)
+    at = _read(inst, xy[:, None, :])[:, 0]
     hole = (area > 0) & (at != jnp.arange(M))
-    return Segments(area=area, xy=xy, hist=hist, elong=elong, wh=wh, hole=hole, robot=jnp.asarray(frame.robot, bool))
+    return Segments(area=area, xy=xy, hist=hist, elong=elong, wh=wh, hole=hole, robot=robot), inst, cls
 
 
 def _read(img, xy):
@@ -297,7 +329,7 @@ def _to_ref(fr: _Frame, xy):
     return (xy + 0.5) * fr.scale - 0.5
 
 
-def _new_tracks(cfg, fr, state, seg, frame, cand, cls):
+def _new_tracks(cfg, fr, state, seg, inst, cand, cls):
     """Fill free tracks, in order, with the candidate segments (bool[M]) in raster order."""
     N = state.obj.shape[0]
     M = fr.n_labels
@@ -310,7 +342,7 @@ def _new_tracks(cfg, fr, state, seg, frame, cand, cls):
     kind, colour = describe_codes(seg, fr.scale)
     mm = jnp.maximum(m, 0)
     r = jnp.sqrt(seg.area[mm] / jnp.pi)
-    white = _ring_white(cls, frame.inst, seg.xy[mm], RING_R * r + 0.5, mm)
+    white = _ring_white(cls, inst, seg.xy[mm], RING_R * r + 0.5, mm)
     idx = jnp.arange(N, dtype=jnp.int32)
 
     def put(old, new):
@@ -349,10 +381,9 @@ def _ledger_update(cfg, state, position, valid, flags):
 
 def seed(cfg: PixelTrackerConfig, fr: _Frame, n_tracks: int, frame, key) -> PixelTrackState:
     """Tracks from the first frame (the planner's enumeration step), then that frame's ledger update."""
-    seg = segment_features(frame, fr.n_labels)
-    cls = pixel_classes(frame.rgb)
+    seg, inst, cls = segment_features(frame, fr.n_labels)
     cand = (seg.area * fr.scale ** 2 >= cfg.min_area_px) & ~seg.robot
-    st, _, _ = _new_tracks(cfg, fr, empty_state(cfg, n_tracks, key), seg, frame, cand, cls)
+    st, _, _ = _new_tracks(cfg, fr, empty_state(cfg, n_tracks, key), seg, inst, cand, cls)
     used = st.obj >= 0
     position = jnp.where(used[:, None], _to_ref(fr, st.pos), 0.0)
     flags = jnp.zeros_like(st.flags)
@@ -367,8 +398,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     is not the robot)."""
     s = fr.scale
     k = float(cfg.every)
-    seg = segment_features(frame, fr.n_labels)
-    cls = pixel_classes(frame.rgb)
+    seg, inst, cls = segment_features(frame, fr.n_labels)
     M, N = fr.n_labels, state.obj.shape[0]
     used = state.obj >= 0
     covered0 = state.follow >= 0
@@ -411,7 +441,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     r_obj = jnp.sqrt(state.area_ref / jnp.pi)
     _, foot = _ring(1.0)
     pts = state.pos[:, None, :] + r_obj[:, None, None] * jnp.asarray(foot)[None]
-    lab = _read(frame.inst, pts)                                              # [N, FOOT]
+    lab = _read(inst, pts)                                                    # [N, FOOT]
     lab = jnp.where(lab == a[:, None], -1, lab)
     counts = jax.nn.one_hot(jnp.where(lab >= 0, lab, M), M + 1, dtype=jnp.int32)[..., :M].sum(1)   # [N, M]
     occ = jnp.argmax(counts, 1).astype(jnp.int32)
@@ -425,7 +455,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     away = _away_from_tracks(cfg, fr, state, seg)
     wanted = jnp.zeros(M + 1, bool).at[jnp.where(other, occ, M)].set(True)[:M]
     cand = usable & ~claimed & (seg.area * s * s >= cfg.min_area_px) & (away | wanted)
-    st, a_new, _ = _new_tracks(cfg, fr, state, seg, frame, cand, cls)
+    st, a_new, _ = _new_tracks(cfg, fr, state, seg, inst, cand, cls)
     owner = jnp.where(owner >= 0, owner, jnp.full(M + 1, -1, jnp.int32).at[jnp.where(a_new >= 0, a_new, M)].set(
         jnp.arange(N, dtype=jnp.int32))[:M])
     new = (st.obj >= 0) & ~used
@@ -454,7 +484,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     position = jnp.where(valid[:, None], position, state.position)
 
     # events: highlighted (white appears around it), recoloured, moving (the object itself, both frames)
-    white = _ring_white(cls, frame.inst, pos, RING_R * jnp.sqrt(area_ref / jnp.pi) + 0.5, jnp.where(a >= 0, a, -1))
+    white = _ring_white(cls, inst, pos, RING_R * jnp.sqrt(area_ref / jnp.pi) + 0.5, jnp.where(a >= 0, a, -1))
     high = seen & (white - st.white0 >= cfg.white_rise)
     recol = seen & (frac >= 0.7) & (jnp.abs(seg.hist[am] - st.hist0).sum(-1) >= cfg.recolour) & ~new
     moving = seen & seen0 & ~new & (jnp.sum(jnp.square(position - state.position), -1) > cfg.still_px ** 2)

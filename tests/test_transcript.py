@@ -4,7 +4,7 @@ import pytest
 
 from ledger_jax.ledger.transcript import (ERROR_KINDS, PRESS_HEADER, Captioner, Demonstration, EventLogCaptioner,
                                           OpenAICompatibleVLM, VideoVLMCaptioner, episode_seed, inject_errors,
-                                          transcribe, validate_events)
+                                          letters_by_position, transcribe, validate_events)
 
 OBJS = {"A": "red cube (small red cube)", "B": "red cube (small red cube)", "C": "green cube (small green cube)",
         "D": "purple target (flat purple target)", "E": "button (round red button)"}
@@ -158,3 +158,20 @@ def test_openai_compatible_vlm_sends_the_frames():
             vlm(frames[0], "x")
     finally:
         srv.stop()
+
+
+def test_letters_by_position_name_what_the_tracks_show():
+    """Slots become the letters of the tracks drawn nearest to them at the event's tick; a tracker that
+    swapped two identities hands the swap on to the transcript."""
+    obj_xy = np.array([[[10, 10], [50, 50], [90, 90]]] * 3, np.float32)        # 3 frames, 3 objects
+    obj_xy[2, 0] = [60, 10]                                                     # object 0 moved by tick 3
+    tracks = np.array([[[11, 10], [50, 52], [200, 200]]] * 3, np.float32)
+    tracks[2, 0] = [61, 11]
+    valid = np.array([[True, True, False]] * 3)
+    ev = [{"t": 1, "kind": "grasp", "obj": 0, "onto": None}, {"t": 2, "kind": "place", "obj": 0, "onto": 1},
+          {"t": 2, "kind": "press", "obj": 2, "onto": None}, {"t": 3, "kind": "grasp", "obj": 0, "onto": 2}]
+    got = letters_by_position(ev, obj_xy, tracks, valid, ["A", "B", "C"], 12.8)
+    assert got == [{"t": 1, "kind": "grasp", "obj": "A", "onto": None}, {"t": 2, "kind": "place", "obj": "A", "onto": "B"},
+                   {"t": 3, "kind": "grasp", "obj": "A", "onto": None}]                 # object 2: no track near it
+    swapped = tracks[:, [1, 0, 2]]
+    assert [e["obj"] for e in letters_by_position(ev, obj_xy, swapped, valid, ["A", "B", "C"], 12.8)] == ["B", "B", "B"]

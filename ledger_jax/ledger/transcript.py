@@ -140,6 +140,36 @@ def inject_errors(events: Sequence[Mapping], objects: Mapping[str, str], rate: f
     return out
 
 
+def letters_by_position(events: Sequence[Mapping], obj_xy, track_xy, track_valid, letters: Sequence[str],
+                        near_px: float) -> List[dict]:
+    """# host: an event log in object slots -> in letters, the way a captioner reading letters drawn
+    at the tracks' positions on the frames would name them: each event's ``obj`` / ``onto`` becomes
+    the letter of the valid track nearest to that object's image position at the event's tick, if
+    one lies within ``near_px`` (else an event loses its object and is dropped, ``onto`` becomes None).
+    No track-to-slot identity is used, so a tracker's identity errors reach the transcript.
+
+    events: ``{"t": tick (1-based), "kind", "obj": slot, "onto": slot or None}``; obj_xy float[T, nobj, 2]
+    (frame t - 1 for tick t); track_xy float[T, N, 2]; track_valid bool[T, N]; letters: one per track."""
+    obj_xy, track_xy, track_valid = np.asarray(obj_xy), np.asarray(track_xy), np.asarray(track_valid, bool)
+    T = len(track_xy)
+
+    def letter(t, slot):
+        if slot is None:
+            return None
+        f = int(np.clip(int(t) - 1, 0, T - 1))
+        d = np.linalg.norm(track_xy[f, :len(letters)] - obj_xy[f, int(slot)], axis=-1)
+        d = np.where(track_valid[f, :len(letters)], d, np.inf)
+        k = int(np.argmin(d)) if len(d) else -1
+        return letters[k] if k >= 0 and d[k] < near_px else None
+    out = []
+    for e in events:
+        obj = letter(e["t"], e.get("obj"))
+        if obj is None:
+            continue
+        out.append({**e, "obj": obj, "onto": letter(e["t"], e.get("onto"))})
+    return out
+
+
 def _name(objects, letter):
     return f"the {_short(objects[letter])} ({letter})"
 

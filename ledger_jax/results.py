@@ -100,8 +100,11 @@ def run_settings(metadata: Optional[Mapping[str, Any]]) -> Dict[str, Any]:
     lacks take the values the harness had before they existed: perception and deferral ``oracle``,
     the event-log transcript with error rate 0."""
     cfg = dict((metadata or {}).get("config") or {})
+    perception = cfg.get("perception", "oracle")
+    if perception == "auto":                     # the config's default: pixels for every planner but the oracle
+        perception = "oracle" if cfg.get("planner") == "oracle" else "pixels"
     return {"planner": cfg.get("planner", "?"), "policy": cfg.get("policy", "?"),
-            "perception": cfg.get("perception", "oracle"), "on_defer": cfg.get("on_defer", "oracle"),
+            "perception": perception, "on_defer": cfg.get("on_defer", "oracle"),
             "captioner": cfg.get("captioner", "event_log"),
             "transcript_error_rate": float(cfg.get("transcript_error_rate", 0.0) or 0.0)}
 
@@ -110,9 +113,11 @@ def settings_line(settings: Mapping[str, Any]) -> str:
     """'planner ledger · policy scripted · perception pixels (...) · deferral hold still · transcript ...'."""
     tr = ("VLM captioner" if settings["captioner"] == "vlm"
           else f"event log, error rate {settings['transcript_error_rate']:g}")
+    defer = DEFERRALS.get(settings["on_defer"], settings["on_defer"])
+    if settings["on_defer"] == "hold" and settings["policy"] not in ("scripted", "?"):
+        defer = "the policy's own memory"          # a learned policy acts on the empty subgoal itself
     return (f"planner {settings['planner']} · policy {settings['policy']} · perception "
-            f"{PERCEPTIONS.get(settings['perception'], settings['perception'])} · deferral "
-            f"{DEFERRALS.get(settings['on_defer'], settings['on_defer'])} · transcript {tr}")
+            f"{PERCEPTIONS.get(settings['perception'], settings['perception'])} · deferral {defer} · transcript {tr}")
 
 
 # ----------------------------------------------------------------------------- episodes.jsonl

@@ -137,6 +137,10 @@ def test_old_records_load_and_are_assisted_where_they_were():
     # the settings an old run's config lacks are those the harness had then
     assert res["settings"]["perception"] == "oracle" and res["settings"]["on_defer"] == "oracle"
     assert "perception oracle (simulator tracks) · deferral oracle expert" in R.main_table(res, "Ledger")
+    # "auto" perception is pixels but for the oracle planner; a learned policy's deferral is its own memory
+    auto = R.run_settings({"config": {"planner": "ledger", "policy": "pi05", "perception": "auto", "on_defer": "hold"}})
+    assert auto["perception"] == "pixels" and "deferral the policy's own memory" in R.settings_line(auto)
+    assert R.run_settings({"config": {"planner": "oracle", "perception": "auto"}})["perception"] == "oracle"
 
 
 def test_identity_errors_count_grounded_decisions_against_the_oracle():

@@ -5,8 +5,8 @@ of ``--steps`` control steps over ``--worlds`` episodes of ``--task`` (poses fro
 kinematics at each episode's start, nudged every step so nothing is hoisted out of the loop): the
 front render plus relabelling (``Perception.frame``) and the pixel tracker's step, run only on every
 k-th step (``lax.cond`` on the loop counter, so skipped steps cost nothing but ``PixelTracker.skip``).
-Reports frames/s (world-steps per second, compile excluded) and the compile seconds, of the render
-alone, the tracker alone (on rendered frames) and both.
+Reports frames/s (world-steps per second, compile excluded, the fastest of ``REPEATS`` runs) and the
+compile seconds, of the render alone, the tracker alone (on rendered frames) and both.
 
 Accuracy (``--accuracy TASK:INDEX,...``): each episode runs its demonstration and the oracle's
 subgoals (scripted executor) for ``--accuracy-steps`` control steps, rendering the front frame at
@@ -25,6 +25,7 @@ from typing import Dict, List, Sequence
 import numpy as np
 
 NEAR_PX = 12.8
+REPEATS = 3
 
 
 def _ints(text: str) -> List[int]:
@@ -82,9 +83,12 @@ def speed(task_name: str, worlds: int, steps: int, res: int, every: int) -> Dict
         comp = jf.lower(st0).compile()
         out[f"{name}_compile_s"] = round(time.time() - t0, 2)
         jax.block_until_ready(comp(st0))
-        t0 = time.time()
-        jax.block_until_ready(comp(st0))
-        out[f"{name}_frames_per_s"] = round(worlds * steps / (time.time() - t0), 1)
+        best = np.inf
+        for _ in range(REPEATS):                 # the fastest of a few: the machine may be shared
+            t0 = time.time()
+            jax.block_until_ready(comp(st0))
+            best = min(best, time.time() - t0)
+        out[f"{name}_frames_per_s"] = round(worlds * steps / best, 1)
     return out
 
 

@@ -51,12 +51,13 @@ class Perception:
     camera: str = "front"
 
     @classmethod
-    def from_scene(cls, scene, res: int = 256, renderer=None, camera: str = "front") -> "Perception":
+    def from_scene(cls, scene, res: int = 256, renderer=None, camera: str = "front", tile: int = 16) -> "Perception":
         """``res``: the tracker's frame size (square); ``renderer``: one to reuse when it already
-        renders at that size (the env's, at 256)."""
+        renders at that size (the env's, at 256); else one is built with ``tile`` (16: the same
+        pictures as the renderer's default 8, at half the CPU time per frame at 128 x 128)."""
         from envs.render import Renderer
         if renderer is None or (renderer.width, renderer.height) != (res, res):
-            renderer = Renderer(scene, res, res)
+            renderer = Renderer(scene, res, res, tile=tile)
         n = int(np.max(scene.geom_entity)) + 1
         n = max(n, len(scene.entity_names))
         group = np.full(n, -1, np.int32)

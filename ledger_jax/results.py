@@ -100,9 +100,8 @@ def run_settings(metadata: Optional[Mapping[str, Any]]) -> Dict[str, Any]:
     lacks take the values the harness had before they existed: perception and deferral ``oracle``,
     the event-log transcript with error rate 0."""
     cfg = dict((metadata or {}).get("config") or {})
-    perception = cfg.get("perception", "oracle")
-    if perception == "auto":                     # the config's default: pixels for every planner but the oracle
-        perception = "oracle" if cfg.get("planner") == "oracle" else "pixels"
+    from ledger_jax.privilege import perception_of
+    perception = perception_of(cfg.get("planner"), cfg.get("perception", "oracle"))
     return {"planner": cfg.get("planner", "?"), "policy": cfg.get("policy", "?"),
             "perception": perception, "on_defer": cfg.get("on_defer", "oracle"),
             "captioner": cfg.get("captioner", "event_log"),

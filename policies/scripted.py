@@ -40,6 +40,7 @@ from envs import controller
 from envs.tasks import subgoal as sg
 from envs.tasks.base import grasp_height
 from envs.tasks.geometry import quat_mul, quat_yaw, yaw_quat
+from ledger_jax.privilege import ON_DEFER      # what an empty subgoal starts: the expert, or holding still
 
 P = 8                          # waypoint capacity of a verb
 VMAX, VSLOW = 0.45, 0.18       # m/s transit / final approach
@@ -49,7 +50,6 @@ PAD_BELOW_TCP = 0.0086         # finger pads reach this far below the tool-centr
 CAP_TOP = 0.027                # button cap top above the table (objects.BUTTON_BASE_H + CAP_H)
 VERB_MODULES = ("policies.scripted_motion",)
 DT = 0.05
-ON_DEFER = ("oracle", "hold")  # what the empty subgoal starts: the privileged expert, or holding still
 HOLD_FLAG = 5                  # aux index: 1.0 while holding still on an empty subgoal (never done)
 
 

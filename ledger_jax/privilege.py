@@ -13,8 +13,9 @@ from typing import Optional, Sequence
 PERCEPTIONS = ("auto", "oracle", "pixels")
 ON_DEFER = ("oracle", "hold")              # what the scripted executor does on an empty subgoal
 CAPTIONERS = ("event_log", "vlm")
-CPU_RES, CPU_EVERY = 128, 4                # the tracker's frames on a CPU (BENCHMARKS: docs/PERCEPTION.md)
+CPU_RES, CPU_EVERY = 128, 4                # the tracker's frames on a CPU (docs/PERCEPTION.md, measured)
 GPU_RES, GPU_EVERY = 256, 1
+SHADOWS = ("auto", "on", "off")            # the tracker's renderer draws shadow rays (auto: on a GPU only)
 
 
 class PrivilegeError(ValueError):
@@ -29,6 +30,7 @@ class Privilege:
     captioner: str               # event_log | vlm
     perception_res: int          # the pixel tracker's frame size
     perception_every: int        # it sees every k-th control step
+    perception_shadows: bool     # its frames have shadows
 
 
 def _choice(field: str, value: str, valid: Sequence[str]) -> None:
@@ -45,12 +47,13 @@ def perception_of(planner: str, perception: str = "auto") -> str:
 
 def resolve(planner: str, policy: str, accelerator: bool, perception: str = "auto", on_defer: str = "hold",
             transcript_error_rate: float = 0.0, captioner: str = "event_log", vlm_model: Optional[str] = None,
-            perception_res: int = 0, perception_every: int = 0) -> Privilege:
+            perception_res: int = 0, perception_every: int = 0, perception_shadows: str = "auto") -> Privilege:
     """The run's privilege settings, ``auto`` and 0 values decided (``accelerator``: the physics runs
     on a GPU backend), or a :class:`PrivilegeError` naming the field(s) that cannot be honoured."""
     _choice("perception", perception, PERCEPTIONS)
     _choice("on_defer", on_defer, ON_DEFER)
     _choice("captioner", captioner, CAPTIONERS)
+    _choice("perception_shadows", perception_shadows, SHADOWS)
     if on_defer == "oracle" and policy != "scripted":
         raise PrivilegeError(f"field 'on_defer' = 'oracle' with field 'policy' = {policy!r}: only the scripted "
                              f"executor has a privileged expert to run on an empty subgoal; use on_defer = 'hold'")
@@ -70,4 +73,5 @@ def resolve(planner: str, policy: str, accelerator: bool, perception: str = "aut
         raise PrivilegeError(f"field 'perception_every': expected >= 1 (or 0: auto), got {perception_every}")
     res = perception_res or (GPU_RES if accelerator else CPU_RES)
     every = perception_every or (GPU_EVERY if accelerator else CPU_EVERY)
-    return Privilege(perception, on_defer, float(transcript_error_rate), captioner, int(res), int(every))
+    shadows = accelerator if perception_shadows == "auto" else perception_shadows == "on"
+    return Privilege(perception, on_defer, float(transcript_error_rate), captioner, int(res), int(every), shadows)

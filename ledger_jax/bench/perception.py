@@ -1,6 +1,7 @@
 """Pixel perception's cost and what its settings change: ``python -m ledger_jax.bench perception ...``.
 
-Speed (always): per frame size in ``--res`` and observation period in ``--every``, one jitted program
+Speed (always): per frame size in ``--res`` (``128ns``: without shadow rays) and observation period in
+``--every``, one jitted program
 of ``--steps`` control steps over ``--worlds`` episodes of ``--task`` (poses from C MuJoCo
 kinematics at each episode's start, nudged every step so nothing is hoisted out of the loop): the
 front render plus relabelling (``Perception.frame``) and the pixel tracker's step, run only on every
@@ -32,7 +33,20 @@ def _ints(text: str) -> List[int]:
     return [int(v) for v in text.replace(",", " ").split()]
 
 
-def speed(task_name: str, worlds: int, steps: int, res: int, every: int) -> Dict[str, float]:  # host
+def _frames(text: str) -> List[tuple]:
+    """'256,128,128ns' -> [(256, True), (128, True), (128, False)]: a size, 'ns' for no shadow rays."""
+    out = []
+    for v in text.replace(",", " ").split():
+        shadows = not v.endswith("ns")
+        out.append((int(v[:-2] if not shadows else v), shadows))
+    return out
+
+
+def _name(size: int, shadows: bool) -> str:
+    return f"{size}" + ("" if shadows else "ns")
+
+
+def speed(task_name: str, worlds: int, steps: int, res: int, every: int, shadows: bool = True) -> Dict[str, float]:  # host
     import jax
     import jax.numpy as jnp
 
@@ -46,7 +60,7 @@ def speed(task_name: str, worlds: int, steps: int, res: int, every: int) -> Dict
                    for w in range(worlds)))
     xp, xq = jnp.asarray(np.concatenate(xp)), jnp.asarray(np.concatenate(xq))
     rgba = jnp.asarray(eps.geom_rgba)
-    per = Perception.from_scene(scene, res=res)
+    per = Perception.from_scene(scene, res=res, shadows=shadows)
     trk = PT.PixelTracker.from_perception(per, PT.PixelTrackerConfig(every=every), n_tracks=min(26, scene.nobj))
     keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(worlds))
     nudge = jnp.zeros_like(xp).at[:, :, 2].set(1e-7)
@@ -93,9 +107,9 @@ def speed(task_name: str, worlds: int, steps: int, res: int, every: int) -> Dict
 
 
 # --------------------------------------------------------------------------- accuracy
-def rollout_frames(task_name: str, index: int, steps: int, sizes: Sequence[int], seed: int = 7):  # host
+def rollout_frames(task_name: str, index: int, steps: int, frames: Sequence[tuple], seed: int = 7):  # host
     """The demonstration then the oracle's subgoals for ``steps`` control steps: per step (after it)
-    the front frame and segmentation at each size, the objects' image positions and poses."""
+    the front frame and segmentation of each (size, shadows), the objects' image positions and poses."""
     import jax
     import jax.numpy as jnp
 
@@ -104,7 +118,8 @@ def rollout_frames(task_name: str, index: int, steps: int, sizes: Sequence[int],
     from policies.scripted import Executor
     env = envs.make(task_name, backend="cpu")
     task, ex = env.task, Executor(env)
-    rends = {s: (env.renderer if s == env.renderer.width else Renderer(env.scene, s, s)) for s in sizes}
+    rends = {_name(s, sh): (env.renderer if (s, sh) == (env.renderer.width, True) else
+                            Renderer(env.scene, s, s, tile=16, shadows=sh)) for s, sh in frames}
     ep = env.episode("test", seed, index)
 
     def shoot(s):
@@ -165,16 +180,17 @@ def truth_positions(scene, ep, rec) -> np.ndarray:  # host
     return out
 
 
-def track_accuracy(env, ep, rec, size: int, every: int) -> Dict[str, float]:  # host
+def track_accuracy(env, ep, rec, size: int, every: int, shadows: bool = True) -> Dict[str, float]:  # host
     import jax
     import jax.numpy as jnp
 
     from ledger_jax.ledger import pixel_tracker as PT
     from ledger_jax.ledger.perception import Perception, frame_key
-    per = Perception.from_scene(env.scene, res=size, renderer=env.renderer)
+    per = Perception.from_scene(env.scene, res=size, renderer=env.renderer, shadows=shadows)
     trk = PT.PixelTracker.from_perception(per, PT.PixelTrackerConfig(every=every), n_tracks=min(26, env.scene.nobj))
     key = jax.random.PRNGKey(int(ep.index))
-    rgb, seg = jnp.asarray(rec[f"rgb{size}"]), jnp.asarray(rec[f"seg{size}"])
+    name = _name(size, shadows)
+    rgb, seg = jnp.asarray(rec[f"rgb{name}"]), jnp.asarray(rec[f"seg{name}"])
 
     @jax.jit
     def go(rgb, seg):
@@ -211,7 +227,7 @@ def main(argv=None) -> int:  # host
     p.add_argument("--task", default="VideoUnmaskSwap")
     p.add_argument("--worlds", type=int, default=16)
     p.add_argument("--steps", type=int, default=20)
-    p.add_argument("--res", default="256,128", help="frame sizes (square)")
+    p.add_argument("--res", default="256,128", help="frame sizes (square); 'ns' after one: no shadow rays (128ns)")
     p.add_argument("--every", default="1,2,4", help="observation periods (control steps)")
     p.add_argument("--accuracy", default="", help="TASK:INDEX,... episodes for the accuracy comparison")
     p.add_argument("--accuracy-steps", type=int, default=450)
@@ -219,7 +235,7 @@ def main(argv=None) -> int:  # host
     p.add_argument("--json", action="store_true")
     a = p.parse_args(argv)
     import envs
-    sizes, periods = _ints(a.res), _ints(a.every)
+    frames, periods = _frames(a.res), _ints(a.every)
     for name in [a.task] + [e.split(":")[0] for e in a.accuracy.split(",") if e]:
         if name not in envs.TASKS:
             import difflib
@@ -227,20 +243,20 @@ def main(argv=None) -> int:  # host
             raise SystemExit(f"error: unknown task {name!r}" + (f"; did you mean {close[0]!r}?" if close else ""))
     result: Dict[str, object] = {"task": a.task, "worlds": a.worlds, "steps": a.steps, "speed": [], "accuracy": []}
     if not a.no_speed:
-        for size in sizes:
+        for size, sh in frames:
             for k in periods:
-                row = {"res": size, "every": k, **speed(a.task, a.worlds, a.steps, size, k)}
+                row = {"res": _name(size, sh), "every": k, **speed(a.task, a.worlds, a.steps, size, k, sh)}
                 result["speed"].append(row)
-                print(f"speed res {size} every {k}: " + ", ".join(f"{x} {y}" for x, y in row.items()
-                                                                if x not in ("res", "every")), flush=True)
+                print(f"speed res {row['res']} every {k}: " + ", ".join(f"{x} {y}" for x, y in row.items()
+                                                                      if x not in ("res", "every")), flush=True)
     for item in (e for e in a.accuracy.split(",") if e):
         name, idx = item.split(":")
-        env, ep, rec = rollout_frames(name, int(idx), a.accuracy_steps, sizes)
-        for size in sizes:
+        env, ep, rec = rollout_frames(name, int(idx), a.accuracy_steps, frames)
+        for size, sh in frames:
             for k in periods:
-                row = {"episode": item, "res": size, "every": k, **track_accuracy(env, ep, rec, size, k)}
+                row = {"episode": item, "res": _name(size, sh), "every": k, **track_accuracy(env, ep, rec, size, k, sh)}
                 result["accuracy"].append(row)
-                print(f"accuracy {item} res {size} every {k}: {row['tracks']} tracks, frames right "
+                print(f"accuracy {item} res {row['res']} every {k}: {row['tracks']} tracks, frames right "
                       f"{row['frames_right']:.3f}, right at the end {row['tracks_right_at_end']}/{row['tracks']}",
                       flush=True)
     if a.json:

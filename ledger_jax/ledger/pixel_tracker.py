@@ -268,7 +268,7 @@ def describe_codes(seg: Segments, scale: float):
     return kind, dom
 
 
-def _ring(scale):
+def _ring():
     """Unit offsets of the ring and footprint samples (static)."""
     a = np.linspace(0, 2 * np.pi, RING, endpoint=False)
     ring = np.stack([np.cos(a), np.sin(a)], -1).astype(np.float32)
@@ -280,7 +280,7 @@ def _ring(scale):
 def _ring_white(cls, inst, xy, radius, own):
     """f32[N]: share of the ring samples around each track (radius [N]) that are white, among those
     not on the track's own segment nor the robot (``own`` int32[N] its label this frame, -1 none)."""
-    ring, _ = _ring(1.0)
+    ring, _ = _ring()
     pts = xy[:, None, :] + radius[:, None, None] * jnp.asarray(ring)[None]
     c = _read(cls, pts)
     lab = _read(inst, pts)
@@ -329,8 +329,9 @@ def _to_ref(fr: _Frame, xy):
     return (xy + 0.5) * fr.scale - 0.5
 
 
-def _new_tracks(cfg, fr, state, seg, inst, cand, cls):
-    """Fill free tracks, in order, with the candidate segments (bool[M]) in raster order."""
+def _new_tracks(fr, state, seg, inst, cand, cls):
+    """Fill free tracks, in order, with the candidate segments (bool[M]) in raster order; returns the
+    state and, per track, the segment it was made from (-1: not new)."""
     N = state.obj.shape[0]
     M = fr.n_labels
     used = state.obj >= 0
@@ -354,8 +355,7 @@ def _new_tracks(cfg, fr, state, seg, inst, cand, cls):
         hist0=put(state.hist0, seg.hist[mm]), white0=put(state.white0, white), kind=put(state.kind, kind[mm]),
         colour=put(state.colour, colour[mm]), seen=put(state.seen, jnp.ones(N, bool)),
         follow=put(state.follow, jnp.full(N, -1, jnp.int32)), covered_since=put(state.covered_since, -1))
-    claimed = jnp.zeros(M + 1, bool).at[jnp.where(take, m, M)].set(True)[:M]
-    return st, jnp.where(take, m, -1), claimed
+    return st, jnp.where(take, m, -1)
 
 
 def empty_state(cfg: PixelTrackerConfig, n_tracks: int, key) -> PixelTrackState:
@@ -383,7 +383,7 @@ def seed(cfg: PixelTrackerConfig, fr: _Frame, n_tracks: int, frame, key) -> Pixe
     """Tracks from the first frame (the planner's enumeration step), then that frame's ledger update."""
     seg, inst, cls = segment_features(frame, fr.n_labels)
     cand = (seg.area * fr.scale ** 2 >= cfg.min_area_px) & ~seg.robot
-    st, _, _ = _new_tracks(cfg, fr, empty_state(cfg, n_tracks, key), seg, inst, cand, cls)
+    st, _ = _new_tracks(fr, empty_state(cfg, n_tracks, key), seg, inst, cand, cls)
     used = st.obj >= 0
     position = jnp.where(used[:, None], _to_ref(fr, st.pos), 0.0)
     flags = jnp.zeros_like(st.flags)
@@ -439,7 +439,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     # recovery gate: a track that stops being seen asks about the segment over where it was
     need = used & ~seen & ~covered0
     r_obj = jnp.sqrt(state.area_ref / jnp.pi)
-    _, foot = _ring(1.0)
+    _, foot = _ring()
     pts = state.pos[:, None, :] + r_obj[:, None, None] * jnp.asarray(foot)[None]
     lab = _read(inst, pts)                                                    # [N, FOOT]
     lab = jnp.where(lab == a[:, None], -1, lab)
@@ -455,7 +455,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     away = _away_from_tracks(cfg, fr, state, seg)
     wanted = jnp.zeros(M + 1, bool).at[jnp.where(other, occ, M)].set(True)[:M]
     cand = usable & ~claimed & (seg.area * s * s >= cfg.min_area_px) & (away | wanted)
-    st, a_new, _ = _new_tracks(cfg, fr, state, seg, inst, cand, cls)
+    st, a_new = _new_tracks(fr, state, seg, inst, cand, cls)
     owner = jnp.where(owner >= 0, owner, jnp.full(M + 1, -1, jnp.int32).at[jnp.where(a_new >= 0, a_new, M)].set(
         jnp.arange(N, dtype=jnp.int32))[:M])
     new = (st.obj >= 0) & ~used

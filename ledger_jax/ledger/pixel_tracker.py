@@ -97,6 +97,7 @@ class PixelTrackerConfig:
     vel_keep: float = 0.6            # velocity EMA: share of the previous estimate kept
     white_rise: float = 0.35         # highlight: share of ring samples turned white
     recolour: float = 0.8            # recoloured: L1 change of the own colour histogram
+    settle: int = 30                 # control steps after being covered during which the cover is re-checked
     every: int = 1
 
     def __post_init__(self):
@@ -462,6 +463,7 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     cover = jnp.where(other, owner[occ], -1)
     new_cover = other & (cover >= 0) & (cover != jnp.arange(N))
     follow = jnp.where(seen, -1, jnp.where(new_cover, cover, state.follow))
+    follow = _settle_cover(cfg, fr, state, follow, seen | new, a >= 0)
     cov_since = jnp.where(seen, -1, jnp.where(new_cover, state.t, state.covered_since))
     follow = jnp.where(new, -1, follow)
     cov_since = jnp.where(new, -1, cov_since)
@@ -493,6 +495,27 @@ def step(cfg: PixelTrackerConfig, fr: _Frame, state: PixelTrackState, frame, gat
     return st.replace(t=state.t + 1, follow=follow, position=position, visible=valid, lost=used & ~valid,
                       covered_since=cov_since, rests=rests, events=events, seen=seen, pos=pos, vel=vel,
                       area_ref=area_ref, hist=hist, flags=flags)
+
+
+def _settle_cover(cfg, fr, state, follow, seen, claimed):
+    """While a cover settles (the first ``settle`` frames after the object was covered), the cover is
+    the still track nearest to where the object was last seen, within near_px: a container coming
+    down in front of a cube hides it before its own container does, but only its own ends up over
+    it. Once the cover moves (a swap carrying the object along), it is kept."""
+    N = follow.shape[0]
+    used = state.obj >= 0
+    covered = (follow >= 0) & ~seen
+    young = covered & (state.covered_since >= 0) & (state.t - state.covered_since <= cfg.settle)
+    still = jnp.linalg.norm(state.vel, axis=-1) * fr.scale < cfg.still_px * cfg.every
+    can = used & state.seen & (state.follow < 0) & still & claimed          # seen, still, not covered itself
+    d = jnp.linalg.norm(state.pos[None] - state.pos[:, None], axis=-1)      # [track, candidate]
+    d = jnp.where(can[None] & (jnp.arange(N)[None] != jnp.arange(N)[:, None]), d, jnp.inf)
+    best = jnp.argmin(d, 1).astype(jnp.int32)
+    d_best = jnp.min(d, 1)
+    d_now = jnp.take_along_axis(d, jnp.maximum(follow, 0)[:, None], 1)[:, 0]
+    cover_still = still[jnp.maximum(follow, 0)]
+    move = young & cover_still & (d_best * fr.scale < cfg.near_px) & (d_best < d_now)
+    return jnp.where(move, best, follow)
 
 
 def _away_from_tracks(cfg, fr, state, seg):

@@ -23,6 +23,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import tempfile
 import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
@@ -119,11 +120,75 @@ def settings_line(settings: Mapping[str, Any]) -> str:
             f"{PERCEPTIONS.get(settings['perception'], settings['perception'])} · deferral {defer} · transcript {tr}")
 
 
+# ----------------------------------------------------------------------------- run metadata
+def versions() -> Dict[str, str]:
+    """The versions of Python, the libraries and the engine (results.json ``metadata.versions``)."""
+    out = {"python": platform.python_version()}
+    for mod in ("jax", "jaxlib", "mujoco", "flax", "numpy"):
+        try:
+            out[mod] = __import__(mod).__version__
+        except Exception:  # noqa: BLE001 - metadata only
+            pass
+    try:
+        import ledger_jax
+        out["ledger_jax"] = ledger_jax.__version__
+    except Exception:  # noqa: BLE001
+        pass
+    return out
+
+
+def throughput(n_episodes: int, wall_s: float, devices: int, compile_s: float = 0.0) -> Dict[str, Any]:
+    """Episodes/hour of this invocation, compile time included (``episodes_per_hour``) and without
+    the JAX compile time the tasks' runs reported (``episodes_per_hour_steady``; ``bench scaling``
+    times a whole second pass on compiled runners instead)."""
+    eph = 3600.0 * n_episodes / wall_s if wall_s > 0 else 0.0
+    steady = wall_s - compile_s
+    ephs = 3600.0 * n_episodes / steady if steady > 0 else 0.0
+    return {"episodes": n_episodes, "wall_s": round(wall_s, 3), "devices": devices,
+            "compile_s": round(compile_s, 3), "episodes_per_hour": round(eph, 1),
+            "episodes_per_hour_steady": round(ephs, 1), "episodes_per_hour_per_device": round(eph / devices, 1)}
+
+
 # ----------------------------------------------------------------------------- episodes.jsonl
 def append_episode(path: str, rec: Mapping[str, Any]) -> None:
+    """Append one record as a line (flushed, fsynced). A torn last line left by a kill mid-write
+    is cut off first (its episode is not in ``read_episodes`` and re-runs); appended to, it would
+    have swallowed this record too."""
     line = json.dumps(rec, sort_keys=True, default=_json_default)
+    _drop_torn_tail(path)
     with open(path, "a", encoding="utf-8") as f:
         f.write(line + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def _drop_torn_tail(path: str) -> None:
+    """A file not ending in a newline ends in an unfinished record (every record is written with
+    its newline in one write): truncate it to its last complete line. A tail that still parses
+    (a record that lost only its newline) gets the newline instead."""
+    try:
+        size = os.path.getsize(path)
+    except OSError:
+        return
+    if size == 0:
+        return
+    with open(path, "rb+") as f:
+        f.seek(size - 1)
+        if f.read(1) == b"\n":
+            return
+        f.seek(0)
+        data = f.read()                  # only after a kill: the usual append reads one byte
+        cut = data.rfind(b"\n") + 1
+        tail = data[cut:]
+        try:
+            json.loads(tail)
+        except ValueError:
+            f.truncate(size - len(tail))
+            warnings.warn(f"{path}: dropped a torn last line ({len(tail)} bytes: an interrupted write); "
+                          "its episode re-runs")
+        else:
+            f.seek(0, os.SEEK_END)
+            f.write(b"\n")
         f.flush()
         os.fsync(f.fileno())
 

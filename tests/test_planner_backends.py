@@ -5,7 +5,7 @@ import sys
 
 import pytest
 
-from llm_server import Behaviour, FakeLLMServer
+from llm_server import API_KEY, Behaviour, FakeLLMServer
 from ledger_jax.planner import (DECISION_LOOPS, PLANNERS, Decision, Step, check_decision_loop, make_planner)
 from ledger_jax.planner.__main__ import main
 from test_planner_prompt import APPENDIX_PROMPT
@@ -13,6 +13,12 @@ from test_planner_prompt import APPENDIX_PROMPT
 
 def test_registry_names_and_helpful_errors():
     assert set(PLANNERS) == {"ledger", "tracker-only", "none", "oracle", "openai", "anthropic"}
+    from ledger_jax.planner import planner_label
+    assert [planner_label(n) for n in ("ledger", "tracker-only", "none", "oracle", "openai", "mine")] == \
+        ["Ledger", "Tracker", "FrameSamp", "Oracle", "openai", "mine"]
+    assert [n for n, c in PLANNERS.items() if c.takes_options] == ["openai", "anthropic"]
+    assert [n for n, c in PLANNERS.items() if c.needs_oracle] == ["oracle"]
+    assert [n for n, c in PLANNERS.items() if c.never_grounds] == ["none"]
     with pytest.raises(KeyError, match=r"unknown planner 'leger'; valid: ledger, "):
         make_planner("leger")
     with pytest.raises(KeyError, match=r"valid: tracker-only"):
@@ -78,7 +84,7 @@ def test_cli_invalid_plan_exits_non_zero(tmp_path, capsys):
     s.start()
     try:
         rc = main(["--planner", "openai", "--prompt-file", str(f), "--option", f"base_url={s.openai_url}",
-                   "--option", "api_key=k", "--option", "max_reprompts=1", "--option", "backoff_s=0"])
+                   "--option", f"api_key={API_KEY}", "--option", "max_reprompts=1", "--option", "backoff_s=0"])
     finally:
         s.stop()
     cap = capsys.readouterr()
@@ -104,7 +110,7 @@ def test_async_planner_loop_closes_cleanly():
     import threading
     import time
 
-    from ledger_jax.harness import _AsyncPlanner
+    from ledger_jax.harness.planning import AsyncPlanner
     done = threading.Event()
 
     class Slow:
@@ -114,7 +120,7 @@ def test_async_planner_loop_closes_cleanly():
                 return await loop.run_in_executor(None, lambda: (time.sleep(0.3), done.set()))
             await asyncio.sleep(60)
 
-    ap = _AsyncPlanner(Slow())
+    ap = AsyncPlanner(Slow())
     stuck, blocking = ap.submit(["stuck"]), ap.submit(["executor"])
     time.sleep(0.05)
     ap.close()

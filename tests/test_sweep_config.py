@@ -189,6 +189,25 @@ def test_episode_log_survives_torn_line_and_dedups(tmp_path):
     assert sorted(r["index"] for r in recs) == [0, 1]
 
 
+def test_append_after_a_torn_line_loses_nothing(tmp_path):
+    """The first record appended after a kill mid-write must not be glued onto the torn fragment
+    (it would be unreadable too, and a finished episode lost): the fragment is cut off first. A
+    last record that lost only its newline is kept."""
+    p = str(tmp_path / "episodes.jsonl")
+    R.append_episode(p, _rec("BinFill", 7, 0, True))
+    with open(p, "a") as f:
+        f.write('{"task": "BinFill", "split": "te')
+    with pytest.warns(UserWarning, match="torn"):
+        R.append_episode(p, _rec("BinFill", 7, 1, False))
+    R.append_episode(p, _rec("BinFill", 7, 2, True))
+    lines = open(p).read().splitlines()
+    assert len(lines) == 3 and [json.loads(l)["index"] for l in lines] == [0, 1, 2]
+    with open(p, "a") as f:                         # a whole record without its newline
+        f.write(json.dumps(_rec("BinFill", 7, 3, True)))
+    R.append_episode(p, _rec("BinFill", 7, 4, True))
+    assert sorted(r["index"] for r in R.read_episodes(p)) == [0, 1, 2, 3, 4]
+
+
 def test_write_all_outputs(tmp_path):
     recs = [_rec("BinFill", 7, 0, True), _rec("VideoRepick", 7, 0, False)]
     res = R.write_all(str(tmp_path), recs, {k: v.suite for k, v in REG.items()}, {"x": 1}, "Ledger")
@@ -227,3 +246,38 @@ def test_deterministic_after_jax_started_is_a_named_error(monkeypatch):
     sweep.apply_xla_flags(C.SweepConfig(deterministic=True))   # already set by the user: fine
     with pytest.raises(C.ConfigError, match=r"'deterministic'"):
         C.from_mapping({"deterministic": "maybe"})
+
+
+def test_backend_auto_is_resolved_once():
+    """``auto`` becomes the backend it means here, in this process or asked of a child process (the
+    ``--workers`` parent never starts JAX's backend); the MPS helper refuses the unresolved name."""
+    from envs.physics import resolve_backend
+    from ledger_jax import mps as M
+    here = resolve_backend("auto")
+    assert C.resolved(C.SweepConfig()).backend == here
+    assert C.resolved(C.SweepConfig(), in_child=True).backend == here
+    assert C.resolved(C.SweepConfig(backend="mjx")).backend == "mjx"
+    with pytest.raises(ValueError, match="'backend': resolve 'auto' first"):
+        M.Mps("auto", 2, "auto")
+    assert C.valid_names("backend")[0] == "auto" and "cpu" in C.valid_names("backend")
+
+
+def test_job_preparation_refuses_a_started_out_and_resumes_it(tmp_path):
+    """``job.prepare`` (shared by the sweep and the ``--workers`` parent): any part file left in
+    ``out`` means a started sweep; with ``resume`` its episodes count as done."""
+    from ledger_jax import job as J
+    out = tmp_path / "out"
+    out.mkdir()
+    R.append_episode(str(out / "episodes.part-3.jsonl"), dict(_rec("BinFill", 7, 1, True), suite="Counting"))
+    cfg = C.SweepConfig(tasks=("BinFill", "Permanence"), episodes=2, out=str(out))
+    with pytest.raises(C.ConfigError, match="field 'out'.*already holds episodes.part-3.jsonl; pass --resume"):
+        J.prepare(cfg, load_policy=False)
+    import dataclasses
+    job = J.prepare(dataclasses.replace(cfg, resume=True), load_policy=False)
+    assert job.tasks[0] == "BinFill" and set(job.tasks[1:]) == {"VideoUnmask", "ButtonUnmask", "VideoUnmaskSwap",
+                                                                "ButtonUnmaskSwap"}
+    assert job.pending["BinFill"] == [(7, 0)] and job.pending["VideoUnmask"] == [(7, 0), (7, 1)]
+    assert [r["index"] for r in job.in_scope] == [1] and job.suites["BinFill"] == "Counting"
+    assert job.policy is None and job.planner.name == "ledger"
+    with pytest.raises(C.ConfigError, match="field 'policy'.*unknown policy 'scripte'"):
+        J.prepare(dataclasses.replace(cfg, policy="scripte", resume=True), load_policy=False)

@@ -34,6 +34,42 @@ def _key(r):
             tuple(d.get("subgoal") for d in r["decisions"]))
 
 
+_ENV = []
+
+
+def _env():
+    if not _ENV:
+        import envs
+        _ENV.append(envs.make(TASK, backend="cpu"))
+    return _ENV[0]
+
+
+def _named_cube(rec):
+    """Slot of the cube the instruction names (VideoUnmask's first pick)."""
+    import numpy as np
+    task = _env().task
+    ep = task.episode(rec["split"], rec["seed"], rec["index"])
+    return int(task.slots("cube")[int(np.asarray(ep.p["target_cube"])[0])])
+
+
+def _picked_cube(rec):
+    """Slot of the cube nearest (in the front image) to where the first pick was grounded (its filled
+    subgoal; the episode succeeds on the lift, before that step's boundary is confirmed); the cubes
+    stay where they are in VideoUnmask, 11 cm apart, and their containers come straight down."""
+    import re
+
+    import numpy as np
+    env = _env()
+    ep = env.task.episode(rec["split"], rec["seed"], rec["index"])
+    s = env.reset(ep, demo=False)
+    picks = [d for d in rec["decisions"] if d.get("subgoal", "").startswith("pick up the container at <")]
+    y, x = map(int, re.search(r"<(\d+), (\d+)>", picks[0]["subgoal"]).groups())
+    cubes = [int(c) for c in env.task.slots("cube") if bool(ep.obj_active[int(c)])]
+    d = [np.linalg.norm(np.asarray(env.pixel_of(s, c)) - [y, x]) for c in cubes]
+    assert min(d) < 15, d
+    return cubes[int(np.argmin(d))]
+
+
 @pytest.fixture(scope="module")
 def first_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "run"
@@ -65,6 +101,11 @@ def test_outputs_are_consistent(first_run):
         assert len(d0["prompt_sha"]) == 16 and d0["status"] == "ok"
         # The ledger planner grounds a container pick at a live <y, x>.
         assert d0["subgoal"].startswith("pick up the container at <")
+    # Every episode succeeds: the task fails any lift of another container, so the one lifted is
+    # the right one; and the pick was grounded at the named cube's place (nearest of the three).
+    assert [r["status"] for r in recs] == ["success"] * 3, [(r["status"], r["reason"]) for r in recs]
+    for r in recs:
+        assert _picked_cube(r) == _named_cube(r)
     for f in ("table.md", "variance.md", "summary.png"):
         assert os.path.getsize(out / f) > 0
     assert "Video Umsk" in open(out / "table.md").read()
@@ -121,9 +162,9 @@ def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
     assert t_now["plan_wait_slot_steps"] == 0 < t_late["plan_wait_slot_steps"]
     assert t_now["control_steps"] < t_late["control_steps"]
     # Chunks of a fixed K steps (no early exit): the same episodes again, more control steps.
-    from ledger_jax import harness as H
+    from policies.scripted import ScriptedPolicy
     monkeypatch.setattr(LedgerPlanner, "answers_at_once", True)
-    monkeypatch.setattr(H.TaskRunner, "early_exit", False)      # (part of the runner cache's key)
+    monkeypatch.setattr(ScriptedPolicy, "early_exit", False)    # (part of the policy's key: a new runner)
     fixed = sweep.run(_cfg(tmp_path / "fixed", **cfg), progress=False)
     assert {(r["seed"], r["index"]): _key(r) for r in R.read_episodes(str(tmp_path / "fixed" / "episodes.jsonl"))} == eps[0]
     t_fixed = fixed["metadata"]["timing"]["ButtonUnmask"]

@@ -1,7 +1,7 @@
 """Task framework: episodes, task state, observations, sub-checks, live-event helpers.
 
 A task is a static Python object (scene, capacities, templates) plus pure single-episode
-functions over pytrees; batching is ``jax.vmap`` at the edge (``envs.rollout``, the harness).
+functions over pytrees; batching is ``jax.vmap`` at the edge (``policies.rollout``, the harness).
 
 Episode identity
     An episode is fixed by (task, split, seed, index). Its key is
@@ -40,7 +40,7 @@ SUITES = ("Counting", "Permanence", "Reference", "Imitation")
 DIFFICULTIES = ("easy", "medium", "hard")
 SPLITS = {"train": 100, "val": 50, "test": 50}
 SPLIT_ID = {"train": 0, "val": 1, "test": 2}
-EPISODE_LIMIT = 1300                 # non-demonstration control steps (TASKS.md)
+EPISODE_LIMIT = 1300                 # non-demonstration control steps (docs/ROBOMME_TASKS.md)
 DT = 0.05                            # s per control step (20 Hz)
 
 RUNNING, SUCCESS, FAIL, TIMEOUT, ERROR = 0, 1, 2, 3, 4
@@ -48,7 +48,7 @@ STATUS_NAMES = ("running", "success", "fail", "timeout", "error")
 BASE_REASONS = ("none", "success", "timeout", "diverged")
 R_NONE, R_SUCCESS, R_TIMEOUT, R_DIVERGED = range(4)
 
-# TASKS.md thresholds.
+# docs/ROBOMME_TASKS.md thresholds.
 PICK_Z = 0.05                        # pick: object z > 0.05 m and grasped
 PLACE_XY = 0.05                      # place onto: within 5 cm horizontally, released
 LIFT_Z = 0.15                        # container lifted: z > 0.15 m
@@ -390,6 +390,13 @@ class Task:
 
     def oracle(self, ep: Episode, ts: TaskState, obs: Obs):
         raise NotImplementedError(f"{type(self).__name__}.oracle")
+
+    def expert(self, ep: Episode, ts: TaskState, obs: Obs):
+        """The subgoal the executor's privileged expert (an empty subgoal handed over) runs now; it
+        is asked again each time a step completes, at the executor's pace, not at step boundaries.
+        Default: the oracle. A task whose oracle defers (returns the empty subgoal) to have its
+        timing kept by the task overrides this."""
+        return self.oracle(ep, ts, obs)
 
     def demo_plan(self, ep: Episode):
         from envs.tasks import subgoal

@@ -8,7 +8,8 @@ batch, a ``timeout_s`` cap, retries with exponential backoff on 429 / 5xx / time
 errors (the SDKs' own retries are off so every request is counted), and an on-disk cache keyed by
 provider + model + the full conversation + image hash, so a sweep replays at zero cost.
 
-Keys come from the environment (``OPENAI_API_KEY`` / ``ANTHROPIC_API_KEY``, or ``api_key_env``);
+The SDKs are the ``llm`` extra (``pip install 'ledger_jax[llm]'``); ``check()`` names it when the
+planner's SDK is not installed. Keys come from the environment (``OPENAI_API_KEY`` / ``ANTHROPIC_API_KEY``, or ``api_key_env``);
 ``check()`` raises before a sweep starts when it is missing. Local servers without auth accept any
 key, e.g. ``OPENAI_API_KEY=EMPTY``.
 """
@@ -19,6 +20,7 @@ import base64
 import dataclasses
 import difflib
 import hashlib
+import importlib
 import json
 import os
 import tempfile
@@ -27,7 +29,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ledger_jax.planner.backends import Planner, _finish
+from ledger_jax.planner.base import Planner, accounted
 from ledger_jax.planner.prompt import reprompt_message, system_message
 from ledger_jax.planner.types import STATUS_ERROR, STATUS_INVALID, STATUS_OK, Decision, PlanResult
 from ledger_jax.planner.validate import PlanError, validate
@@ -110,7 +112,9 @@ class DiskCache:
 
 
 class LLMPlanner(Planner):
+    takes_options = True
     provider = "llm"
+    sdk = ""            # the official SDK's module (the ``llm`` extra)
     key_env = "API_KEY"
     default_model = ""
     model_env = ""
@@ -136,6 +140,11 @@ class LLMPlanner(Planner):
         self._sem: Optional[asyncio.Semaphore] = None
         self._sem_loop = None
 
+    @property
+    def wants_image(self) -> bool:
+        """Multimodal: the annotated front frame goes with every decision (``images`` option)."""
+        return self.cfg.images
+
     def _semaphore(self) -> asyncio.Semaphore:
         """One limit per planner and event loop, shared by overlapping ``decide_batch`` calls."""
         loop = asyncio.get_running_loop()
@@ -149,6 +158,11 @@ class LLMPlanner(Planner):
 
     def check(self) -> None:
         self.cfg.check()
+        try:
+            importlib.import_module(self.sdk)
+        except ImportError as e:
+            raise PlannerConfigError(f"planner {self.name!r} needs the {self.sdk!r} SDK, which is not installed: "
+                                     "pip install 'ledger_jax[llm]'") from e
         if not self.api_key():
             env = self.cfg.api_key_env or self.key_env
             raise PlannerConfigError(f"planner {self.name!r} needs an API key: set the environment variable {env} "
@@ -184,7 +198,7 @@ class LLMPlanner(Planner):
             except PlannerCallError as e:
                 r.status = STATUS_ERROR
                 r.errors.append(f"{self.name}: {e}")
-                return _finish(d, r)
+                return accounted(d, r)
             r.replies.append(text)
             try:
                 r.steps = validate(text, d.tracked_ids, d.gripper)
@@ -193,8 +207,8 @@ class LLMPlanner(Planner):
                 messages += [{"role": "assistant", "content": text}, {"role": "user", "content": reprompt_message(str(e))}]
                 continue
             r.status = STATUS_OK
-            return _finish(d, r)
-        return _finish(d, r)
+            return accounted(d, r)
+        return accounted(d, r)
 
     def cache_key(self, system: str, messages: List[dict], png: Optional[bytes]) -> str:
         blob = json.dumps({"provider": self.provider, "model": self.model, "system": system, "messages": messages,
@@ -254,8 +268,9 @@ def _status_retryable(sdk, e: BaseException) -> bool:
 
 class OpenAIPlanner(LLMPlanner):
     """``openai``: any OpenAI-compatible chat-completions server; set ``base_url`` for vLLM/SGLang/Ollama."""
-    name = "openai"
+    name = label = "openai"
     provider = "openai"
+    sdk = "openai"
     key_env = "OPENAI_API_KEY"
     model_env = "LEDGER_OPENAI_MODEL"
     default_model = "gpt-4o"
@@ -288,8 +303,9 @@ class OpenAIPlanner(LLMPlanner):
 
 class AnthropicPlanner(LLMPlanner):
     """``anthropic``: the Messages API (``base_url`` for a proxy or a compatible server)."""
-    name = "anthropic"
+    name = label = "anthropic"
     provider = "anthropic"
+    sdk = "anthropic"
     key_env = "ANTHROPIC_API_KEY"
     model_env = "LEDGER_ANTHROPIC_MODEL"
     default_model = "claude-sonnet-4-5"

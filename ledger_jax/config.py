@@ -19,6 +19,8 @@ except ModuleNotFoundError:  # pragma: no cover
 
 CONFIG_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "configs")
 AUTO = "auto"       # field 'backend': MJX on an accelerator, else C MuJoCo (``resolved``)
+PRIVILEGE_NAMES = {"perception": "PERCEPTIONS", "on_defer": "ON_DEFER", "captioner": "CAPTIONERS",
+                   "perception_shadows": "SHADOWS"}      # name fields whose registry is ledger_jax.privilege
 
 
 def valid_names(field: str) -> Tuple[str, ...]:
@@ -42,6 +44,9 @@ def valid_names(field: str) -> Tuple[str, ...]:
     if field == "planner":
         from ledger_jax.planner import PLANNERS
         return tuple(PLANNERS)
+    if field in PRIVILEGE_NAMES:
+        from ledger_jax import privilege as PV
+        return tuple(getattr(PV, PRIVILEGE_NAMES[field]))
     raise KeyError(f"field {field!r} is not a name field")
 
 
@@ -84,6 +89,16 @@ class SweepConfig:
     planner_cache: Optional[str] = None
     episode_offset: int = 0
     name: str = "smoke"
+    # Privilege (ledger_jax.privilege, docs/PERCEPTION.md): what is ground truth below the planner.
+    perception: str = "auto"         # oracle (simulator tracks) | pixels (the pixel tracker) | auto: oracle for planner oracle
+    on_defer: str = "hold"           # an empty subgoal: hold (the policy's own memory) | oracle (the privileged expert)
+    transcript_error_rate: float = 0.0   # the event-log captioner's error rate per error kind
+    captioner: str = "event_log"     # event_log | vlm (a video VLM given the demonstration's frames)
+    vlm_model: Optional[str] = None
+    vlm_base_url: Optional[str] = None
+    perception_res: int = 0          # the pixel tracker's frame size (0: 256 on a GPU, 128 on a CPU)
+    perception_every: int = 0        # it sees every k-th control step (0: 1 on a GPU, 4 on a CPU)
+    perception_shadows: str = "auto"  # its frames' shadow rays: on | off | auto (on a GPU only)
 
     def to_dict(self) -> Dict[str, Any]:
         d = dataclasses.asdict(self)
@@ -145,8 +160,20 @@ def from_mapping(data: Mapping[str, Any], base: Optional[SweepConfig] = None, so
                               f"(valid: {', '.join(sorted(FIELDS))})")
         updates[k] = _coerce(k, value)
     cfg = dataclasses.replace(base, **updates)
-    validate(cfg)
+    try:
+        validate(cfg)
+    except ConfigError as e:
+        if source != "command line":
+            raise
+        raise ConfigError(_with_flags(str(e))) from None
     return cfg
+
+
+def _with_flags(message: str) -> str:
+    """A message naming fields, with each field's command-line flag beside it."""
+    import re
+    return re.sub(r"field '(\w+)'", lambda m: f"field '{m[1]}' (--{m[1].replace('_', '-')})"
+                  if m[1] in FIELDS else m[0], message)
 
 
 def named_config_path(name: str) -> str:
@@ -214,13 +241,45 @@ def validate(cfg: SweepConfig) -> None:
         raise ConfigError("field 'seeds': needs at least one seed")
     if not cfg.tasks:
         raise ConfigError("field 'tasks': needs at least one task, suite name or 'all'")
+    privilege(cfg, accelerator=False)
+
+
+def privilege(cfg: SweepConfig, accelerator: Optional[bool] = None):
+    """The run's privilege settings (``ledger_jax.privilege.Privilege``: ``auto`` values decided for
+    an accelerator when ``accelerator``, else for a CPU; None: for the physics backend, an
+    accelerator unless it is ``cpu`` (``auto``: JAX's default backend)); a setting that cannot be
+    honoured is a ``ConfigError`` naming the fields."""
+    from ledger_jax import privilege as PV
+    if accelerator is None:
+        if cfg.backend == AUTO:
+            import jax
+            accelerator = jax.default_backend() != "cpu"
+        else:
+            accelerator = cfg.backend != "cpu"
+    try:
+        return PV.resolve(cfg.planner, cfg.policy, accelerator, perception=cfg.perception, on_defer=cfg.on_defer,
+                          transcript_error_rate=cfg.transcript_error_rate, captioner=cfg.captioner,
+                          vlm_model=cfg.vlm_model, perception_res=cfg.perception_res,
+                          perception_every=cfg.perception_every, perception_shadows=cfg.perception_shadows,
+                          vlm_base_url=cfg.vlm_base_url)
+    except PV.PrivilegeError as e:
+        raise ConfigError(str(e)) from None
 
 
 def resolved(cfg: SweepConfig, in_child: bool = False) -> SweepConfig:
     """``cfg`` with field 'backend' ``auto`` replaced by the backend it means on this machine (mjx on
-    an accelerator, else cpu), so everything after reads one concrete name. Asking starts JAX's
-    backend; ``in_child``: ask a short-lived child process instead (a process that must not hold the
-    device, the ``--workers`` parent)."""
+    an accelerator, else cpu), and the privilege fields' ``auto`` / 0 values by what they mean there
+    (``privilege``), so everything after (and results.json's config) reads concrete values. Asking
+    starts JAX's backend; ``in_child``: ask a short-lived child process instead (a process that must
+    not hold the device, the ``--workers`` parent)."""
+    cfg = _resolved_backend(cfg, in_child)
+    pv = privilege(cfg)
+    return dataclasses.replace(cfg, perception=pv.perception, perception_res=pv.perception_res,
+                               perception_every=pv.perception_every,
+                               perception_shadows="on" if pv.perception_shadows else "off")
+
+
+def _resolved_backend(cfg: SweepConfig, in_child: bool) -> SweepConfig:
     if cfg.backend != AUTO:
         return cfg
     if in_child:

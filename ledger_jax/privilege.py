@@ -31,6 +31,8 @@ class Privilege:
     perception_res: int          # the pixel tracker's frame size
     perception_every: int        # it sees every k-th control step
     perception_shadows: bool     # its frames have shadows
+    vlm_model: Optional[str] = None      # captioner vlm: the model and the server
+    vlm_base_url: Optional[str] = None
 
 
 def _choice(field: str, value: str, valid: Sequence[str]) -> None:
@@ -47,7 +49,8 @@ def perception_of(planner: str, perception: str = "auto") -> str:
 
 def resolve(planner: str, policy: str, accelerator: bool, perception: str = "auto", on_defer: str = "hold",
             transcript_error_rate: float = 0.0, captioner: str = "event_log", vlm_model: Optional[str] = None,
-            perception_res: int = 0, perception_every: int = 0, perception_shadows: str = "auto") -> Privilege:
+            perception_res: int = 0, perception_every: int = 0, perception_shadows: str = "auto",
+            vlm_base_url: Optional[str] = None) -> Privilege:
     """The run's privilege settings, ``auto`` and 0 values decided (``accelerator``: the physics runs
     on a GPU backend), or a :class:`PrivilegeError` naming the field(s) that cannot be honoured."""
     _choice("perception", perception, PERCEPTIONS)
@@ -74,4 +77,5 @@ def resolve(planner: str, policy: str, accelerator: bool, perception: str = "aut
     res = perception_res or (GPU_RES if accelerator else CPU_RES)
     every = perception_every or (GPU_EVERY if accelerator else CPU_EVERY)
     shadows = accelerator if perception_shadows == "auto" else perception_shadows == "on"
-    return Privilege(perception, on_defer, float(transcript_error_rate), captioner, int(res), int(every), shadows)
+    return Privilege(perception, on_defer, float(transcript_error_rate), captioner, int(res), int(every), shadows,
+                     vlm_model, vlm_base_url)

@@ -57,6 +57,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--planner-model", dest="planner_model", help="LLM model name (openai/anthropic)")
     p.add_argument("--planner-base-url", dest="planner_base_url", help="LLM server base URL")
     p.add_argument("--planner-cache", dest="planner_cache", help="on-disk LLM reply cache directory")
+    g = p.add_argument_group("privilege (what is ground truth below the planner; docs/PERCEPTION.md)")
+    g.add_argument("--perception", help="the ledger's tracks: " + one_of("perception")
+                   + " (auto: oracle for --planner oracle, else pixels)")
+    g.add_argument("--on-defer", dest="on_defer", help="an empty subgoal: " + one_of("on_defer")
+                   + " (hold: the policy's own memory; oracle: the scripted executor runs the task's expert, assisted)")
+    g.add_argument("--transcript-error-rate", dest="transcript_error_rate", type=float,
+                   help="the event-log captioner's error rate per kind (swapped order, wrong letter, missed press)")
+    g.add_argument("--captioner", help="demonstration transcripts: " + one_of("captioner"))
+    g.add_argument("--vlm-model", dest="vlm_model", help="--captioner vlm: the model (an OpenAI-compatible server)")
+    g.add_argument("--vlm-base-url", dest="vlm_base_url", help="--captioner vlm: the server's base URL")
+    g.add_argument("--perception-res", dest="perception_res", type=int,
+                   help="pixel tracker frame size, a multiple of 16 from 64 to 256 (0: 256 on a GPU, 128 on a CPU)")
+    g.add_argument("--perception-every", dest="perception_every", type=int,
+                   help="the pixel tracker sees every k-th control step (0: 1 on a GPU, 4 on a CPU)")
+    g.add_argument("--perception-shadows", dest="perception_shadows",
+                   help="shadow rays in the pixel tracker's frames: " + one_of("perception_shadows"))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int, help="worker processes on this machine, one task each, at most N at "
                                                "once on the same device (ledger_jax.workers); 1 = one process")

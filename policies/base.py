@@ -17,8 +17,14 @@ host (between device chunks)
                                                device state of every slot (a learned policy
                                                renders the slots and queries its action chunk here)
 
-and one read-out for the episode record: ``privileged_steps(state) -> int32`` (steps the
-task's privileged expert issued for this episode).
+and two read-outs for the records: ``privileged_steps(state) -> int32`` (steps the task's
+privileged expert issued for this episode: such an episode is assisted) and ``target_slot(state)
+-> int32`` (the object slot the current step's first ``<y, x>`` landed on, -1 when the policy does
+not resolve pixels to objects: a decision's identity error is checked on it).
+
+``with_on_defer(on_defer) -> Policy`` (host): the policy with the run's deferral (``hold``: an empty
+subgoal leaves the policy to its own memory; ``oracle``: the task's privileged expert runs it,
+which only a policy that has one, the scripted executor, can do).
 
 Static attributes the harness reads: ``name``; ``chunk`` (control steps per device chunk the
 policy needs, None: the sweep's ``chunk``); ``early_exit`` (a chunk may end as soon as some of
@@ -85,6 +91,16 @@ class Policy:
     def privileged_steps(self, state):
         import jax.numpy as jnp
         return jnp.int32(0)
+
+    def target_slot(self, state):
+        import jax.numpy as jnp
+        return jnp.int32(-1)
+
+    def with_on_defer(self, on_defer: str) -> "Policy":
+        if on_defer != "hold":
+            raise ValueError(f"on_defer: policy {self.name!r} has no privileged expert to run on an empty subgoal "
+                             f"(got {on_defer!r}); use 'hold'")
+        return self
 
     def before_chunk(self, pol, start: ChunkStart):
         """# host: the batched policy state the next chunk runs with (unchanged by default)."""

@@ -414,3 +414,9 @@ class ScriptedPolicy(Policy):
 
     def privileged_steps(self, state: ExecState):
         return state.n_privileged
+
+    def target_slot(self, state: ExecState):
+        return state.slot[0]
+
+    def with_on_defer(self, on_defer: str) -> "ScriptedPolicy":
+        return self if on_defer == self.on_defer else dataclasses.replace(self, on_defer=on_defer)

@@ -114,12 +114,13 @@ def rollout_frames(task_name: str, index: int, steps: int, frames: Sequence[tupl
     import jax.numpy as jnp
 
     import envs
-    from envs.render import Renderer
+    from envs.render import RenderConfig, Renderer
     from policies.scripted import Executor
     env = envs.make(task_name, backend="cpu")
     task, ex = env.task, Executor(env)
     rends = {_name(s, sh): (env.renderer if (s, sh) == (env.renderer.width, True) else
-                            Renderer(env.scene, s, s, tile=16, shadows=sh)) for s, sh in frames}
+                            Renderer(env.scene, RenderConfig(width=s, height=s, tile=16, shadows=sh)))
+             for s, sh in frames}
     ep = env.episode("test", seed, index)
 
     def shoot(s):

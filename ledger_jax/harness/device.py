@@ -6,13 +6,19 @@ jits each as one program (``ledger_jax.harness.scheduler``):
 
   ``fresh(loop, ep, cand, key) -> Slot``   a new episode: reset, the policy's state, first-frame
                                             enumeration of the tracked objects, boundary detector
-  ``step(loop, sl) -> (Slot, record)``      one 20 Hz control step: the demonstration robot
+  ``step(loop, sl, i) -> (Slot, record)``   one 20 Hz control step (``i``: the chunk's step index,
+                                            not batched): the demonstration robot
                                             (Video* tasks; ``envs.tasks.demo.demo_next``) or the policy acts -> physics substeps +
                                             live events + checks -> perception (tracks, ledger) ->
                                             step-boundary detection. A slot that waits for a decision,
                                             or is finished, is frozen (its state is not advanced), so
                                             what the planner takes in wall time never changes an
-                                            episode's outcome.
+                                            episode's outcome. A perception that sees every k-th
+                                            step observes on chunk steps ``i % k == 0``; a slot steps
+                                            only on the chunk steps in phase with its own tick
+                                            (``(i - trk.t) % k == 0``, else frozen), so every
+                                            episode is observed at ticks 0, k, 2k, ... whatever
+                                            chunk it runs in and whatever its neighbours do.
   ``chunk(loop, slots, stop_after)``        ``step`` for all slots, up to K control steps (``while_loop``)
   ``begin(loop, slots, mask, subgoals, events)``  hand the masked slots their step's subgoal and the
                                             event that ends it; ``stop``, ``select``: slot masks.
@@ -63,10 +69,11 @@ class Loop:
     """The static parts of one task's closed loop (the device functions' first argument)."""
     env: Any                 # envs.tasks.env.Env
     policy: Any              # a bound policy (policies.base)
-    perception: Any          # ledger_jax.harness.perception.SimPerception
+    perception: Any          # ledger_jax.harness.perception: SimPerception or PixelPerception
     demo_ex: Any             # the scripted Executor that plays demonstrations
     K: int                   # control steps per chunk
     record_video: bool
+    demo_frames: bool = False  # the demonstration's world poses are recorded (a video captioner's frames)
     bcfg: BD.BoundaryConfig = BD.BoundaryConfig()
 
     @property
@@ -102,8 +109,9 @@ def fresh(loop: Loop, ep, cand, key) -> Slot:
                 active=jnp.bool_(True), waiting=~s.task.in_demo, boundary_t=z, demo_i=z, since_done=z, n_fallback=z)
 
 
-def step(loop: Loop, sl: Slot):
+def step(loop: Loop, sl: Slot, i=0):
     env, task, policy = loop.env, loop.task, loop.policy
+    every = int(loop.perception.every)
     s, ep = sl.s, sl.ep
     in_demo = s.task.in_demo
     pol, demo, demo_i = sl.pol, sl.demo, sl.demo_i
@@ -125,7 +133,7 @@ def step(loop: Loop, sl: Slot):
         s2 = _where(over, env.end_demo(ep, s2), s2)
     else:
         over = jnp.bool_(False)
-    trk = loop.perception.step(sl.trk, sl.seen, ep, s2)
+    trk = loop.perception.step(sl.trk, sl.seen, ep, s2, (i % every) == 0)
     bnd, _ = BD.boundary_step(loop.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
     rollout = ~in_demo
     since = jnp.where(rollout & done & ~bnd.done, sl.since_done + 1, 0)
@@ -137,16 +145,27 @@ def step(loop: Loop, sl: Slot):
                      boundary_t=jnp.where(boundary, trk.t, sl.boundary_t),
                      n_fallback=sl.n_fallback + (by_fallback & ~by_event))
     frozen = ~sl.active | sl.waiting | (s.task.status != TB.RUNNING)
+    if every > 1:
+        frozen = frozen | ((i - sl.trk.t) % every != 0)
     out = _where(frozen, sl, new)
     return out, record(loop, sl, out, frozen)
 
 
 def record(loop: Loop, sl: Slot, out: Slot, frozen) -> Dict[str, Any]:
     """The chunk's per-step record of one slot: the observation before the step (kept for
-    demonstration transcripts) and, with videos, the frame state after it."""
+    demonstration transcripts) and, with videos, the frame state after it. A perception whose
+    tracks are not object slots adds the tracks and the objects' image positions (the transcript
+    names objects by the track drawn nearest); ``demo_frames`` adds the world poses."""
     o = sl.s.obs
     rec = dict(in_demo=sl.s.task.in_demo & ~frozen, q=o.q, grip=o.grip, tcp_pos=o.tcp_pos, obj_pos=o.obj_pos,
                obj_quat=o.obj_quat, grasped=o.grasped, button_depth=o.button_depth)
+    if not loop.perception.by_slot:
+        centre = o.obj_pos + jnp.array([0.0, 0.0, 1.0]) * jnp.asarray(loop.env.vis_z)[:, None]
+        rec["obj_xy"] = loop.env.renderer.project(centre, "front", sl.s.phys.xpos, sl.s.phys.xquat)
+    if loop.demo_frames or not loop.perception.by_slot:
+        rec.update(trk_xy=sl.trk.position, trk_ok=sl.trk.visible)
+    if loop.demo_frames:
+        rec.update(xpos=sl.s.phys.xpos, xquat=sl.s.phys.xquat, rgba=sl.s.rgba)
     if loop.record_video:
         rec["video"] = dict(stepped=~frozen, xpos=out.s.phys.xpos, xquat=out.s.phys.xquat, rgba=out.s.rgba,
                             pos=out.trk.position, vis=out.trk.visible, cov=out.trk.covered_since)
@@ -165,7 +184,8 @@ def chunk(loop: Loop, slots: Slot, stop_after):
     running, so the host serves them at once instead of leaving them frozen for the rest of
     the chunk. Record rows past the steps taken are zeros (``in_demo`` / ``stepped`` False).
     Waiting slots are frozen either way, so where a chunk ends never changes an episode."""
-    one = jax.vmap(lambda sl: step(loop, sl))
+    def one(sl, i):
+        return jax.vmap(lambda x: step(loop, x, i))(sl)
     # The record's shapes without tracing the step twice (a frozen record of the input slots).
     rec_shape = jax.eval_shape(jax.vmap(lambda sl: record(loop, sl, sl, jnp.bool_(True))), slots)
     rec0 = jax.tree.map(lambda x: jnp.zeros((loop.K,) + x.shape, x.dtype), rec_shape)
@@ -173,7 +193,7 @@ def chunk(loop: Loop, slots: Slot, stop_after):
 
     def body(c):
         i, sl, rec, _ = c
-        sl, r = one(sl)
+        sl, r = one(sl, i)
         rec = jax.tree.map(lambda buf, x: jax.lax.dynamic_update_index_in_dim(buf, x, i, 0), rec, r)
         now = running(sl)
         # Over every device's block (shard_map): all devices stop at the same step.
@@ -209,16 +229,19 @@ def privileged_steps(loop: Loop, slots: Slot):
     return jax.vmap(loop.policy.privileged_steps)(slots.pol)
 
 
-def jit_options() -> Dict[str, Any]:
+def jit_options(renders: bool = False) -> Dict[str, Any]:
     """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
     task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
-    compile time, same run time)."""
+    compile time, same run time). ``renders``: the program renders frames (pixel perception);
+    level 1, since the renderer runs 10x slower at level 0 and level 1 compiles as fast
+    (docs/PERCEPTION.md)."""
     if jax.default_backend() == "cpu":
-        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
+        return {"compiler_options": {"xla_backend_optimization_level": 1 if renders else 0,
+                                     "xla_llvm_disable_expensive_passes": True}}
     return {}
 
 
-def jit(fn, **kw):
+def jit(fn, renders: bool = False, **kw):
     """``jax.jit`` with ``jit_options``."""
-    return jax.jit(fn, **kw, **jit_options())
+    return jax.jit(fn, **kw, **jit_options(renders))
 

@@ -40,21 +40,24 @@ class RunningEpisode:
     started: float = 0.0
     video: Optional[List[tuple]] = None        # per stepped control step: poses, colours, tracks (--videos)
     desc_by_slot: Dict[int, str] = dataclasses.field(default_factory=dict)
+    transcript_info: Optional[Dict[str, Any]] = None   # the record's "transcript": captioner, error rate, errors
 
     def letter_of_slot(self) -> Dict[int, str]:
         return dict(zip(self.track_slots, self.letters))
 
-    def refresh_tracks(self, track_obj, letters) -> None:
-        """Objects discovered after the first frame extend the letters (A, B, ... in track order)."""
-        ts = [int(o) for o in track_obj if o >= 0]
+    def refresh_tracks(self, trk_i, perception) -> None:
+        """Objects discovered after the first frame extend the letters (A, B, ... in track order)
+        and the descriptions (``perception.descriptions``)."""
+        ts = [int(o) for o in np.asarray(trk_i.obj) if o >= 0]
         if ts != self.track_slots:
             self.track_slots = ts
-            self.letters = letters(len(ts))
-            self.descriptions = [self.desc_by_slot[o] for o in ts]
+            self.letters = perception.letters(len(ts))
+            self.descriptions = perception.descriptions(trk_i, self.desc_by_slot)
 
     def gripper(self, held_slots) -> Optional[str]:
-        """What GRIPPER NOW names: the held object's letter; for an untracked held object (a container
-        lifted off a tracked cube), the object of the last completed pick."""
+        """What GRIPPER NOW names from contact physics (oracle perception): the held object's letter;
+        for an untracked held object (a container lifted off a tracked cube), the object of the last
+        completed pick. Pixel perception reads the aperture regime instead (``boundaries.gripper_now``)."""
         if not len(held_slots):
             return None
         letter = self.letter_of_slot()
@@ -66,25 +69,51 @@ class RunningEpisode:
         return None
 
 
-def transcript(task, h: RunningEpisode, ep) -> str:
-    """The demonstration's transcript from its per-step observations (``h.demo_rows``; freed after)."""
+def transcript(task, h: RunningEpisode, ep, privilege, split: str, frames=None) -> str:
+    """The demonstration's transcript from its per-step observations (``h.demo_rows``; freed after).
+    Objects are named by the letter of their track (oracle perception: the track of their slot;
+    pixels: the track drawn nearest to them at the event's tick, ``letters_by_position``); the
+    captioner is the event log at the run's error rate, or the video VLM given ``frames(h, rows)``
+    (the demonstration's front frames, annotated with the tracks' letters)."""
     from envs.tasks.demo import DemoRecord, demo_events
-    from ledger_jax.ledger.transcript import Demonstration, transcribe
+    from ledger_jax.ledger import transcript as TS
     rows = {k: np.concatenate(v, 0) for k, v in h.demo_rows.items()}
+    h.demo_rows = None
+    extra = {k: rows.pop(k) for k in ("obj_xy", "trk_xy", "trk_ok", "xpos", "xquat", "rgba") if k in rows}
     T = len(rows.get("grip", []))
     rec = DemoRecord(valid=np.ones(T, bool), length=np.int32(T), front=np.zeros((0,), np.uint8),
                      wrist=np.zeros((0,), np.uint8), front_seg=np.zeros((0,), np.int32), **rows)
     events = demo_events(task, ep, rec)
-    letter = h.letter_of_slot()
-    ev = []
-    for e in events:
-        if e.get("obj") not in letter:
-            continue
-        onto = e.get("onto")
-        ev.append({**e, "t": int(e["t"]) + 1, "obj": letter[e["obj"]],
-                   "onto": letter.get(onto) if onto is not None else None})
-    h.demo_rows = None
-    return transcribe(Demonstration(objects=dict(zip(h.letters, h.descriptions)), events=ev))
+    if "obj_xy" in extra:
+        from ledger_jax.ledger.tracker import TrackerConfig
+        ev = [{**e, "t": int(e["t"]) + 1} for e in events]
+        ev = TS.letters_by_position(ev, extra["obj_xy"], extra["trk_xy"], extra["trk_ok"], h.letters,
+                                    TrackerConfig().near_px)
+    else:
+        letter = h.letter_of_slot()
+        ev = []
+        for e in events:
+            if e.get("obj") not in letter:
+                continue
+            onto = e.get("onto")
+            ev.append({**e, "t": int(e["t"]) + 1, "obj": letter[e["obj"]],
+                       "onto": letter.get(onto) if onto is not None else None})
+    demo = TS.Demonstration(objects=dict(zip(h.letters, h.descriptions)), events=ev,
+                            frames=frames(h, extra) if privilege.captioner == "vlm" else None)
+    captioner = make_captioner(privilege, TS.episode_seed(task.name, split, h.seed, h.index))
+    text = TS.transcribe(demo, captioner)
+    h.transcript_info = {"captioner": privilege.captioner, "error_rate": privilege.transcript_error_rate,
+                         "errors": len(getattr(captioner, "errors", ()) or ())}
+    return text
+
+
+def make_captioner(privilege, seed: int):
+    """The run's captioner: the event log at ``transcript_error_rate``, or a video VLM through an
+    OpenAI-compatible server (``vlm_model``, ``vlm_base_url``)."""
+    from ledger_jax.ledger import transcript as TS
+    if privilege.captioner == "vlm":
+        return TS.VideoVLMCaptioner(TS.OpenAICompatibleVLM(model=privilege.vlm_model, base_url=privilege.vlm_base_url))
+    return TS.EventLogCaptioner(error_rate=privilege.transcript_error_rate, seed=seed)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,14 +128,29 @@ class EndState:
     difficulty: int
 
 
-def episode_record(task, cfg, h: RunningEpisode, end: EndState) -> Dict[str, Any]:
-    """The episode's line of ``episodes.jsonl``."""
+def assists_of(privilege, planner: str, h: RunningEpisode, end: EndState) -> List[str]:
+    """The privileged parts that ran in one episode (``results.ASSISTS``): ``expert`` (the task's
+    oracle expert ran a deferral), ``perception`` (simulator tracks fed a decision's MEMORY),
+    ``planner`` (ground-truth subgoals)."""
+    out = []
+    if end.privileged_steps > 0:
+        out.append("expert")
+    if privilege.perception == "oracle" and any("prompt_sha" in d for d in h.decisions):
+        out.append("perception")
+    if planner == "oracle":
+        out.append("planner")
+    return out
+
+
+def episode_record(task, cfg, h: RunningEpisode, end: EndState, privilege) -> Dict[str, Any]:
+    """The episode's line of ``episodes.jsonl`` (``privilege``: the run's settings, for what assisted it)."""
     if h.end_reason is not None:
         status_name, reason = "fail", h.end_reason
     else:
         status_name = TB.STATUS_NAMES[end.status]
         reason = task.reasons[end.reason] if end.reason < len(task.reasons) else str(end.reason)
     acc = h.accounting
+    assists = assists_of(privilege, cfg.planner, h, end)
     return {
         "task": task.name, "suite": task.suite, "split": cfg.split, "seed": h.seed,
         "index": h.index, "difficulty": TB.DIFFICULTIES[end.difficulty], "status": status_name,
@@ -120,4 +164,6 @@ def episode_record(task, cfg, h: RunningEpisode, end: EndState) -> Dict[str, Any
         "dropped_steps": h.dropped_steps,
         "completed": [{"subgoal": c.step.subgoal, "obj": c.step.obj, "t": c.t} for c in h.completed],
         "wall_s": round(time.time() - h.started, 3),
+        "assisted": bool(assists), "assists": assists, "perception": privilege.perception,
+        "on_defer": privilege.on_defer, "transcript": h.transcript_info,
     }

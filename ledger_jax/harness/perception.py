@@ -3,26 +3,41 @@
     init(ep, s, cand, key) -> (TrackState, seen)   device: the first frame; tracks enumerated among
                                                    the candidate object slots ``cand`` (the task's
                                                    ``tracked()``); ``seen``: the tracker's own state
-    step(trk, seen, ep, s) -> TrackState            device: one control step's update
+    step(trk, seen, ep, s, observe) -> TrackState   device: one control step's update; ``observe``
+                                                   (unbatched bool): this step has a frame (the
+                                                   tracker sees every ``every``-th step)
     view(trk) -> per-slot rests and events          host: every slot's, in one device call
     memory(trk_i, descriptions, transcript, view_i) host: one episode's MEMORY (the planner's prompt)
+    descriptions(trk_i, by_slot) -> [str]           host: one per used track (``by_slot``: the task's
+                                                   descriptions per object slot, for a tracker whose
+                                                   tracks are object slots)
     letters(n)                                      host: the ids of the first n tracks
 
-``SimPerception`` reads the simulator: the renderer's visibility query per object slot, the
-projected centres, appearance events (``ledger_jax.ledger.tracker.SimTracker``). Objects seen
-for the first time after the first frame (a cube revealed by a button press) get the next free
-tracks, in slot order; their letters follow the first frame's.
+Static attributes: ``name`` (the config's ``perception``: ``oracle`` is privileged), ``every``,
+``renders`` (its device programs render: compiled at XLA level 1 on a CPU), ``by_slot`` (its
+tracks are object slots).
+
+``SimPerception`` (``oracle``) reads the simulator: the renderer's visibility query per object
+slot, the projected centres, appearance events (``ledger_jax.ledger.tracker.SimTracker``).
+Objects seen for the first time after the first frame (a cube revealed by a button press) get
+the next free tracks, in slot order; their letters follow the first frame's.
+
+``PixelPerception`` (``pixels``) sees the rendered front frame and an identity-free instance mask
+only (``ledger_jax.ledger.pixel_tracker``); its tracks are its own, not object slots.
 """
 from __future__ import annotations
 
-from typing import Any, List, Optional, Sequence
+import dataclasses
+from typing import Any, List, Mapping, Optional, Sequence
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from ledger_jax.ledger import pixel_tracker as PT
 from ledger_jax.ledger import tracker as TR
+from ledger_jax.ledger.perception import Perception, frame_key
 
 MAX_TRACKS = 16
 
@@ -36,6 +51,10 @@ class SimSeen:
 
 class SimPerception:
     """Object tracks from the simulator (``SimTracker``), for one task's scene."""
+    name = "oracle"
+    every = 1
+    renders = False
+    by_slot = True
 
     def __init__(self, env, cfg: TR.TrackerConfig = TR.TrackerConfig()):
         from envs import vocab
@@ -68,7 +87,7 @@ class SimPerception:
         trk = self.tracker.step(self.tracker.init(track_obj, key), o0)
         return trk, SimSeen(ref_rgba=ref, cand=jnp.asarray(cand, bool))
 
-    def step(self, trk: TR.TrackState, seen: SimSeen, ep, s) -> TR.TrackState:
+    def step(self, trk: TR.TrackState, seen: SimSeen, ep, s, observe=True) -> TR.TrackState:
         o = self._observe(s, ep, seen.ref_rgba)
         return discover(self.tracker.step(trk, o), seen.cand, o.frac, self.cfg.found_above)
 
@@ -82,8 +101,78 @@ class SimPerception:
         return self.tracker.memory(trk_i, descriptions, transcript, view=view_i)
 
     @staticmethod
+    def descriptions(trk_i, by_slot: Mapping[int, str]) -> List[str]:
+        """# host: the task's description of each tracked object slot."""
+        return [by_slot[int(o)] for o in np.asarray(trk_i.obj) if o >= 0]
+
+    @staticmethod
     def letters(n: int) -> List[str]:
         return TR.SimTracker.letters(n)
+
+
+PIXEL_MAX_TRACKS = 26       # one letter each; VideoUnmask shows 15 containers and 3 cubes
+
+
+class PixelPerception:
+    """Tracks from the front camera's frames and identity-free instance masks (``PixelTracker``),
+    for one task's scene: frames of ``res`` x ``res`` pixels, every ``every``-th control step,
+    with or without shadow rays. The relabelling key of frame t comes from the episode's key."""
+    name = "pixels"
+    renders = True
+    by_slot = False
+
+    def __init__(self, env, res: int = 256, every: int = 1, shadows: bool = True,
+                 cfg: Optional[PT.PixelTrackerConfig] = None):
+        self.env, self.scene = env, env.scene
+        self.camera = Perception.from_scene(self.scene, res, renderer=env.renderer, shadows=shadows)
+        self.cfg = dataclasses.replace(cfg or PT.PixelTrackerConfig(), every=int(every))
+        self.every = int(every)
+        self.tracker = PT.PixelTracker.from_perception(self.camera, self.cfg,
+                                                       n_tracks=min(PIXEL_MAX_TRACKS, self.scene.nobj))
+
+    @property
+    def n_tracks(self) -> int:
+        return self.tracker.n_tracks
+
+    def _frame(self, s, key, t):
+        return self.camera.frame(s.phys.xpos, s.phys.xquat, s.rgba, frame_key(key, t))
+
+    # ------------------------------------------------------------------ device (single episode)
+    def init(self, ep, s, cand, key):
+        """Tracks seeded from the first frame; ``cand`` (the task's object slots) is not used."""
+        return self.tracker.init(self._frame(s, key, 0), key), None
+
+    def step(self, trk: PT.PixelTrackState, seen, ep, s, observe=True) -> PT.PixelTrackState:
+        """``observe`` must be unbatched under ``vmap`` (then the ``cond`` stays a branch and the
+        frame is rendered only on observed steps)."""
+        return jax.lax.cond(observe, lambda: self.tracker.step(trk, self._frame(s, trk.key, trk.t)),
+                            lambda: self.tracker.skip(trk))
+
+    # ------------------------------------------------------------------ host
+    def view(self, trk):
+        """# host: every slot's rests and events (numpy), in one device call."""
+        return jax.device_get(self.tracker.view_batch(trk))
+
+    def memory(self, trk_i, descriptions: Sequence[str], transcript: Optional[str], view_i: Any):
+        """# host: one episode's MEMORY JSON."""
+        return self.tracker.memory(trk_i, descriptions, transcript, view=view_i)
+
+    def descriptions(self, trk_i, by_slot: Mapping[int, str] = None) -> List[str]:
+        """# host: from each track's mask colour and shape (``by_slot`` is not used)."""
+        return self.tracker.descriptions(trk_i)
+
+    @staticmethod
+    def letters(n: int) -> List[str]:
+        return TR.SimTracker.letters(n)
+
+
+def make_perception(env, privilege) -> Any:
+    """The perception part a run's privilege settings (``ledger_jax.privilege.Privilege``) name
+    (``privilege.PERCEPTIONS``: ``oracle`` -> ``SimPerception``, ``pixels`` -> ``PixelPerception``)."""
+    if privilege.perception == "pixels":
+        return PixelPerception(env, privilege.perception_res, privilege.perception_every,
+                               privilege.perception_shadows)
+    return SimPerception(env)
 
 
 def discover(trk: TR.TrackState, cand, frac, found_above) -> TR.TrackState:

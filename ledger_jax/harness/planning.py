@@ -21,7 +21,8 @@ import numpy as np
 
 from envs.tasks import base as TB
 from envs.tasks import subgoal as sg
-from envs.vocab import EVENTS
+from envs.vocab import EVENTS, TEMPLATES
+from ledger_jax.ledger.boundaries import gripper_now
 
 
 class AsyncPlanner:
@@ -92,9 +93,9 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
     if not waiting:
         return False
     slots = r.slots
-    view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped))
+    view = jax.device_get((slots.trk, slots.s.obs.grasped, slots.boundary_t, slots.bnd.dropped, slots.bnd.regime))
     for i in waiting:
-        host[i].refresh_tracks(np.asarray(view[0].obj[i]), r.perception.letters)
+        host[i].refresh_tracks(jax.tree.map(lambda x: x[i], view[0]), r.perception)
     # A completed step is recorded once per boundary; a release step whose held object slipped
     # out before the release (boundaries: ``dropped``) did not complete and is not recorded.
     for i in waiting:
@@ -111,6 +112,10 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
         h = host[i]
         if h.deferred or (r.mode == "once" and h.decisions):
             h.pending = done_future(None)
+        elif r.planner.never_grounds:          # planner 'none': defer at once, no ledger read, no prompt
+            h.deferred = True
+            h.decisions.append({"tick": int(view[0].t[i]), "status": "ok", "plan": []})
+            h.pending = done_future(None)
         else:
             decide.append(i)
     if not decide:
@@ -124,7 +129,10 @@ def request(r, host, aplanner: AsyncPlanner, st) -> bool:
         h = host[i]
         trk_i = jax.tree.map(lambda x: x[i], view[0])
         memory = r.perception.memory(trk_i, h.descriptions, h.transcript, jax.tree.map(lambda x: x[i], rests_events))
-        gripper = h.gripper(np.nonzero(view[1][i])[0])
+        if r.perception.by_slot:               # oracle perception: contact physics
+            gripper = h.gripper(np.nonzero(view[1][i])[0])
+        else:                                  # the aperture regime and the completed steps
+            gripper = gripper_now(view[4][i], h.completed)
         letter = h.letter_of_slot()
         remaining = h.steps if r.mode == "carry" else None
         if not h.decisions:
@@ -201,6 +209,7 @@ def apply(r, host) -> None:
         events[i] = EVENTS.index(event)
     if stop.any():
         r.stop(stop)
+    oracle = oracle_slots(r, host, subgoals)
     if mask.any():
         batch = sg.empty_np(r.B)              # empty subgoals, then the grounded steps' rows
         leaves = jax.tree.leaves(batch)
@@ -208,3 +217,25 @@ def apply(r, host) -> None:
             for dst, src in zip(leaves, jax.tree.leaves(subgoal)):
                 dst[i] = src
         r.slots = r._jit_begin(r.slots, jnp.asarray(mask), jax.tree.map(jnp.asarray, batch), jnp.asarray(events))
+    if subgoals:
+        target = np.asarray(jax.device_get(r._jit_target(r.slots.pol)))
+        for i in subgoals:
+            if "<" in host[i].step.subgoal:   # a step with a pixel: the object it landed on
+                t = int(target[i])
+                host[i].decisions[-1].update(target_slot=t if t >= 0 else None, oracle_slot=oracle.get(i))
+
+
+def oracle_slots(r, host, subgoals) -> dict:
+    """# host: for each slot about to be handed a grounded step, the object the task's oracle would
+    act on now (its step's first object), when the oracle's step has the same action as the step
+    handed over (else the two are not comparable and it is left out). The slots still wait, so
+    their state is the one the decision was made on."""
+    if not any("<" in host[i].step.subgoal for i in subgoals):
+        return {}
+    sub, objs = jax.device_get(r._jit_oracle(r.slots.ep, r.slots.s))
+    out = {}
+    for i in subgoals:
+        tid = int(np.asarray(sub.tid)[i])
+        if tid >= 0 and TEMPLATES[tid].action == host[i].step.action and int(objs[i][0]) >= 0:
+            out[i] = int(objs[i][0])
+    return out

@@ -32,7 +32,7 @@ from ledger_jax import sharding as SH
 from ledger_jax.harness import device as D
 from ledger_jax.harness import planning as PL
 from ledger_jax.harness.episodes import EndState, RunningEpisode, episode_record, transcript
-from ledger_jax.harness.perception import SimPerception
+from ledger_jax.harness.perception import make_perception
 from ledger_jax.harness.timing import RunTiming
 from ledger_jax.harness.video import Frames
 from policies.base import ChunkStart
@@ -45,6 +45,7 @@ class TaskRunner:
 
     def __init__(self, task, cfg, planner, policy, env=None):
         import envs
+        from ledger_jax.config import privilege
         from policies.scripted import Executor
         self.task = task
         self.env = env if env is not None else envs.make(task.name, backend=cfg.backend)
@@ -54,33 +55,37 @@ class TaskRunner:
         # split in n_dev blocks; the batched units run per device on their block (shard_map).
         self.n_dev = SH.resolve(getattr(cfg, "devices", 1), self.B)
         self.mesh = SH.episode_mesh(self.n_dev)
-        self.loaded, self.policy = policy, policy.bind(self.env, task, cfg.split, self.mesh)
+        self.privilege = privilege(cfg)          # the run's privilege settings, auto values decided
+        self.loaded, self.policy = policy, self._bind(policy, cfg.split)
         self.cfg = cfg = dataclasses.replace(cfg, chunk=self.policy.chunk or cfg.chunk)
         self.K = cfg.chunk
         self.planner = planner
         self.mode = cfg.decision_loop
         self.record_video = cfg.videos > 0
         self.videos_left = cfg.videos
-        self.perception = SimPerception(self.env)
+        self.perception = make_perception(self.env, self.privilege)
         self.frames = Frames(self.env, task.name)
         demo_ex = self.policy.executor if self.policy.executor is not None else Executor(self.env)
         self.loop = D.Loop(env=self.env, policy=self.policy, perception=self.perception, demo_ex=demo_ex, K=self.K,
-                           record_video=self.record_video)
+                           record_video=self.record_video,
+                           demo_frames=task.has_demo and self.privilege.captioner == "vlm")
         self.timing: Optional[RunTiming] = None
         shard = functools.partial(SH.over_episodes, mesh=self.mesh)
         loop = self.loop
         # The big units go through the traced-program cache where it applies (``_program``).
         self._export = self._export_key(env)
+        renders = bool(self.perception.renders)
         self._jit_chunk = self._program("chunk", shard(functools.partial(D.chunk, loop), in_axes=(0, None),
-                                                       out_axes=(0, 1, None)), donate=(0,))
+                                                       out_axes=(0, 1, None)), donate=(0,), renders=renders)
         self._jit_fresh = self._program("fresh", shard(jax.vmap(functools.partial(D.fresh, loop)), in_axes=(0,) * 3,
-                                                       out_axes=0))
+                                                       out_axes=0), renders=renders)
         self._jit_select = D.jit(shard(D.select, in_axes=(0,) * 3, out_axes=0), donate_argnums=2)
         self._jit_begin = self._program("begin", shard(functools.partial(D.begin, loop), in_axes=(0,) * 4,
                                                        out_axes=0), donate=(0,))
         self._jit_stop = D.jit(shard(D.stop, in_axes=(0, 0), out_axes=0), donate_argnums=0)
         self._jit_privileged = D.jit(functools.partial(D.privileged_steps, loop))
         self._jit_oracle = D.jit(jax.vmap(self.env.oracle))
+        self._jit_target = D.jit(jax.vmap(self.policy.target_slot))
         self._jit_episodes = self._program("episodes", jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
 
     def _export_key(self, env):
@@ -97,12 +102,16 @@ class TaskRunner:
                 self.policy.key, self.record_video, f"{type(p).__module__}.{type(p).__qualname__}", repr(p.cfg),
                 repr(self.loop.bcfg), jax.default_backend())
 
-    def _program(self, name, fn, donate=()):
+    def _program(self, name, fn, donate=(), renders=False):
         """``fn`` jitted: through the traced-program cache when this runner may use it."""
         if self._export is None:
-            return D.jit(fn, donate_argnums=donate)
+            return D.jit(fn, renders=renders, donate_argnums=donate)
         from ledger_jax import export_cache as EC
-        return EC.ExportedJit(name, fn, self._export, donate_argnums=donate, **D.jit_options())
+        return EC.ExportedJit(name, fn, self._export, donate_argnums=donate, **D.jit_options(renders))
+
+    def _bind(self, policy, split: str):
+        """The loaded policy with the run's deferral (``on_defer``), bound to this task."""
+        return policy.with_on_defer(self.privilege.on_defer).bind(self.env, self.task, split, self.mesh)
 
     def use(self, planner, policy) -> None:
         """The planner and the loaded policy of the next ``run``: a policy loaded again (same ``key``,
@@ -110,7 +119,7 @@ class TaskRunner:
         programs stay (they depend on the ``key`` only)."""
         self.planner = planner
         if policy != self.loaded:
-            self.loaded, self.policy = policy, policy.bind(self.env, self.task, self.cfg.split, self.mesh)
+            self.loaded, self.policy = policy, self._bind(policy, self.cfg.split)
 
     def stop(self, mask) -> None:
         self.slots = self._jit_stop(self.slots, jnp.asarray(mask))
@@ -234,12 +243,14 @@ class TaskRunner:
         keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 7919), i))(
             jnp.asarray(seeds), jnp.asarray(idx))
         self.slots = self._refill(self.slots, jnp.asarray(mask), eps, jnp.asarray(cands), keys)
-        track_obj = np.asarray(jax.device_get(self.slots.trk.obj))
+        trk = jax.device_get(self.slots.trk)
         for i in take:
             ep_i, desc = infos[i]
-            ts = [int(o) for o in track_obj[i] if o >= 0]
+            trk_i = jax.tree.map(lambda x: x[i], trk)
+            ts = [int(o) for o in np.asarray(trk_i.obj) if o >= 0]
             host[i] = RunningEpisode(seed=int(seeds[i]), index=int(idx[i]), instruction=self.task.instruction(ep_i),
-                                     letters=self.perception.letters(len(ts)), descriptions=[desc[o] for o in ts],
+                                     letters=self.perception.letters(len(ts)),
+                                     descriptions=self.perception.descriptions(trk_i, desc),
                                      track_slots=ts, demo_rows={} if self.task.has_demo else None,
                                      accounting=Accounting(), started=time.time(), desc_by_slot=desc)
         for i in take:
@@ -265,7 +276,8 @@ class TaskRunner:
         for i in range(self.B):
             h = host[i]
             if h is not None and h.demo_rows is not None and h.transcript is None and not st[0][i] and st[1][i]:
-                h.transcript = transcript(self.task, h, self._episode_np(h))
+                h.transcript = transcript(self.task, h, self._episode_np(h), self.privilege, self.cfg.split,
+                                          frames=self.frames.demonstration)
 
     def _episode_np(self, h: RunningEpisode):
         return jax.device_get(jax.tree.map(lambda x: x[0], self._jit_episodes(
@@ -278,7 +290,7 @@ class TaskRunner:
                              self._jit_privileged(slots), slots.n_fallback, slots.ep.difficulty))
         for i in idx:
             h = host[i]
-            on_done(episode_record(self.task, self.cfg, h, EndState(*(int(x[i]) for x in st))))
+            on_done(episode_record(self.task, self.cfg, h, EndState(*(int(x[i]) for x in st)), self.privilege))
             if h.video:
                 self.frames.write(h, self.cfg.out)
             host[i] = None
@@ -290,11 +302,13 @@ class TaskRunner:
 _RUNNERS: Dict[tuple, TaskRunner] = {}
 # The sweep config's fields a runner is built from (with batch, devices, chunk, videos and the
 # policy's key): the runner cache's key and the traced programs'. A field the runner reads goes here.
-RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner")
+RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner", "perception", "on_defer", "perception_res",
+                 "perception_every", "perception_shadows", "captioner")
 
 
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None,
              timings: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
+    from ledger_jax.config import privilege
     """Run the (seed, index) episodes of ``queue`` for one task; returns its timing
     (``RunTiming.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
     ``timings``: also stored there under the task's name, even when the run is interrupted
@@ -310,7 +324,9 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
             _RUNNERS[key] = runner
     runner.use(planner, policy)
     runner.B = B
-    runner.cfg = dataclasses.replace(runner.cfg, out=cfg.out, videos=cfg.videos)
+    # The fields a runner is not keyed on (host only: output, transcript realism, ...) are this run's.
+    runner.cfg = dataclasses.replace(cfg, batch=runner.cfg.batch, devices=runner.cfg.devices, chunk=runner.cfg.chunk)
+    runner.privilege = privilege(runner.cfg)
     runner.videos_left = cfg.videos
     runner.timing = None
     finished = [0]

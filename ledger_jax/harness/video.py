@@ -38,6 +38,18 @@ class Frames:
         n = len(h.letters)
         return annotate(rgb, h.letters, np.asarray(trk_i.position)[:n], valid=np.asarray(trk_i.visible)[:n])
 
+    def demonstration(self, h, rows, max_frames: int = 32) -> np.ndarray:
+        """uint8[F, H, W, 3]: ``max_frames`` evenly spaced front frames of a demonstration (``rows``:
+        its per-step ``xpos``, ``xquat``, ``rgba``, ``trk_xy``, ``trk_ok``), each tracked object's
+        letter drawn at its track (what a video captioner is given)."""
+        from envs.render.video import annotate
+        T, n = len(rows["xpos"]), len(h.letters)
+        out = []
+        for t in np.linspace(0, T - 1, min(max_frames, T)).round().astype(int):
+            rgb = self.front_rgb(rows["xpos"][t], rows["xquat"][t], rows["rgba"][t])
+            out.append(annotate(rgb, h.letters, rows["trk_xy"][t][:n], valid=rows["trk_ok"][t][:n]))
+        return np.stack(out)
+
     def collect(self, host, vrec) -> None:
         """Keep the stepped frames' poses and tracks of the episodes being filmed."""
         rows = [i for i, h in enumerate(host) if h is not None and h.video is not None]

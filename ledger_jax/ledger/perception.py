@@ -57,9 +57,9 @@ class Perception:
         renders at that size (the env's, at 256) with ``shadows``; else one is built with ``tile``
         (16: the same pictures as the renderer's default 8, at half the CPU time per frame at 128 x
         128). ``shadows=False`` draws no shadow rays (a third of the CPU time per frame at 128)."""
-        from envs.render import Renderer
+        from envs.render import RenderConfig, Renderer
         if renderer is None or (renderer.width, renderer.height) != (res, res) or renderer.shadows != shadows:
-            renderer = Renderer(scene, res, res, tile=tile, shadows=shadows)
+            renderer = Renderer(scene, RenderConfig(width=res, height=res, tile=tile, shadows=shadows))
         n = int(np.max(scene.geom_entity)) + 1
         n = max(n, len(scene.entity_names))
         group = np.full(n, -1, np.int32)

@@ -394,6 +394,7 @@ def main_table(results: Mapping[str, Any], method: str) -> str:
     ide = results.get("identity_errors") or {}
     ide_line = (f" Identity errors: {ide['errors']} of {ide['decisions']} grounded decisions targeted another "
                 f"object than the oracle's ({_pct(ide['rate'])}%)." if ide.get("decisions") else "")
+    ide_line += _expert_line(tasks)
     return (f"**{method}**: {settings_line(settings)}\n\n"
             f"Success rate (%) per task, suite means and Avg (mean over the tasks run), counting unassisted "
             f"episodes only; \"(x assisted)\" is the share of episodes that succeeded while a privileged part "
@@ -401,6 +402,22 @@ def main_table(results: Mapping[str, Any], method: str) -> str:
             f"Episodes per task: {', '.join(str(x) for x in sorted(n))}; assisted: "
             f"{results.get('assisted_episodes', 0)} of {results.get('episodes', 0)}.{ide_line}\n\n"
             f"Suites: {groups}\n\n{head1}\n{sep}\n{row}\n")
+
+
+# Why a task's deferral is privileged, where the task's oracle itself defers.
+EXPERT_NOTES = {"StopCube": "its oracle defers to an expert timed by the task (the press at the tick the task "
+                            "sets), a privileged deferral"}
+
+
+def _expert_line(tasks: Mapping[str, Any]) -> str:
+    """' Deferrals run by the oracle expert (assisted): Stop Cube 2 of 2 (why) ...' for the tasks where it ran."""
+    parts = []
+    for t in [t for t in TASK_ORDER if t in tasks] + sorted(t for t in tasks if t not in TASK_ORDER):
+        k = int((tasks[t].get("assists") or {}).get("expert", 0))
+        if k:
+            why = f": {EXPERT_NOTES[t]}" if t in EXPERT_NOTES else ""
+            parts.append(f"{SHORT.get(t, t)} in {k} of {tasks[t]['episodes']} episodes{why}")
+    return (" The oracle expert ran deferrals (counted as assisted) in " + "; ".join(parts) + ".") if parts else ""
 
 
 def variance_table(results: Mapping[str, Any], method: str) -> str:

@@ -5,7 +5,9 @@ episode per task, batch 1): demonstration, tracker, step boundaries, oracle deci
 scripted executor, exactly as ``python -m ledger_jax.sweep --planner oracle`` runs them. Each task's
 runner compiles once (one program per task, the cost of this file). The Oracle row is the ceiling
 of the main table: an easy episode it cannot finish is a defect in the task, its oracle or the
-executor, never an expected miss.
+executor, never an expected miss. The run has the oracle config's privilege (simulator tracks, the
+oracle expert on a deferral: StopCube's oracle defers to an expert timed by the task), so every
+episode is assisted: its success counts as assisted, never in ``success_rate``.
 """
 import json
 
@@ -23,7 +25,8 @@ INDEX = 0        # test split: indices 0-25 are easy
 def oracle_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("oracle")
     cfg = C.SweepConfig(tasks=tuple(envs.TASKS), episodes=1, episode_offset=INDEX, seeds=(7,), batch=1,
-                        backend="cpu", planner="oracle", videos=0, out=str(out))
+                        backend="cpu", planner="oracle", perception="oracle", on_defer="oracle", videos=0,
+                        out=str(out))
     sweep.run(cfg, progress=False)
     recs = {r["task"]: r for r in R.read_episodes(str(out / "episodes.jsonl"))}
     return recs, json.load(open(out / "results.json"))
@@ -43,4 +46,7 @@ def test_oracle_solves_an_easy_episode(oracle_run, task):
     assert r["decisions"] and all(d["status"] == "ok" for d in r["decisions"])
     assert 0 < r["steps"] < 1300
     assert (r["demo_steps"] > 0) == envs.TASKS[task].has_demo
-    assert oracle_run[1]["tasks"][task]["success_rate"] == 1.0
+    assert r["assisted"] and {"planner", "perception"} <= set(r["assists"])
+    assert ("expert" in r["assists"]) == (r["privileged_steps"] > 0)
+    res = oracle_run[1]["tasks"][task]
+    assert (res["success_rate"], res["assisted_rate"]) == (0.0, 1.0)

@@ -134,8 +134,9 @@ def test_video_vlm_adapter():
         cap.caption(Demonstration(OBJS))
 
 
-def test_openai_compatible_vlm_sends_the_frames():
-    from llm_server import Behaviour, FakeLLMServer
+def test_openai_compatible_vlm_sends_the_frames(monkeypatch):
+    from llm_server import API_KEY, Behaviour, FakeLLMServer
+    monkeypatch.setenv("OPENAI_API_KEY", API_KEY)
     srv = FakeLLMServer(Behaviour(reply="the robot arm picks up the red cube (A)")).start()
     try:
         vlm = OpenAICompatibleVLM(model="qwen3-vl", base_url=srv.openai_url)

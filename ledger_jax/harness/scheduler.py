@@ -240,8 +240,7 @@ class TaskRunner:
             for t in tracked:
                 cands[i, t.slot] = True
             infos[i] = (ep_i, {t.slot: t.description for t in tracked})
-        keys = jax.vmap(lambda s, i: jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(s), 7919), i))(
-            jnp.asarray(seeds), jnp.asarray(idx))
+        keys = jax.vmap(episode_key)(jnp.asarray(seeds), jnp.asarray(idx))
         self.slots = self._refill(self.slots, jnp.asarray(mask), eps, jnp.asarray(cands), keys)
         trk = jax.device_get(self.slots.trk)
         for i in take:
@@ -297,6 +296,12 @@ class TaskRunner:
         mask = np.zeros(self.B, bool)
         mask[idx] = True
         self.stop(mask)
+
+
+def episode_key(seed, index):
+    """The perception's key of episode (seed, index) (the pixel tracker's frame relabelling), from
+    those two only: it never depends on the batch or the slot."""
+    return jax.random.fold_in(jax.random.fold_in(jax.random.PRNGKey(seed), 7919), index)
 
 
 _RUNNERS: Dict[tuple, TaskRunner] = {}

@@ -90,7 +90,7 @@ class SweepConfig:
     episode_offset: int = 0
     name: str = "smoke"
     # Privilege (ledger_jax.privilege, docs/PERCEPTION.md): what is ground truth below the planner.
-    perception: str = "auto"         # oracle (simulator tracks) | pixels (the pixel tracker) | auto: oracle for planner oracle
+    perception: str = "auto"         # oracle (simulator tracks) | pixels (pixel tracker) | auto (oracle: planner oracle)
     on_defer: str = "hold"           # an empty subgoal: hold (the policy's own memory) | oracle (the privileged expert)
     transcript_error_rate: float = 0.0   # the event-log captioner's error rate per error kind
     captioner: str = "event_log"     # event_log | vlm (a video VLM given the demonstration's frames)

@@ -176,3 +176,26 @@ def test_letters_by_position_name_what_the_tracks_show():
                    {"t": 3, "kind": "grasp", "obj": "A", "onto": None}]                 # object 2: no track near it
     swapped = tracks[:, [1, 0, 2]]
     assert [e["obj"] for e in letters_by_position(ev, obj_xy, swapped, valid, ["A", "B", "C"], 12.8)] == ["B", "B", "B"]
+
+
+def test_the_runs_captioner_from_its_settings(monkeypatch):
+    """``harness.episodes.make_captioner``: the event log at the run's error rate, seeded per episode,
+    or the video VLM through the configured OpenAI-compatible server."""
+    from llm_server import API_KEY, Behaviour, FakeLLMServer
+    from ledger_jax.harness.episodes import make_captioner
+    from ledger_jax.privilege import resolve
+    seed = episode_seed("VideoRepick", "test", 7, 3)
+    cap = make_captioner(resolve("ledger", "scripted", False, transcript_error_rate=0.5), seed)
+    ref = EventLogCaptioner(error_rate=0.5, seed=seed)
+    assert cap.caption(Demonstration(OBJS, EVENTS)) == ref.caption(Demonstration(OBJS, EVENTS))
+    assert cap.errors == ref.errors and cap.errors                   # the same seeded errors were made
+    monkeypatch.setenv("OPENAI_API_KEY", API_KEY)
+    srv = FakeLLMServer(Behaviour(reply="the robot arm presses the button (E)")).start()
+    try:
+        vlm = make_captioner(resolve("ledger", "scripted", False, captioner="vlm", vlm_model="qwen3-vl",
+                                     vlm_base_url=srv.openai_url), seed)
+        frames = np.zeros((40, 16, 16, 3), np.uint8)
+        assert vlm.caption(Demonstration(OBJS, frames=frames)).startswith("the robot arm presses the button (E)")
+        assert srv.requests[0]["body"]["model"] == "qwen3-vl"
+    finally:
+        srv.stop()

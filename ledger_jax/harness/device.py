@@ -44,6 +44,7 @@ from ledger_jax.ledger import tracker as TR
 
 EXEC_DONE_FALLBACK = 20      # control steps after the policy finished its step with no boundary event
 EXIT_DIV = 8                 # early exit: a chunk ends once 1 / EXIT_DIV of its running slots stopped
+RENDER_OPT_MIN_BATCH = 8     # CPU: rendering programs of at least this batch compile at XLA level 1 (``jit_options``)
 
 
 @struct.dataclass
@@ -232,9 +233,12 @@ def privileged_steps(loop: Loop, slots: Slot):
 def jit_options(renders: bool = False) -> Dict[str, Any]:
     """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
     task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
-    compile time, same run time). ``renders``: the program renders frames (pixel perception);
-    level 1, since the renderer runs 10x slower at level 0 and level 1 compiles as fast
-    (docs/PERCEPTION.md)."""
+    compile time, same run time). ``renders``: the program renders frames (pixel perception) for
+    enough worlds that level 1 pays: the renderer runs about 3x faster at level 1, but a whole
+    closed-loop chunk compiles about 50 s longer (measured on the 2-core CPU: RouteStick and
+    VideoUnmask, 2 episodes each: 110-135 s against 59-63 s compiling, the renders of 2 x 1300 steps
+    21 s against 58 s; docs/PERCEPTION.md), so the runner asks for it from a batch of
+    ``RENDER_OPT_MIN_BATCH``."""
     if jax.default_backend() == "cpu":
         return {"compiler_options": {"xla_backend_optimization_level": 1 if renders else 0,
                                      "xla_llvm_disable_expensive_passes": True}}

@@ -74,7 +74,7 @@ class TaskRunner:
         loop = self.loop
         # The big units go through the traced-program cache where it applies (``_program``).
         self._export = self._export_key(env)
-        renders = bool(self.perception.renders)
+        renders = bool(self.perception.renders) and self.B >= D.RENDER_OPT_MIN_BATCH
         self._jit_chunk = self._program("chunk", shard(functools.partial(D.chunk, loop), in_axes=(0, None),
                                                        out_axes=(0, 1, None)), donate=(0,), renders=renders)
         self._jit_fresh = self._program("fresh", shard(jax.vmap(functools.partial(D.fresh, loop)), in_axes=(0,) * 3,

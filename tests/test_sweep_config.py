@@ -281,3 +281,23 @@ def test_job_preparation_refuses_a_started_out_and_resumes_it(tmp_path):
     assert job.policy is None and job.planner.name == "ledger"
     with pytest.raises(C.ConfigError, match="field 'policy'.*unknown policy 'scripte'"):
         J.prepare(dataclasses.replace(cfg, policy="scripte", resume=True), load_policy=False)
+
+
+def test_privilege_flags_are_named_in_errors():
+    """Bad privilege settings from the command line name the flags; shipped configs resolve them."""
+    from ledger_jax import sweep
+    with pytest.raises(C.ConfigError, match=r"unknown value 'pixel'; valid: auto, oracle, pixels \(closest: 'pixels'\)"):
+        sweep.load_config(["--perception", "pixel"])
+    with pytest.raises(C.ConfigError, match=r"--on-defer\).*valid: oracle, hold"):
+        sweep.load_config(["--on-defer", "expert"])
+    with pytest.raises(C.ConfigError, match=r"field 'on_defer' \(--on-defer\) = 'oracle' with field 'policy' "
+                                            r"\(--policy\) = 'pi05'"):
+        sweep.load_config(["--on-defer", "oracle", "--policy", "pi05"])
+    cfg, _ = sweep.load_config(["--config", "oracle", "--backend", "cpu"])
+    r = C.resolved(cfg)
+    assert (r.perception, r.on_defer) == ("oracle", "oracle")
+    r = C.resolved(C.SweepConfig(backend="cpu"))
+    assert (r.perception, r.on_defer, r.perception_res, r.perception_every, r.perception_shadows) == \
+        ("pixels", "hold", 128, 4, "off")
+    r = C.resolved(C.SweepConfig(backend="mjx"))
+    assert (r.perception_res, r.perception_every, r.perception_shadows) == (256, 1, "on")

@@ -52,10 +52,24 @@ class LedgerPlanner(RulePlanner):
 
 
 class TrackerOnlyPlanner(RulePlanner):
-    """``tracker-only``: the same rules shown current positions only (the paper's Tracker row)."""
+    """``tracker-only``: the paper's Tracker row. Permanence and Reference: the same rules shown the
+    current tracks only (positions, no history); Counting and Imitation: no subgoals (defers)."""
     name = "tracker-only"
     label = "Tracker"
     history = False
+
+
+class NonePlanner(Planner):
+    """``none``: never grounds (the paper's FrameSamp row): every decision is the empty plan, so the
+    policy acts from its own memory for the whole episode. ``never_grounds``: the harness may skip
+    building the prompt (no ledger is read)."""
+    name = "none"
+    label = "FrameSamp"
+    answers_at_once = True
+    never_grounds = True
+
+    async def decide_batch(self, decisions: Sequence[Decision]) -> List[PlanResult]:
+        return [accounted(d, PlanResult(d.episode_id, STATUS_OK, [], [steps_json([])], [])) for d in decisions]
 
 
 def _as_step(s, i: int) -> Step:
@@ -91,6 +105,7 @@ class OraclePlanner(Planner):
 PLANNERS: Dict[str, Type[Planner]] = {
     "ledger": LedgerPlanner,
     "tracker-only": TrackerOnlyPlanner,
+    "none": NonePlanner,
     "oracle": OraclePlanner,
     "openai": OpenAIPlanner,
     "anthropic": AnthropicPlanner,

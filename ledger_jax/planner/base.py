@@ -15,6 +15,8 @@ class Planner:
     episodes sit one chunk out. Waiting episodes are frozen (world, clock, RNG), so this changes
     wall time only, never an episode's result.
 
+    ``never_grounds``: every plan is empty (``none``), whatever the prompt says.
+
     ``label``: the method's name in result tables. ``takes_options``: built with the sweep's LLM
     options (model, base URL, concurrency, ...). ``wants_image``: every decision carries the
     annotated front frame. ``needs_oracle``: every decision carries the task's ground-truth steps
@@ -25,6 +27,7 @@ class Planner:
     takes_options = False
     wants_image = False
     needs_oracle = False
+    never_grounds = False
 
     def check(self) -> None:
         """Raise a clear error now (before a sweep starts) if this backend cannot run."""

@@ -52,8 +52,10 @@ def loop(tmp_path_factory):
 
     mp.setattr(Pi05LoopPolicy, "before_chunk", logged)
     out = tmp_path_factory.mktemp("pi05") / "run"
+    # simulator tracks: every chunk then advances 16 ticks (the pixel tracker's observation phase
+    # can hold a slot a few steps after a decision), which the chunk accounting below relies on
     cfg = C.SweepConfig(tasks=(TASK,), episodes=1, seeds=(7,), batch=1, policy="pi05", checkpoint=CKPT,
-                        backend="cpu", out=str(out))
+                        backend="cpu", out=str(out), perception="oracle")
     try:
         res = sweep.run(cfg, progress=False)
     finally:

@@ -7,12 +7,14 @@ from typing import Any, Dict, List
 
 import jax
 
+PROGRAMS_LISTED = 12       # programs named in ``compile_programs_s`` (the costliest), the rest summed
 
 class RunTiming:
     """# host: where one ``TaskRunner.run`` spent its wall time (reported per task in results.json).
 
     ``compile_s``: JAX tracing, lowering and XLA compilation (or persistent-cache loads) seen by
-    ``jax.monitoring`` while the run was active; ``steady_s`` = wall - compile. ``chunks``: device
+    ``jax.monitoring`` in the thread that created it while it was active (a program compiled for
+    another task in another thread is not this run's); ``steady_s`` = wall - compile. ``chunks``: device
     chunks launched; ``slot_steps``: control steps of slots that were runnable when their chunk
     started (the rest of the batch was waiting for a plan, finished or empty). ``device_s``: time
     from launching each chunk until its outputs were ready, compile time taken out (the device's
@@ -24,10 +26,11 @@ class RunTiming:
     _registered = False
 
     def __init__(self, batch: int):
-        self.batch, self.t0 = batch, time.time()
+        self.batch, self.t0, self.thread = batch, time.time(), threading.get_ident()
         self.compile_s, self.chunks, self.control_steps, self.slot_steps, self.wall_s = 0.0, 0, 0, 0, 0.0
         self.device_s, self.plan_wait_slot_steps = 0.0, 0
         self.compile_parts: Dict[str, float] = {}
+        self.programs: Dict[str, Dict[str, float]] = {}     # program name -> part -> seconds
         with RunTiming._lock:
             if not RunTiming._registered:
                 jax.monitoring.register_event_duration_secs_listener(RunTiming._listen)
@@ -35,12 +38,17 @@ class RunTiming:
             RunTiming._active.append(self)
 
     @staticmethod
-    def _listen(event: str, duration: float, **_kw) -> None:
+    def _listen(event: str, duration: float, fun_name: str = "?", **_kw) -> None:
         if event.startswith("/jax/core/compile/"):
             part = _COMPILE_PARTS.get(event.rsplit("/", 1)[-1], "other")
+            me = threading.get_ident()
             for t in list(RunTiming._active):
+                if t.thread != me:
+                    continue
                 t.compile_s += duration
                 t.compile_parts[part] = t.compile_parts.get(part, 0.0) + duration
+                prog = t.programs.setdefault(_program_name(fun_name), {})
+                prog[part] = prog.get(part, 0.0) + duration
 
     def chunk(self, runnable: int, K: int, waited_s: float = 0.0) -> None:
         """One chunk launched with ``runnable`` slots of K steps; ``waited_s``: from its launch to
@@ -66,11 +74,32 @@ class RunTiming:
                "device_s": round(min(self.device_s, steady), 3),
                "host_s": round(max(steady - self.device_s, 0.0), 3),
                "plan_wait_slot_steps": self.plan_wait_slot_steps,
-               "compile_parts_s": {k: round(v, 3) for k, v in sorted(self.compile_parts.items())}}
+               "compile_parts_s": {k: round(v, 3) for k, v in sorted(self.compile_parts.items())},
+               "compile_programs_s": self.programs_table()}
         peak = device_peak_bytes()
         if peak is not None:     # accelerators only: how close this batch came to the memory limit
             out["device_peak_bytes"], out["device_bytes_limit"] = peak
         return out
+
+
+    def programs_table(self, top: int = PROGRAMS_LISTED) -> Dict[str, Dict[str, float]]:
+        """The ``top`` programs by compile seconds, ``{name: {part: s, "total": s}}`` costliest first;
+        the rest summed under ``"(others: N)"``. A name JAX reports several times (the same function
+        traced for other shapes or by another runner) is summed under that name."""
+        rows = sorted(((sum(p.values()), n, p) for n, p in self.programs.items()), key=lambda r: (-r[0], r[1]))
+        out = {n: {**{k: round(v, 3) for k, v in sorted(p.items())}, "total": round(tot, 3)}
+               for tot, n, p in rows[:top]}
+        rest = rows[top:]
+        if rest:
+            out[f"(others: {len(rest)})"] = {"total": round(sum(r[0] for r in rest), 3)}
+        return out
+
+
+def _program_name(fun_name: str) -> str:
+    """JAX's name for a program without the ``jit(...)`` wrapper."""
+    while fun_name.startswith("jit(") and fun_name.endswith(")"):
+        fun_name = fun_name[4:-1]
+    return fun_name
 
 
 # JAX's compile events -> the parts of ``compile_s``: Python tracing, lowering to StableHLO, XLA

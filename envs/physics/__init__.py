@@ -45,6 +45,28 @@ def resolve_backend(name: str) -> str:
     return name
 
 
+# What ``mujoco.mjx`` prints when it probes for its optional MuJoCo Warp backend and finds no
+# ``warp`` package: expected everywhere this engine runs (it uses MJX-JAX), so not shown.
+_WARP_PROBE = ("Failed to import warp:", "Failed to import mujoco_warp:")
+
+
+def import_mjx():
+    """``mujoco.mjx``, imported without the two "Failed to import warp" lines its optional-backend
+    probe prints (``_WARP_PROBE``); anything else it prints is passed on."""
+    import contextlib
+    import io
+    import sys
+    if "mujoco.mjx" in sys.modules:
+        return sys.modules["mujoco.mjx"]
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx
+    rest = [line for line in buf.getvalue().splitlines() if not line.startswith(_WARP_PROBE)]
+    if rest:
+        print("\n".join(rest))
+    return mjx
+
+
 def enable_compilation_cache(path: str | None = None) -> str:
     """Turn on JAX's persistent compilation cache (entry points call this; never at import).
 

@@ -23,10 +23,13 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
-from mujoco.mjx._src import forward as mjx_forward
-from mujoco.mjx._src import smooth as mjx_smooth
-from mujoco.mjx._src import support as mjx_support
+
+from envs.physics import import_mjx
+
+mjx = import_mjx()
+from mujoco.mjx._src import forward as mjx_forward  # noqa: E402  (after the quiet import above)
+from mujoco.mjx._src import smooth as mjx_smooth  # noqa: E402
+from mujoco.mjx._src import support as mjx_support  # noqa: E402
 
 from envs.physics.state import finger_contact_jnp, geom_tables
 from envs.scene import Scene

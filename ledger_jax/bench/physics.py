@@ -78,6 +78,8 @@ def c_single_thread(scene, q, mp, mq, seconds=1.5):  # host
 
 def _mjx_contacts(scene) -> int:
     """MJX's static contact count per world (every one becomes solver rows each substep)."""
+    from envs.physics import import_mjx
+    import_mjx()
     from mujoco.mjx._src.collision_driver import make_condim
     return len(make_condim(scene.mj_model))
 

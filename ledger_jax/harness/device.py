@@ -211,10 +211,13 @@ def privileged_steps(loop: Loop, slots: Slot):
 
 def jit_options() -> Dict[str, Any]:
     """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
-    task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
-    compile time, same run time)."""
+    task), while the step itself barely changes speed. LLVM at -O0 without its expensive passes
+    (measured on the PickXtimes chunk: 35% less compile time, same run time), and XLA's classic
+    elemental emitters for fusions instead of its MLIR fusion emitters (half the XLA time of
+    every runner program, the same episode records: docs/STARTUP.md)."""
     if jax.default_backend() == "cpu":
-        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
+        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
+                                     "xla_cpu_use_fusion_emitters": False}}
     return {}
 
 

@@ -69,6 +69,7 @@ class SweepConfig:
     batch: int = 16
     devices: Union[int, str] = 1     # local devices the batch is sharded over; 'all' = every one
     workers: int = 1                 # worker processes on this machine, one task each (ledger_jax.workers)
+    compile_ahead: int = 2           # threads compiling the next tasks' programs while one steps; 0: in turn
     mps: str = "auto"                # CUDA MPS for the workers on one GPU: auto | on | off (ledger_jax.mps)
     deterministic: bool = False      # GPU: XLA's deterministic ops, reproducible episodes (BENCHMARKS: 1.7x device time)
     decision_loop: str = "carry"
@@ -206,6 +207,8 @@ def validate(cfg: SweepConfig) -> None:
                               f"every device steps batch/devices episodes")
     if cfg.workers < 1:
         raise ConfigError(f"field 'workers': must be >= 1, got {cfg.workers}")
+    if cfg.compile_ahead < 0:
+        raise ConfigError(f"field 'compile_ahead': must be >= 0 (0: compile each task in its turn), got {cfg.compile_ahead}")
     if cfg.workers > 1 and cfg.devices != 1:
         raise ConfigError(f"field 'workers': {cfg.workers} worker processes share this machine's device, each "
                           f"stepping its own task on one device; it cannot be combined with field 'devices' "

@@ -36,6 +36,7 @@ import pickle
 import re
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from typing import Any, Callable, Dict, Optional, Sequence, Tuple
@@ -87,18 +88,21 @@ def code_fingerprint() -> str:
                     h.update(os.path.relpath(p, os.path.dirname(root)).encode() + b"\0")
                     with open(p, "rb") as fh:
                         h.update(hashlib.sha256(fh.read()).digest())
+    from importlib import metadata
     vers = []
-    for m in ("jax", "jaxlib", "mujoco", "mujoco.mjx"):
+    # Installed distributions' versions (read from their metadata: nothing is imported, so a cpu
+    # run never loads MJX).
+    for m in ("jax", "jaxlib", "mujoco", "mujoco-mjx"):
         try:
-            mod = importlib.import_module(m)
-            vers.append(f"{m}={getattr(mod, '__version__', '?')}")
-        except ImportError:
+            vers.append(f"{m}={metadata.version(m)}")
+        except metadata.PackageNotFoundError:
             vers.append(f"{m}=absent")
     vers.append(f"x64={jax.config.jax_enable_x64}")
     h.update("\n".join(vers).encode())
     return h.hexdigest()
 
 
+_PARSE_LOCK = threading.Lock()
 _CONSTANT = re.compile(r"_?[A-Z][A-Z0-9_]*$")
 
 
@@ -115,7 +119,7 @@ def _source_literals(path: str) -> Dict[str, Any]:
     ``global`` are module state, not constants, and are left out; so is a name whose last top-level
     assignment is not a literal."""
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as f, _PARSE_LOCK:     # CPython's parser is not safe in two threads at once
             tree = ast.parse(f.read(), filename=path)
     except (OSError, SyntaxError, ValueError):
         return {}
@@ -207,6 +211,7 @@ class ExportedJit:
             out_leaves, box["out_tree"] = jax.tree.flatten(out)
             return out_leaves
 
+        flat.__name__ = flat.__qualname__ = self.name      # compile events and logs name the program
         checks = [jax.export.DisabledSafetyCheck.custom_call(t) for t in CUSTOM_CALLS]
         exp = jax.export.export(jax.jit(flat), disabled_checks=checks)(*[_struct(l) for l in leaves])
         blob = {"format": FORMAT, "name": self.name, "exported": bytes(exp.serialize()),
@@ -234,7 +239,7 @@ class ExportedJit:
                 exp, out_tree = self._load(path, len(leaves))
                 STATS["loaded"] += 1
                 # Reported like JAX's own compile events, so run timings count it as start-up.
-                jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0)
+                jax.monitoring.record_event_duration_secs(LOAD_EVENT, time.perf_counter() - t0, fun_name=self.name)
             except Exception as e:  # noqa: BLE001  (corrupt or foreign file: export afresh)
                 warnings.warn(f"ledger_jax export cache: cannot load {path} ({type(e).__name__}: {e}); "
                               f"tracing {self.name!r} again and replacing the file")
@@ -254,7 +259,11 @@ class ExportedJit:
         sizes = [len(jax.tree.leaves(a)) for a in args]
         starts = [sum(sizes[:i]) for i in range(len(sizes))]
         donate = tuple(j for i in self.donate for j in range(starts[i], starts[i] + sizes[i]))
-        call = jax.jit(exp.call, donate_argnums=donate, **self.jit_kw)
+        def run(*xs):
+            return exp.call(*xs)
+
+        run.__name__ = run.__qualname__ = self.name
+        call = jax.jit(run, donate_argnums=donate, **self.jit_kw)
         hit = self._calls[sig] = (call, out_tree, exp)
         return leaves, hit
 
@@ -265,6 +274,18 @@ class ExportedJit:
             return jax.eval_shape(self.fn, *args)
         _, out_tree, exp = hit
         return jax.tree.unflatten(out_tree, [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in exp.out_avals])
+
+    def compile(self, *args) -> None:
+        """Compile the program for these arguments (shapes only; runs nothing), so a later call with
+        the same signature starts at once (``jax.jit``'s ``lower(...).compile()``, which shares
+        its caches with the call)."""
+        leaves, hit = (None, None) if _DIR is None else self._resolve(args)
+        if hit is None:
+            if self._plain is None:
+                self._plain = jax.jit(self.fn, donate_argnums=self.donate, **self.jit_kw)
+            self._plain.lower(*args).compile()
+        else:
+            hit[0].lower(*leaves).compile()
 
     def __call__(self, *args):
         leaves, hit = (None, None) if _DIR is None else self._resolve(args)

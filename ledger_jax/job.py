@@ -126,6 +126,13 @@ class Progress:
             rate = self.successes / self.done if self.done else 0.0
             self.bar.set_postfix_str(f"success {100 * rate:.1f}%")
 
+    def phase(self, what: str):
+        """What the sweep does now, as the bar's label: ``compiling <task>`` (its programs, before its
+        first episode) or the task whose episodes are stepping."""
+        if self.bar is not None:
+            self.bar.set_description(what)
+            self.bar.refresh()
+
     def update(self, rec: Mapping[str, Any], task: str):
         self.done += 1
         self.successes += rec["status"] == "success"

@@ -60,6 +60,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--workers", type=int, help="worker processes on this machine, one task each, at most N at "
                                                "once on the same device (ledger_jax.workers); 1 = one process")
+    p.add_argument("--compile-ahead", dest="compile_ahead", type=int,
+                   help="threads compiling the next tasks' programs while the current task steps "
+                        "(ledger_jax.compile_ahead); 0 = each task compiles in its turn")
     p.add_argument("--mps", help="CUDA MPS for --workers on one GPU: auto (default: when workers > 1, a GPU "
                                  "backend and nvidia-cuda-mps-control) | on | off (time slicing); ledger_jax.mps")
     p.add_argument("--deterministic", action="store_true", default=None,
@@ -153,6 +156,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     and this host's own on the others."""
     import envs
     from envs.physics import enable_compilation_cache
+    from ledger_jax import compile_ahead as CA
     from ledger_jax import harness as H
     from ledger_jax import job as J
     from ledger_jax import sharding as SH
@@ -203,17 +207,24 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     _STOP.clear()
     main_thread = threading.current_thread() is threading.main_thread()
     prev = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
+    todo = [t for t in job.tasks if pending[t]]
+    ahead = CA.Ahead(todo, lambda t: H.warm_task(envs.TASKS[t], run_cfg, job.planner, job.policy, pending[t]),
+                     threads=cfg.compile_ahead)
     try:
-        for t in job.tasks:
-            if not pending[t]:
-                continue
+        for t in todo:
+            bar.phase(f"compiling {t}")
+            compiled = ahead.wait(t, should_stop=_check_stop)
+            bar.phase(t)
             H.run_task(envs.TASKS[t], run_cfg, job.planner, job.policy, pending[t], on_done,
                        should_stop=_check_stop, timings=timing)
+            timing[t]["compile_ahead"] = compiled
+            timing[t]["compile_s"] = round(timing[t]["compile_s"] + compiled["waited_s"], 3)
             flush()
             _check_stop()
     except KeyboardInterrupt:
         interrupted = True
     finally:
+        ahead.close()
         for sig, h in prev.items():
             signal.signal(sig, h)
         bar.close()

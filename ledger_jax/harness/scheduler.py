@@ -20,6 +20,7 @@ import dataclasses
 import functools
 import os
 import sys
+import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -28,6 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from envs.tasks import base as TB
+from envs.tasks import subgoal as sg
 from ledger_jax import sharding as SH
 from ledger_jax.harness import device as D
 from ledger_jax.harness import planning as PL
@@ -182,6 +184,39 @@ class TaskRunner:
             aplanner.close()
             tm.close()
 
+    def warm(self, queue: Sequence[Tuple[int, int]]) -> None:
+        """Compile the programs a ``run(queue)`` uses, running no episode: the episode generator,
+        ``fresh`` and the slot selection on real first episodes, ``chunk`` ahead of time from the
+        slots' shapes, ``begin``, ``stop`` and the views on slots that no mask selects (results
+        discarded). A sweep calls it in a thread for the next task while the current one steps
+        (``ledger_jax.compile_ahead``)."""
+        queue = list(queue)
+        if not queue:
+            return
+        B = SH.round_up(min(self.B, len(queue)), self.n_dev)
+        slots = self._init_slots(B, queue[0], pad=len(queue) < B)
+        seeds = jnp.asarray([q[0] for q in queue[:B]] + [queue[0][0]] * max(0, B - len(queue)), jnp.int32)
+        idx = jnp.asarray([q[1] for q in queue[:B]] + [queue[0][1]] * max(0, B - len(queue)), jnp.int32)
+        cands = jnp.zeros((B, self.scene.nobj), bool)
+        keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
+        slots = self._refill(slots, jnp.ones((B,), bool), self._jit_episodes(seeds, idx), cands, keys)
+        # A run hands ``chunk`` and ``begin`` slots from the slot selection (a plain jit over the
+        # episode mesh) and from each other (traced programs: single-device outputs); each input
+        # placement is its own executable, so both are compiled. ``begin`` with no slot masked
+        # changes nothing.
+        none = (jnp.zeros((B,), bool), jax.tree.map(jnp.asarray, sg.empty_np(B)), jnp.zeros((B,), jnp.int32))
+        _compile(self._jit_chunk, slots, np.int32(1))
+        slots = self._jit_begin(slots, *none)
+        _compile(self._jit_chunk, slots, np.int32(1))
+        slots = self._jit_begin(slots, *none)
+        self.perception.view(slots.trk)                  # the small programs of a decision and an end
+        self._jit_privileged(slots)
+        if self.task.has_demo:                           # one episode's arrays, for its transcript
+            self._jit_episodes(seeds[:1], idx[:1])
+        if getattr(self.planner, "needs_oracle", False):
+            self._jit_oracle(slots.ep, slots.s)
+        self._jit_stop(slots, none[0])
+
     # ------------------------------------------------------------------ slots
     def _init_slots(self, B, first, pad=False):
         """Empty slots (zeros of the right shapes; ``_fill`` puts the episodes in), so ``fresh``
@@ -197,7 +232,7 @@ class TaskRunner:
             shapes = self._jit_fresh.out_shapes(eps, cands, keys)
         else:
             shapes = jax.eval_shape(jax.vmap(functools.partial(D.fresh, self.loop)), eps, cands, keys)
-        slots = jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), shapes)
+        slots = jax.tree.map(lambda x: jnp.asarray(np.zeros(x.shape, x.dtype)), shapes)   # no program per leaf
         if pad:
             every = jnp.ones((B,), bool)
             slots = self._jit_stop(self._refill(slots, every, eps, cands, keys), every)
@@ -287,10 +322,46 @@ class TaskRunner:
         self.stop(mask)
 
 
+def _compile(program, *args) -> None:
+    """Compile a runner program (an ``ExportedJit`` or a ``jax.jit``) for these arguments."""
+    if hasattr(program, "compile"):
+        program.compile(*args)
+    else:
+        program.lower(*args).compile()
+
+
 _RUNNERS: Dict[tuple, TaskRunner] = {}
 # The sweep config's fields a runner is built from (with batch, devices, chunk, videos and the
 # policy's key): the runner cache's key and the traced programs'. A field the runner reads goes here.
 RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner")
+
+
+_RUNNERS_LOCK = threading.Lock()
+
+
+def _runner(task, cfg, planner, policy, queue, env=None) -> Tuple[TaskRunner, int]:
+    """The cached runner of a run of ``queue`` (built on first use) and its batch."""
+    n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
+    B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
+    if env is not None:
+        return TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy, env=env), B
+    key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key)
+    with _RUNNERS_LOCK:
+        runner = _RUNNERS.get(key)
+    if runner is None:
+        runner = TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy)
+        with _RUNNERS_LOCK:
+            runner = _RUNNERS.setdefault(key, runner)
+    return runner, B
+
+
+def warm_task(task, cfg, planner, policy, queue) -> None:
+    """Compile the programs ``run_task`` with these arguments will use (``TaskRunner.warm``), running
+    no episode; safe in another thread for another task (``ledger_jax.compile_ahead``)."""
+    queue = list(queue)
+    runner, B = _runner(task, cfg, planner, policy, queue)
+    runner.B = B
+    runner.warm(queue)
 
 
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None,
@@ -300,14 +371,7 @@ def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=N
     ``timings``: also stored there under the task's name, even when the run is interrupted
     (then with ``"interrupted": True``), so a stopped sweep still reports where its time went."""
     queue = list(queue)
-    n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
-    B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
-    key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key)
-    runner = _RUNNERS.get(key) if env is None else None
-    if runner is None:
-        runner = TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy, env=env)
-        if env is None:
-            _RUNNERS[key] = runner
+    runner, B = _runner(task, cfg, planner, policy, queue, env)
     runner.use(planner, policy)
     runner.B = B
     runner.cfg = dataclasses.replace(runner.cfg, out=cfg.out, videos=cfg.videos)

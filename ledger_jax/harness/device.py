@@ -211,13 +211,12 @@ def privileged_steps(loop: Loop, slots: Slot):
 
 def jit_options() -> Dict[str, Any]:
     """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
-    task), while the step itself barely changes speed. LLVM at -O0 without its expensive passes
-    (measured on the PickXtimes chunk: 35% less compile time, same run time), and XLA's classic
-    elemental emitters for fusions instead of its MLIR fusion emitters (half the XLA time of
-    every runner program, the same episode records: docs/STARTUP.md)."""
+    task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
+    compile time, same run time). These two change no result; XLA's classic fusion emitters
+    (``xla_cpu_use_fusion_emitters=False``) would halve the XLA time again but change episodes
+    (docs/STARTUP.md), so they are not used."""
     if jax.default_backend() == "cpu":
-        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True,
-                                     "xla_cpu_use_fusion_emitters": False}}
+        return {"compiler_options": {"xla_backend_optimization_level": 0, "xla_llvm_disable_expensive_passes": True}}
     return {}
 
 

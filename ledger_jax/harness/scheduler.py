@@ -77,10 +77,12 @@ class TaskRunner:
                                                        out_axes=(0, 1, None)), donate=(0,))
         self._jit_fresh = self._program("fresh", shard(jax.vmap(functools.partial(D.fresh, loop)), in_axes=(0,) * 3,
                                                        out_axes=0))
-        self._jit_select = D.jit(shard(D.select, in_axes=(0,) * 3, out_axes=0), donate_argnums=2)
+        # Every unit that returns slots goes through ``_program``, so their outputs share one placement
+        # and the units taking slots compile once (each input placement is its own executable).
+        self._jit_select = self._program("select", shard(D.select, in_axes=(0,) * 3, out_axes=0), donate=(2,))
         self._jit_begin = self._program("begin", shard(functools.partial(D.begin, loop), in_axes=(0,) * 4,
                                                        out_axes=0), donate=(0,))
-        self._jit_stop = D.jit(shard(D.stop, in_axes=(0, 0), out_axes=0), donate_argnums=0)
+        self._jit_stop = self._program("stop", shard(D.stop, in_axes=(0, 0), out_axes=0), donate=(0,))
         self._jit_privileged = D.jit(functools.partial(D.privileged_steps, loop))
         self._jit_oracle = D.jit(jax.vmap(self.env.oracle))
         self._jit_episodes = self._program("episodes", jax.vmap(lambda s, i: task.episode(cfg.split, s, i)))
@@ -200,19 +202,12 @@ class TaskRunner:
         cands = jnp.zeros((B, self.scene.nobj), bool)
         keys = jax.vmap(jax.random.PRNGKey)(jnp.arange(B))
         slots = self._refill(slots, jnp.ones((B,), bool), self._jit_episodes(seeds, idx), cands, keys)
-        # A run hands ``chunk`` and ``begin`` slots from the slot selection (a plain jit over the
-        # episode mesh) and from each other (traced programs: single-device outputs); each input
-        # placement is its own executable, so both are compiled. ``begin`` with no slot masked
-        # changes nothing.
+        # ``begin`` with no slot masked changes nothing.
         none = (jnp.zeros((B,), bool), jax.tree.map(jnp.asarray, sg.empty_np(B)), jnp.zeros((B,), jnp.int32))
-        _compile(self._jit_chunk, slots, np.int32(1))
-        slots = self._jit_begin(slots, *none)
         _compile(self._jit_chunk, slots, np.int32(1))
         slots = self._jit_begin(slots, *none)
         self.perception.view(slots.trk)                  # the small programs of a decision and an end
         self._jit_privileged(slots)
-        if self.task.has_demo:                           # one episode's arrays, for its transcript
-            self._jit_episodes(seeds[:1], idx[:1])
         if getattr(self.planner, "needs_oracle", False):
             self._jit_oracle(slots.ep, slots.s)
         self._jit_stop(slots, none[0])
@@ -303,8 +298,10 @@ class TaskRunner:
                 h.transcript = transcript(self.task, h, self._episode_np(h))
 
     def _episode_np(self, h: RunningEpisode):
+        """One episode's arrays (through the batch's own program: an episode depends only on its
+        seed and index, so no program of batch 1 is compiled for it)."""
         return jax.device_get(jax.tree.map(lambda x: x[0], self._jit_episodes(
-            jnp.asarray([h.seed], jnp.int32), jnp.asarray([h.index], jnp.int32))))
+            jnp.full((self.B,), h.seed, jnp.int32), jnp.full((self.B,), h.index, jnp.int32))))
 
     def _finish(self, host, idx, on_done):
         """Record finished episodes and free their slots."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 from typing import Any, Dict, List, Mapping, Optional, Set, Tuple
 
 from ledger_jax import config as C
@@ -105,15 +106,24 @@ def prepare(cfg: C.SweepConfig, cluster: Optional[DI.Cluster] = None, load_polic
 
 
 class Progress:
-    """# host: tqdm progress bar: episodes done, success so far, ETA."""
+    """# host: tqdm progress bar: episodes done, success so far, ETA; its label is the phase
+    (``compiling <task>``, then the task stepping), redrawn every ``REFRESH_S``."""
+
+    REFRESH_S = 1.0      # the bar is redrawn this often (elapsed time) while nothing finishes, e.g. compiling
 
     def __init__(self, total: int, done: int, successes: int, enabled: bool):
         self.successes, self.done = successes, done
         self.bar = None
+        self._closed = threading.Event()
         if enabled:
             from tqdm import tqdm
             self.bar = tqdm(total=total, initial=done, unit="ep", dynamic_ncols=True, smoothing=0.1)
             self._post()
+            threading.Thread(target=self._refresh, name="progress", daemon=True).start()
+
+    def _refresh(self):
+        while not self._closed.wait(self.REFRESH_S):
+            self.bar.refresh()
 
     @classmethod
     def of(cls, job: Job, enabled: bool) -> "Progress":
@@ -142,5 +152,6 @@ class Progress:
             self._post()
 
     def close(self):
+        self._closed.set()
         if self.bar is not None:
             self.bar.close()

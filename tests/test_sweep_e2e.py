@@ -171,12 +171,13 @@ def test_plans_applied_late_change_wall_time_not_results(tmp_path, monkeypatch):
 
 
 def test_kill_keeps_finished_episodes_and_files_whole(tmp_path, first_run):
-    # ``first_run`` is requested only so that the in-process resume below (batch 2, one video: the
-    # module run's settings) reuses its compiled runner instead of compiling one for batch 1.
+    # ``first_run`` is requested so that the subprocess (batch 2, one video: the module run's settings)
+    # finds the module run's programs in the session's caches (traced programs and XLA's) and the
+    # in-process resume below reuses its compiled runner, instead of compiling a runner for batch 1.
     out = tmp_path / "killed"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    cmd = [sys.executable, "-m", "ledger_jax.sweep", "--tasks", TASK, "--episodes", "4", "--batch", "1",
-           "--backend", "cpu", "--out", str(out), "--no-progress"]
+    cmd = [sys.executable, "-m", "ledger_jax.sweep", "--tasks", TASK, "--episodes", "4", "--batch", "2",
+           "--videos", "1", "--backend", "cpu", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     ep = out / "episodes.jsonl"
     deadline = time.time() + 900
@@ -226,7 +227,9 @@ def test_llm_planner_through_the_sweep_on_loopback(tmp_path, monkeypatch):
     server = FakeLLMServer().start()
     try:
         monkeypatch.setenv("OPENAI_API_KEY", "test-key")
-        res = sweep.run(_cfg(tmp_path / "llm", episodes=1, batch=1, planner="openai", planner_model="fake-model",
+        # Two episodes in a batch of 2 with one video, as the module run: its XLA programs are reused
+        # from the compile cache (the planner changes no device program).
+        res = sweep.run(_cfg(tmp_path / "llm", episodes=2, planner="openai", planner_model="fake-model",
                              planner_base_url=server.openai_url), progress=False)
         assert server.requests, "no request reached the server"
         body = server.requests[0]["body"]
@@ -239,9 +242,11 @@ def test_llm_planner_through_the_sweep_on_loopback(tmp_path, monkeypatch):
         import cv2
         img = cv2.imdecode(np.frombuffer(base64.b64decode(images[0].split(",", 1)[1]), np.uint8), cv2.IMREAD_COLOR)
         assert img.shape == (256, 256, 3) and img.std() > 5          # a real rendered frame
-        rec = R.read_episodes(str(tmp_path / "llm" / "episodes.jsonl"))[0]
-        assert rec["decisions"][0]["status"] == "ok" and rec["llm_requests"] >= 1
-        assert rec["decisions"][0]["subgoal"].startswith("pick up the container at <")
-        assert res["tasks"][TASK]["episodes"] == 1
+        recs = R.read_episodes(str(tmp_path / "llm" / "episodes.jsonl"))
+        assert len(recs) == 2
+        for rec in recs:
+            assert rec["decisions"][0]["status"] == "ok" and rec["llm_requests"] >= 1
+            assert rec["decisions"][0]["subgoal"].startswith("pick up the container at <")
+        assert res["tasks"][TASK]["episodes"] == 2
     finally:
         server.stop()

@@ -12,6 +12,9 @@ for both tests; its batch-1 runners are reused in-process by the resume.
 - Batch independence: the same PickXtimes episodes in batches of 1, 3 and 8 with different
   neighbours (and continuous batching refilling slots) give the same records: status, reason, steps,
   every decision (prompt hash, plan, subgoal, tick) and every completed step.
+- Compiling ahead changes nothing: the reference sweep (two tasks) compiles its runners in
+  background threads while a task steps (``ledger_jax.compile_ahead``), the single-task sweeps of
+  the batch test compile theirs in turn, and their records are compared episode by episode.
 """
 import json
 import os
@@ -45,9 +48,15 @@ def _records(out):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     out = tmp_path_factory.mktemp("records") / "ref"
-    sweep.run(_cfg(out), progress=False)
+    res = sweep.run(_cfg(out), progress=False)
     recs = _records(out)
     assert len(recs) == 6
+    # Both tasks' programs were compiled ahead, in background threads (ledger_jax.compile_ahead):
+    # their runs compiled no closed-loop chunk on the main thread.
+    for t in TASKS:
+        tm = res["metadata"]["timing"][t]
+        assert tm["compile_ahead"]["ahead"] is True and tm["episodes"] == 3
+        assert "chunk" not in tm["compile_programs_s"], tm["compile_programs_s"]
     return recs
 
 

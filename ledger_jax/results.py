@@ -28,21 +28,23 @@ import tempfile
 import warnings
 from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 
-SUITE_ORDER = ("Counting", "Permanence", "Reference", "Imitation")
-# Paper table column order (Table 1 of the Ledger paper).
-TASK_ORDER = (
-    "BinFill", "PickXtimes", "SwingXtimes", "StopCube",
-    "VideoUnmask", "ButtonUnmask", "VideoUnmaskSwap", "ButtonUnmaskSwap",
-    "PickHighlight", "VideoRepick", "VideoPlaceButton", "VideoPlaceOrder",
-    "MoveCube", "InsertPeg", "PatternLock", "RouteStick",
-)
-SHORT = {
-    "BinFill": "Bin Fill", "PickXtimes": "Pick Xtimes", "SwingXtimes": "Swing Xtimes", "StopCube": "Stop Cube",
-    "VideoUnmask": "Video Umsk", "ButtonUnmask": "Button Umsk", "VideoUnmaskSwap": "Video UmskS",
-    "ButtonUnmaskSwap": "Button UmskS", "PickHighlight": "Pick HighL", "VideoRepick": "Video Repick",
-    "VideoPlaceButton": "Video PlcBtn", "VideoPlaceOrder": "Video PlcOrd", "MoveCube": "Move Cube",
-    "InsertPeg": "Insert Peg", "PatternLock": "Pattern Lock", "RouteStick": "Route Stick",
-}
+def suite_order() -> Tuple[str, ...]:
+    """The suites in the paper's order (the task registry's ``SUITES``)."""
+    from envs.tasks.base import SUITES
+    return tuple(SUITES)
+
+
+def task_order() -> Tuple[str, ...]:
+    """The tasks in the paper's column order (Table 1): the order of the registry ``envs.TASKS``."""
+    import envs
+    return tuple(envs.TASKS)
+
+
+def short(task: str) -> str:
+    """A task's column name in the tables (the task's ``short``; the name itself for a task the
+    registry does not know)."""
+    import envs
+    return getattr(envs.TASKS.get(task), "short", "") or task
 
 
 # What can assist an episode (the privileged parts of the harness), in the record's "assists" list.
@@ -276,7 +278,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], suites: Mapping[str, str],
     by_task: Dict[str, List[Mapping[str, Any]]] = {}
     for r in records:
         by_task.setdefault(r["task"], []).append(r)
-    ordered = [t for t in TASK_ORDER if t in by_task] + sorted(t for t in by_task if t not in TASK_ORDER)
+    ordered = [t for t in task_order() if t in by_task] + sorted(t for t in by_task if t not in task_order())
     tasks: Dict[str, Any] = {}
     seeds = sorted({int(r["seed"]) for rs in by_task.values() for r in rs})
     for t in ordered:
@@ -318,7 +320,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], suites: Mapping[str, str],
 
     def means(key: str, pick=lambda t: True) -> Dict[str, float]:
         out = {}
-        for s in SUITE_ORDER:
+        for s in suite_order():
             vals = [tasks[t][key] for t in tasks if tasks[t]["suite"] == s and pick(t)]
             if vals:
                 out[s] = _mean(vals)
@@ -327,7 +329,7 @@ def aggregate(records: Iterable[Mapping[str, Any]], suites: Mapping[str, str],
     per_seed_suites: Dict[str, Dict[str, float]] = {}
     for s in seeds:
         row = {}
-        for suite in SUITE_ORDER:
+        for suite in suite_order():
             vals = [tasks[t]["per_seed"][str(s)]["success_rate"] for t in tasks
                     if tasks[t]["suite"] == suite and str(s) in tasks[t]["per_seed"]]
             if vals:
@@ -373,13 +375,13 @@ def main_table(results: Mapping[str, Any], method: str) -> str:
     assisted successes in brackets), under a heading naming what was ground truth."""
     tasks = results["tasks"]
     header_groups = []
-    for s in SUITE_ORDER:
-        ts = [t for t in TASK_ORDER if t in tasks and tasks[t]["suite"] == s]
-        ts += sorted(t for t in tasks if tasks[t]["suite"] == s and t not in TASK_ORDER)
+    for s in suite_order():
+        ts = [t for t in task_order() if t in tasks and tasks[t]["suite"] == s]
+        ts += sorted(t for t in tasks if tasks[t]["suite"] == s and t not in task_order())
         if not ts:
             continue
         header_groups.append((s, ts))
-    head1 = "| Method |" + "".join(f" {SHORT.get(t, t)} |" for _, ts in header_groups for t in ts)
+    head1 = "| Method |" + "".join(f" {short(t)} |" for _, ts in header_groups for t in ts)
     head1 += "".join(f" {s} |" for s, _ in header_groups) + " Avg |"
     ncols = head1.count("|") - 1
     sep = "|" + "---|" * ncols
@@ -388,7 +390,7 @@ def main_table(results: Mapping[str, Any], method: str) -> str:
                                     for _, ts in header_groups for t in ts)
     row += "".join(f" {_cell(results['suites'].get(s), sa.get(s))} |" for s, _ in header_groups)
     row += f" {_cell(results['avg'], results.get('avg_assisted'))} |"
-    groups = " · ".join(f"{s}: {', '.join(SHORT.get(t, t) for t in ts)}" for s, ts in header_groups)
+    groups = " · ".join(f"{s}: {', '.join(short(t) for t in ts)}" for s, ts in header_groups)
     n = {tasks[t]['episodes'] for t in tasks}
     settings = results.get("settings") or run_settings(results.get("metadata"))
     ide = results.get("identity_errors") or {}
@@ -412,11 +414,11 @@ EXPERT_NOTES = {"StopCube": "its oracle defers to an expert timed by the task (t
 def _expert_line(tasks: Mapping[str, Any]) -> str:
     """' Deferrals run by the oracle expert (assisted): Stop Cube 2 of 2 (why) ...' for the tasks where it ran."""
     parts = []
-    for t in [t for t in TASK_ORDER if t in tasks] + sorted(t for t in tasks if t not in TASK_ORDER):
+    for t in [t for t in task_order() if t in tasks] + sorted(t for t in tasks if t not in task_order()):
         k = int((tasks[t].get("assists") or {}).get("expert", 0))
         if k:
             why = f": {EXPERT_NOTES[t]}" if t in EXPERT_NOTES else ""
-            parts.append(f"{SHORT.get(t, t)} in {k} of {tasks[t]['episodes']} episodes{why}")
+            parts.append(f"{short(t)} in {k} of {tasks[t]['episodes']} episodes{why}")
     return (" The oracle expert ran deferrals (counted as assisted) in " + "; ".join(parts) + ".") if parts else ""
 
 
@@ -424,7 +426,7 @@ def variance_table(results: Mapping[str, Any], method: str) -> str:
     """Mean ± std over evaluation seeds of each suite mean and of Avg."""
     per_seed = results.get("per_seed", {})
     seeds = sorted(per_seed, key=int)
-    cols = [s for s in SUITE_ORDER if any(s in per_seed[k] for k in seeds)] + ["Avg"]
+    cols = [s for s in suite_order() if any(s in per_seed[k] for k in seeds)] + ["Avg"]
     head = "| Method | " + " | ".join(cols) + " |"
     sep = "|" + "---|" * (len(cols) + 1)
     cells = []
@@ -444,7 +446,7 @@ def summary_figure(results: Mapping[str, Any], title: str = ""):
     from matplotlib.patches import Patch
 
     tasks = results["tasks"]
-    names = [t for s in SUITE_ORDER for t in TASK_ORDER if t in tasks and tasks[t]["suite"] == s]
+    names = [t for s in suite_order() for t in task_order() if t in tasks and tasks[t]["suite"] == s]
     names += [t for t in tasks if t not in names]
     colours = {"Counting": "#3B82F6", "Permanence": "#0D9488", "Reference": "#D97706", "Imitation": "#7C3AED"}
     fig, ax = plt.subplots(figsize=(max(7, 0.6 * len(names) + 4.5), 4.4))
@@ -456,7 +458,7 @@ def summary_figure(results: Mapping[str, Any], title: str = ""):
     ax.bar(x, vals, yerr=errs, capsize=2, color=col)
     ax.bar(x, helped, bottom=vals, color="white", edgecolor=col, hatch="///", linewidth=0.8)
     ax.set_xticks(x)
-    ax.set_xticklabels([SHORT.get(t, t) for t in names], rotation=60, ha="right", fontsize=8)
+    ax.set_xticklabels([short(t) for t in names], rotation=60, ha="right", fontsize=8)
     ax.set_ylim(0, 105)
     ax.set_ylabel("success (%)")
     settings = results.get("settings") or run_settings(results.get("metadata"))

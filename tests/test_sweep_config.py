@@ -156,11 +156,25 @@ def test_identity_errors_count_grounded_decisions_against_the_oracle():
         "tasks"]["BinFill"]["identity_errors"] == {"decisions": 0, "errors": 0, "rate": None}
 
 
+def test_table_names_and_order_come_from_the_task_registry():
+    """results' task order, suite order and column names are the registry's (no copy of its own):
+    a task's ``short`` heads its column, in the paper's order, grouped by the registry's suites."""
+    import envs
+    from envs.tasks.base import SUITES
+    assert R.task_order() == tuple(envs.TASKS) and R.suite_order() == tuple(SUITES)
+    recs = [_rec(t, 7, 0, True) for t in reversed(list(envs.TASKS))]
+    res = R.aggregate(recs, {t: envs.TASKS[t].suite for t in envs.TASKS})
+    head = next(l for l in R.main_table(res, "Ledger").splitlines() if l.startswith("| Method"))
+    cols = [c.strip() for c in head.strip("|").split("|")][1:17]
+    want = [envs.TASKS[t].short for s in SUITES for t in envs.TASKS if envs.TASKS[t].suite == s]
+    assert cols == want and len(set(cols)) == 16 and "Video Umsk" in cols
+
+
 def test_summary_legend_stays_off_the_bars():
     """The legend is outside the axes (it covered RouteStick's bar when it sat inside), the assisted part
     is drawn hatched on top of the unassisted bar, and the title names the settings."""
     import matplotlib.pyplot as plt
-    tasks = list(R.TASK_ORDER)
+    tasks = list(R.task_order())
     suites = dict(zip(tasks, ["Counting"] * 4 + ["Permanence"] * 4 + ["Reference"] * 4 + ["Imitation"] * 4))
     recs = [_rec(t, 7, 0, True, assisted=t == "RouteStick", assists=["expert"] if t == "RouteStick" else [])
             for t in tasks]

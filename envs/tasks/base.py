@@ -276,6 +276,7 @@ class Task:
     """
 
     name: str = ""
+    short: str = ""           # the column name in the paper's tables
     suite: str = ""
     spec: Any = None
     demo_steps: int = 0

@@ -54,6 +54,7 @@ DYN_PERIOD, DYN_RISE, DYN_HOLD, DYN_H, DYN_CLEAR = 90, 8, 6, 0.06, 0.12
 
 class BinFill(Task):
     name = "BinFill"
+    short = "Bin Fill"
     suite = "Counting"
     spec = SceneSpec(cube=N_CUBES, bin=1, button=1)
     FAIL_REASONS = ("early_press", "wrong_count")

@@ -19,6 +19,7 @@ from envs.tasks.containers import ContainerTask, GRID, grid_layout
 
 class ButtonUnmask(ContainerTask):
     name = "ButtonUnmask"
+    short = "Button Umsk"
     n_containers = 15
     n_buttons = 1
     live_in_demo = False

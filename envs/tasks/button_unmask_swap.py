@@ -19,6 +19,7 @@ from envs.tasks.containers import ContainerTask, shape_layout
 
 class ButtonUnmaskSwap(ContainerTask):
     name = "ButtonUnmaskSwap"
+    short = "Button UmskS"
     n_containers = 4
     n_buttons = 2
     live_in_demo = False

@@ -59,6 +59,7 @@ def peg_ends(obs, peg):
 
 class InsertPeg(Task):
     name = "InsertPeg"
+    short = "Insert Peg"
     suite = "Imitation"
     spec = SceneSpec(peg=N_PEGS, box_hole=1)
     demo_steps = 640

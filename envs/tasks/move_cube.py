@@ -77,6 +77,7 @@ def peg_axis_distance(obs, peg, point):
 
 class MoveCube(Task):
     name = "MoveCube"
+    short = "Move Cube"
     suite = "Imitation"
     spec = SceneSpec(cube=1, target=1, peg=1)
     demo_steps = 480

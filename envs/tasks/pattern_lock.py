@@ -70,6 +70,7 @@ def sample_walk(key, n, length):
 
 class PatternLock(Task):
     name = "PatternLock"
+    short = "Pattern Lock"
     suite = "Imitation"
     spec = SceneSpec(target=MAX_N * MAX_N, tool="stick")
     demo_steps = 320

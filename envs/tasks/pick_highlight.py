@@ -26,6 +26,7 @@ HL_START, HL_END = 10, 100
 
 class PickHighlight(Task):
     name = "PickHighlight"
+    short = "Pick HighL"
     suite = "Reference"
     spec = SceneSpec(cube=6, target=6, button=1)
     FAIL_REASONS = ("unhighlighted_cube",)

@@ -36,6 +36,7 @@ REMAIN = "remain static"
 
 class PickXtimes(Task):
     name = "PickXtimes"
+    short = "Pick Xtimes"
     suite = "Counting"
     spec = SceneSpec(cube=3, target=1, button=1)
     FAIL_REASONS = ("wrong_cube", "early_press", "too_many")

@@ -64,6 +64,7 @@ def sample_route(key, difficulty):
 
 class RouteStick(Task):
     name = "RouteStick"
+    short = "Route Stick"
     suite = "Imitation"
     spec = SceneSpec(target=N_TARGETS, stick=N_STICKS, tool="stick")
     demo_steps = 440

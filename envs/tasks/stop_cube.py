@@ -71,6 +71,7 @@ def arrival_tick(k, s_t, pass_ticks, direction):
 
 class StopCube(Task):
     name = "StopCube"
+    short = "Stop Cube"
     suite = "Counting"
     spec = SceneSpec(cube=1, target=1, button=1)
     FAIL_REASONS = ("off_target", "late_press")

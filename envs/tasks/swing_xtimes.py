@@ -42,6 +42,7 @@ ABOVE_XY, ABOVE_Z = 0.03, 0.12
 
 class SwingXtimes(Task):
     name = "SwingXtimes"
+    short = "Swing Xtimes"
     suite = "Counting"
     spec = SceneSpec(cube=3, target=2, button=1)
     FAIL_REASONS = ("too_many_swings", "wrong_cube", "early_press")

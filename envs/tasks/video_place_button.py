@@ -17,6 +17,7 @@ from envs.tasks.placing import MAX_PLACE, PlacingTask
 
 class VideoPlaceButton(PlacingTask):
     name = "VideoPlaceButton"
+    short = "Video PlcBtn"
     demo_steps = 360
 
     def sample(self, key, difficulty):

@@ -18,6 +18,7 @@ from envs.tasks.placing import MAX_PLACE, PlacingTask
 
 class VideoPlaceOrder(PlacingTask):
     name = "VideoPlaceOrder"
+    short = "Video PlcOrd"
     demo_steps = 560
 
     def sample(self, key, difficulty):

@@ -31,6 +31,7 @@ GRID_X, GRID_Y = [-0.20, -0.09, 0.02], [-0.22, -0.11, 0.0, 0.11, 0.22]
 
 class VideoRepick(Task):
     name = "VideoRepick"
+    short = "Video Repick"
     suite = "Reference"
     spec = SceneSpec(cube=NC, button=1)
     demo_steps = 330

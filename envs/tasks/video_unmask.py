@@ -19,6 +19,7 @@ from envs.tasks.containers import ContainerTask, grid_layout
 
 class VideoUnmask(ContainerTask):
     name = "VideoUnmask"
+    short = "Video Umsk"
     n_containers = 15
     demo_steps = 64
 

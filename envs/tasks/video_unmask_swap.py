@@ -19,6 +19,7 @@ from envs.tasks.containers import ContainerTask, shape_layout
 
 class VideoUnmaskSwap(ContainerTask):
     name = "VideoUnmaskSwap"
+    short = "Video UmskS"
     n_containers = 4
     demo_steps = 215
 

@@ -226,6 +226,7 @@ def run(cfg: C.SweepConfig, progress: bool = True, cluster: Optional[DI.Cluster]
     main_thread = threading.current_thread() is threading.main_thread()
     prev = {sig: signal.signal(sig, _request_stop) for sig in (signal.SIGTERM, signal.SIGINT)} if main_thread else {}
     todo = [t for t in job.tasks if pending[t]]
+    H.keep_runners(cfg.compile_ahead + 2)
     ahead = CA.Ahead(todo, lambda t: H.warm_task(envs.TASKS[t], run_cfg, job.planner, job.policy, pending[t]),
                      threads=cfg.compile_ahead)
     try:

@@ -36,6 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from envs.programs import ProgramCache
 from envs.tasks import base
 from envs.tasks import subgoal as sg
 from envs.tasks.demo import demo_over, next_item
@@ -195,16 +196,18 @@ class Runner:
         return out
 
 
-_RUNNERS: Dict = {}
+_RUNNERS = ProgramCache(4)
 
 
 def cached_runner(task: str, backend: str = "auto", chunk: int = 100, states: bool = False) -> Runner:  # host
-    """One compiled Runner per (task, backend, chunk, states) in this process (tests share them)."""
+    """One compiled Runner per (task, backend, chunk, states), the 4 most recently used kept in this
+    process (``envs.programs``: a recording of all 16 tasks would otherwise keep 16)."""
     key = (task, backend, chunk, states)
-    if key not in _RUNNERS:
+    runner = _RUNNERS.get(key)
+    if runner is None:
         import envs
-        _RUNNERS[key] = Runner(envs.make(task, backend=backend), chunk=chunk, states=states)
-    return _RUNNERS[key]
+        runner = _RUNNERS.put(key, Runner(envs.make(task, backend=backend), chunk=chunk, states=states))
+    return runner
 
 
 def run_episodes(task: str, indices: Sequence[int] = range(50), split: str = "test", seed: int = 0,

@@ -30,6 +30,19 @@ def pytest_sessionstart(session):
     enable_compilation_cache()
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _release_programs():
+    """Each test file's runners and compiled programs go when the file is done: a worker that kept
+    every file's would reach the kernel's limit on memory mappings (``envs.programs``) and die in
+    the compiler. The next file that needs a program loads it from the persistent cache."""
+    yield
+    import jax
+
+    from envs.programs import clear_all
+    clear_all()
+    jax.clear_caches()
+
+
 def pytest_sessionfinish(session, exitstatus):
     if _skipped_outside_gpu and not os.environ.get("PYTEST_XDIST_WORKER") and session.exitstatus == 0:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED

@@ -15,7 +15,7 @@ planner's annotated frame), ``timing`` (``RunTiming``).
 The low-level policy is any ``policies.base.Policy`` (registry ``policies.POLICIES``): the loop
 calls its ``init``/``begin``/``act`` on the device and ``before_chunk`` on the host.
 """
-from ledger_jax.harness.scheduler import TaskRunner, run_task, warm_task
+from ledger_jax.harness.scheduler import TaskRunner, keep_runners, run_task, warm_task
 from ledger_jax.harness.timing import RunTiming, device_peak_bytes
 
-__all__ = ["RunTiming", "TaskRunner", "device_peak_bytes", "run_task", "warm_task"]
+__all__ = ["RunTiming", "TaskRunner", "device_peak_bytes", "keep_runners", "run_task", "warm_task"]

@@ -20,7 +20,6 @@ import dataclasses
 import functools
 import os
 import sys
-import threading
 import time
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
@@ -28,6 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.programs import ProgramCache
 from envs.tasks import base as TB
 from envs.tasks import subgoal as sg
 from ledger_jax import sharding as SH
@@ -345,14 +345,13 @@ def _compile(program, *args) -> None:
         program.lower(*args).compile()
 
 
-_RUNNERS: Dict[tuple, TaskRunner] = {}
+RUNNER_CACHE = 4      # runners kept per process (envs.programs: each holds its compiled programs)
+_RUNNERS = ProgramCache(RUNNER_CACHE)
 # The sweep config's fields a runner is built from (with batch, devices, chunk, videos and the
 # policy's key): the runner cache's key and the traced programs'. A field the runner reads goes here.
 RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner", "perception", "on_defer", "perception_res",
                  "perception_every", "perception_shadows", "captioner")
 
-
-_RUNNERS_LOCK = threading.Lock()
 
 
 def _runner(task, cfg, planner, policy, queue, env=None) -> Tuple[TaskRunner, int]:
@@ -362,13 +361,16 @@ def _runner(task, cfg, planner, policy, queue, env=None) -> Tuple[TaskRunner, in
     if env is not None:
         return TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy, env=env), B
     key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key)
-    with _RUNNERS_LOCK:
-        runner = _RUNNERS.get(key)
+    runner = _RUNNERS.get(key)
     if runner is None:
-        runner = TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy)
-        with _RUNNERS_LOCK:
-            runner = _RUNNERS.setdefault(key, runner)
+        runner = _RUNNERS.put(key, TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy))
     return runner, B
+
+
+def keep_runners(n: int) -> None:
+    """Keep at least ``n`` runners cached (a sweep compiling N tasks ahead keeps N + 2: the task
+    stepping, the N compiled for it, and one to spare)."""
+    _RUNNERS.ensure(n)
 
 
 def warm_task(task, cfg, planner, policy, queue) -> None:

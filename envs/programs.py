@@ -55,6 +55,15 @@ class ProgramCache:
         with self._lock:
             self.capacity = max(self.capacity, int(capacity))
 
+    def items(self):
+        """A snapshot of the ``(key, runner)`` pairs, least recently used first."""
+        with self._lock:
+            return list(self._items.items())
+
+    def pop(self, key: Hashable, default: Any = None) -> Any:
+        with self._lock:
+            return self._items.pop(key, default)
+
     def clear(self) -> None:
         with self._lock:
             self._items.clear()

@@ -82,6 +82,8 @@ def pytest_runtest_logreport(report):
 
 @pytest.hookimpl(trylast=True)
 def pytest_terminal_summary(terminalreporter):
+    if _COMPILE_REPORT:
+        _compile_summary(terminalreporter)
     if _skipped_outside_gpu:
         terminalreporter.section("skipped outside the gpu marker (a failure)")
         for nodeid in _skipped_outside_gpu:
@@ -112,7 +114,7 @@ if _COMPILE_REPORT:
         yield
         _current_test[0] = None
 
-    def pytest_terminal_summary(terminalreporter):
+    def _compile_summary(terminalreporter):
         rows = sorted(_compile_by_test.items(), key=lambda kv: -kv[1][0])[:_COMPILE_REPORT]
         terminalreporter.section("JAX compile time per test (setup + call; subprocesses not counted)")
         total = sum(v[0] for v in _compile_by_test.values())

@@ -1,8 +1,7 @@
 """A sweep's episode records do not depend on how it ran: hard kills and batch neighbours (CPU).
 
-Two cheap tasks without a demonstration (PickXtimes, SwingXtimes), the ledger planner, batch 1:
-the settings test_workers.py runs, so their XLA programs are shared through the test run's compile
-cache. One uninterrupted in-process sweep (module fixture, 2 tasks x 3 episodes) is the reference
+Two cheap tasks without a demonstration (PickXtimes, SwingXtimes), the ledger planner on the
+simulator's tracks (``perception="oracle"``, see below), batch 1. One uninterrupted in-process sweep (module fixture, 2 tasks x 3 episodes) is the reference
 for both tests; its batch-1 runners are reused in-process by the resume.
 
 - Resume after ``SIGKILL`` (no handler runs, unlike SIGTERM's orderly stop): a subprocess sweep of
@@ -11,7 +10,12 @@ for both tests; its batch-1 runners are reused in-process by the resume.
   uninterrupted run's, episode by episode, and the file has no unreadable line left.
 - Batch independence: the same PickXtimes episodes in batches of 1, 3 and 8 with different
   neighbours (and continuous batching refilling slots) give the same records: status, reason, steps,
-  every decision (prompt hash, plan, subgoal, tick) and every completed step.
+  every decision (prompt hash, plan, subgoal, tick) and every completed step. On the simulator's
+  tracks, that is: the same episode's body positions differ between batch sizes by float rounding
+  (up to 1e-5 m on PickXtimes between batches 1, 3 and 8: the executor's and controller's batched
+  arithmetic), which the oracle memory's 0.1-pixel positions never show; the pixel tracker's masks
+  turn it into a changed edge pixel on about 1.5% of frames and a track position 0.2 pixels off
+  (docs/PERCEPTION.md), so under pixels a decision's prompt may differ between batch sizes.
 - Compiling ahead changes nothing: the reference sweep (two tasks) compiles its runners in
   background threads while a task steps (``ledger_jax.compile_ahead``), the single-task sweeps of
   the batch test compile theirs in turn, and their records are compared episode by episode.
@@ -35,7 +39,8 @@ TIMING = {"wall_s", "planner_latency_s"}      # the only fields that may differ 
 
 
 def _cfg(out, **kw):
-    base = dict(tasks=TASKS, episodes=3, seeds=(7,), batch=1, backend="cpu", out=str(out), videos=0)
+    base = dict(tasks=TASKS, episodes=3, seeds=(7,), batch=1, backend="cpu", out=str(out), videos=0,
+                perception="oracle")
     base.update(kw)
     return C.SweepConfig(**base)
 
@@ -64,7 +69,7 @@ def test_resume_after_sigkill_equals_an_uninterrupted_run(reference, tmp_path):
     out = tmp_path / "killed"
     ep = out / "episodes.jsonl"
     cmd = [sys.executable, "-m", "ledger_jax.sweep", "--tasks", ",".join(TASKS), "--episodes", "3", "--batch", "1",
-           "--backend", "cpu", "--videos", "0", "--out", str(out), "--no-progress"]
+           "--backend", "cpu", "--videos", "0", "--perception", "oracle", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, env=dict(os.environ, PYTHONUNBUFFERED="1"), cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT)
     deadline = time.time() + 900

@@ -44,6 +44,7 @@ from ledger_jax.ledger import tracker as TR
 
 EXEC_DONE_FALLBACK = 20      # control steps after the policy finished its step with no boundary event
 EXIT_DIV = 8                 # early exit: a chunk ends once 1 / EXIT_DIV of its running slots stopped
+RENDER_OPT_MIN_BATCH = 8     # CPU: rendering programs of at least this batch compile at XLA level 1 (``jit_options``)
 
 
 @struct.dataclass
@@ -229,21 +230,24 @@ def privileged_steps(loop: Loop, slots: Slot):
     return jax.vmap(loop.policy.privileged_steps)(slots.pol)
 
 
-def jit_options() -> Dict[str, Any]:
+def jit_options(renders: bool = False) -> Dict[str, Any]:
     """Cheaper XLA code generation on CPU: compile time dominates CPU sweeps (tens of seconds per
     task), while the step itself barely changes speed (measured on the PickXtimes chunk: 35% less
     compile time, same run time); neither changes a result. XLA's classic fusion emitters
     (``xla_cpu_use_fusion_emitters=False``) would halve the XLA time again but change episodes
-    (docs/STARTUP.md), so they are not used. The same options for every batch size: level 1 would
-    run the pixel tracker's renderer about 3x faster on large batches, but it changes the rendered
-    pixels, so an episode's record would depend on the batch it ran in (docs/PERCEPTION.md)."""
+    (docs/STARTUP.md), so they are not used. ``renders``: the program renders frames (pixel
+    perception) for enough worlds that level 1 pays: the renderer runs about 3x faster at level 1,
+    but a whole closed-loop chunk compiles about 50 s longer (measured on the 2-core CPU: RouteStick
+    and VideoUnmask, 2 episodes each: 110-135 s against 59-63 s compiling, the renders of 2 x 1300
+    steps 21 s against 58 s; docs/PERCEPTION.md), so the runner asks for it from a batch of
+    ``RENDER_OPT_MIN_BATCH``."""
     if jax.default_backend() == "cpu":
-        return {"compiler_options": {"xla_backend_optimization_level": 0,
+        return {"compiler_options": {"xla_backend_optimization_level": 1 if renders else 0,
                                      "xla_llvm_disable_expensive_passes": True}}
     return {}
 
 
-def jit(fn, **kw):
+def jit(fn, renders: bool = False, **kw):
     """``jax.jit`` with ``jit_options``."""
-    return jax.jit(fn, **kw, **jit_options())
+    return jax.jit(fn, **kw, **jit_options(renders))
 

@@ -76,10 +76,11 @@ class TaskRunner:
         loop = self.loop
         # The big units go through the traced-program cache where it applies (``_program``).
         self._export = self._export_key(env)
+        renders = bool(self.perception.renders) and self.B >= D.RENDER_OPT_MIN_BATCH
         self._jit_chunk = self._program("chunk", shard(functools.partial(D.chunk, loop), in_axes=(0, None),
-                                                       out_axes=(0, 1, None)), donate=(0,))
+                                                       out_axes=(0, 1, None)), donate=(0,), renders=renders)
         self._jit_fresh = self._program("fresh", shard(jax.vmap(functools.partial(D.fresh, loop)), in_axes=(0,) * 3,
-                                                       out_axes=0))
+                                                       out_axes=0), renders=renders)
         # Every unit that returns slots goes through ``_program``, so their outputs share one placement
         # and the units taking slots compile once (each input placement is its own executable).
         self._jit_select = self._program("select", shard(D.select, in_axes=(0,) * 3, out_axes=0), donate=(2,))
@@ -105,12 +106,12 @@ class TaskRunner:
                 self.policy.key, self.record_video, f"{type(p).__module__}.{type(p).__qualname__}", repr(p.cfg),
                 repr(self.loop.bcfg), jax.default_backend())
 
-    def _program(self, name, fn, donate=()):
+    def _program(self, name, fn, donate=(), renders=False):
         """``fn`` jitted: through the traced-program cache when this runner may use it."""
         if self._export is None:
-            return D.jit(fn, donate_argnums=donate)
+            return D.jit(fn, renders=renders, donate_argnums=donate)
         from ledger_jax import export_cache as EC
-        return EC.ExportedJit(name, fn, self._export, donate_argnums=donate, **D.jit_options())
+        return EC.ExportedJit(name, fn, self._export, donate_argnums=donate, **D.jit_options(renders))
 
     def _bind(self, policy, split: str):
         """The loaded policy with the run's deferral (``on_defer``), bound to this task."""

@@ -353,7 +353,6 @@ RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner", "perception", "
                  "perception_every", "perception_shadows", "captioner")
 
 
-
 def _runner(task, cfg, planner, policy, queue, env=None) -> Tuple[TaskRunner, int]:
     """The cached runner of a run of ``queue`` (built on first use) and its batch."""
     n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)

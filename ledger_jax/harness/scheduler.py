@@ -383,11 +383,11 @@ def warm_task(task, cfg, planner, policy, queue) -> None:
 
 def run_task(task, cfg, planner, policy, queue, on_done, env=None, should_stop=None,
              timings: Optional[Dict[str, Any]] = None) -> Dict[str, Any]:
-    from ledger_jax.config import privilege
     """Run the (seed, index) episodes of ``queue`` for one task; returns its timing
     (``RunTiming.as_dict``: wall, compile and steady-state seconds, chunks, slot steps).
     ``timings``: also stored there under the task's name, even when the run is interrupted
     (then with ``"interrupted": True``), so a stopped sweep still reports where its time went."""
+    from ledger_jax.config import privilege
     queue = list(queue)
     runner, B = _runner(task, cfg, planner, policy, queue, env)
     runner.use(planner, policy)

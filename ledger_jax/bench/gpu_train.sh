@@ -6,16 +6,19 @@
 #   bench_small      python -m ledger_jax.bench train --config small --batch ${SMALL_BATCH:-256}
 #   bench_pi05       ... --config pi05 --batch 32 --lora --remat (frozen Gemma weights in bf16: fits 80 GB)
 #   bench_pi05_full  ... --config pi05 --batch 32 --no-lora --remat --no-ema (full fine-tune; may not fit)
-#   record           (with TRAIN_RECORD=TASKS) python -m ledger_jax.record of those tasks' train split into
-#                    /tmp/demos (states, ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx}
-#                    --batch ${RECORD_BATCH:-256}) for at most ${RECORD_S:-240} s; the episodes committed by then
-#                    stay readable and become TRAIN_DATA (a fresh machine keeps no dataset between calls)
+#   record           (with TRAIN_RECORD=TASKS) python -m ledger_jax.record of those tasks' train split (states,
+#                    ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx} --batch ${RECORD_BATCH:-64})
+#                    in ${RECORD_PROCS:-8} processes at once for at most ${RECORD_S:-240} s, merged into /tmp/demos
+#                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
+#                    TRAIN_DATA (a fresh machine keeps no dataset between calls; RECORD_KEEP=1 reuses /tmp/demos
+#                    when the machine is the last call's); RECORD_ARGS: more recorder flags (e.g. --res 64)
 #   train            python -m ledger_jax.train --config ${TRAIN_CONFIG:-small} on the dataset directory $TRAIN_DATA until the
 #                    deadline (SIGTERM saves a checkpoint), resuming from the exported checkpoint in
 #                    $TRAIN_FROM (default checkpoints/small, when it holds checkpoint.json); then the
 #                    checkpoint is exported to $OUT/ckpt/ as files of at most 16 MB (bf16 parameters; the
 #                    AdamW state only when everything fits in 96 MB, else AdamW resumes fresh). Bring
-#                    $OUT/ckpt back as $TRAIN_FROM to continue in the next call.
+#                    $OUT/ckpt back as $TRAIN_FROM to continue in the next call (a machine kept from the last
+#                    call continues its own /tmp/train_small). TRAIN_ARGS: more trainer flags (e.g. --batch 128).
 # Every figure: samples/s and MFU against the bf16 matmul rate measured in the same process.
 # Results: $OUT/summary.txt (the commands, their JSON lines and a table last), $OUT/logs.tgz, $OUT/ckpt/.
 set -u
@@ -27,24 +30,48 @@ B="python3 -m ledger_jax.bench train --json"
 has bench_small && run bench_train_small 150 $B --config small --batch "${SMALL_BATCH:-256}"
 has bench_pi05 && run bench_train_pi05 240 $B --config pi05 --batch 32 --lora --remat
 has bench_pi05_full && run bench_train_pi05_full 200 $B --config pi05 --batch 32 --no-lora --remat --no-ema
-if has record && [ -n "${TRAIN_RECORD:-}" ]; then
-  rm -rf /tmp/demos
-  run record_demos "${RECORD_S:-240}" python3 -m ledger_jax.record --tasks "$TRAIN_RECORD" --split train --seeds 0 \
-    --episodes "${RECORD_EPISODES:-64}" --format states --backend "${RECORD_BACKEND:-mjx}" --batch "${RECORD_BATCH:-256}" \
-    --out /tmp/demos --no-progress
-  python3 -m ledger_jax.data info /tmp/demos 2>&1 | tail -3 | tee -a "$OUT/summary.txt"
+if has record && [ -n "${TRAIN_RECORD:-}" ] && [ -f /tmp/demos/meta/info.json ] && [ -n "${RECORD_KEEP:-}" ]; then
+  echo "=== record_demos: kept /tmp/demos from the last call on this machine" | tee -a "$OUT/summary.txt"
+  python3 -m ledger_jax.data info /tmp/demos 2>&1 | head -1 | tee -a "$OUT/summary.txt"
+  TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
+elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
+  # ${RECORD_PROCS:-8} recorder processes share the card, task k of the list in process k mod RECORD_PROCS (their
+  # compiles run at once on the host's cores); the parts are merged into /tmp/demos
+  rm -rf /tmp/demos /tmp/demos_part*
+  mapfile -t TL < <(python3 -c "import envs, sys; from ledger_jax.config import resolve_tasks; from ledger_jax.workers import MEASURED_S_PER_EPISODE as M
+print(chr(10).join(sorted(resolve_tasks(sys.argv[1].split(','), envs.TASKS), key=lambda t: -M.get(t, 0))))" "$TRAIN_RECORD")
+  P=${RECORD_PROCS:-8}; lim=${RECORD_S:-240}; pids=(); parts=()
+  echo "=== record_demos: ${#TL[@]} tasks in $P processes, ${RECORD_EPISODES:-64} episodes a task, ${lim}s" | tee -a "$OUT/summary.txt"
+  t0=$(date +%s)
+  for ((k = 0; k < P && k < ${#TL[@]}; k++)); do
+    mine=""; for ((i = k; i < ${#TL[@]}; i += P)); do mine="${mine:+$mine,}${TL[$i]}"; done
+    timeout --signal=TERM --kill-after=20 "$lim" python3 -m ledger_jax.record --tasks "$mine" --split train --seeds 0 \
+      --episodes "${RECORD_EPISODES:-64}" --format states --backend "${RECORD_BACKEND:-mjx}" --batch "${RECORD_BATCH:-64}" \
+      --out /tmp/demos_part$k ${RECORD_ARGS:-} --no-progress > "$OUT/record_demos_$k.log" 2>&1 &
+    pids+=($!); parts+=(/tmp/demos_part$k)
+  done
+  for p in "${pids[@]}"; do wait "$p"; done
+  echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
+  have=(); for d in "${parts[@]}"; do [ -f "$d/meta/info.json" ] && have+=("$d"); done
+  python3 -m ledger_jax.data merge /tmp/demos "${have[@]}" 2>&1 | tail -2 | tee -a "$OUT/summary.txt"
+  python3 -m ledger_jax.data info /tmp/demos 2>&1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
 fi
 if has train && [ -n "${TRAIN_DATA:-}" ]; then
-  RUN=/tmp/train_small; FROM=${TRAIN_FROM:-checkpoints/small}; rm -rf "$RUN"; RESUME=""
-  if [ -f "$FROM/checkpoint.json" ]; then
+  RUN=/tmp/train_small; FROM=${TRAIN_FROM:-checkpoints/small}; RESUME=""
+  if ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then   # a machine kept from the last call: its run goes on
+    RESUME="--resume"; echo "resuming $RUN (kept on this machine)" | tee -a "$OUT/summary.txt"
+  elif [ -f "$FROM/checkpoint.json" ]; then
+    rm -rf "$RUN"
     python3 -m ledger_jax.train.export import "$RUN" "$FROM" 2>&1 | tail -1 | tee -a "$OUT/summary.txt" && RESUME="--resume"
+  else
+    rm -rf "$RUN"
   fi
   left=$(( DEADLINE - SECONDS - 75 ))   # leave time for the export
   echo "=== train_${TRAIN_CONFIG:-small}: ${left}s on $TRAIN_DATA $RESUME" | tee -a "$OUT/summary.txt"
   if [ "$left" -gt 60 ]; then
     timeout --signal=TERM --kill-after=45 "$left" python3 -m ledger_jax.train --config "${TRAIN_CONFIG:-small}" --data "$TRAIN_DATA" \
-      --steps "${TRAIN_STEPS:-20000}" --out "$RUN" $RESUME --no-progress > "$OUT/train_small.log" 2>&1
+      --steps "${TRAIN_STEPS:-20000}" --out "$RUN" $RESUME ${TRAIN_ARGS:-} --no-progress > "$OUT/train_small.log" 2>&1
     echo "rc=$? (130: stopped at the deadline with a checkpoint)" | tee -a "$OUT/summary.txt"
     [ -f "$RUN/metrics.jsonl" ] && cp "$RUN/metrics.jsonl" "$OUT/train_metrics.log" && tail -1 "$RUN/metrics.jsonl" | tee -a "$OUT/summary.txt"
     if ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then

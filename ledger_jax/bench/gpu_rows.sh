@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# The paper's four rows with one set of trained weights, on one GPU in one device call, from the repo root:
+#   bash ledger_jax/bench/gpu_rows.sh [oracle] [none] [ledger] [tracker-only]     (no names: all four, this order)
+# Weights: the training run /tmp/train_small when this machine kept it from the last call (gpu_train.sh),
+# else the exported checkpoint in $ROWS_FROM (default checkpoints/small; python -m ledger_jax.train.export import).
+# Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels
+#   --on-defer hold --backend mjx --split test --seeds ${ROWS_SEEDS:-7} --tasks ${ROWS_TASKS:-all}
+#   --episodes ${ROWS_EPISODES:-10} --batch ${ROWS_BATCH:-10} --workers ${ROWS_WORKERS:-8} ${ROWS_ARGS:-}
+# into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the call's deadline comes; a row cut
+# short is continued by the next call with --resume when ROWS_RESUME=1 and the machine is the same.
+# Results: $OUT/summary.txt (commands, walls, each row's table), $OUT/rows_P.tgz (the sweep folder without
+# videos), $OUT/logs.tgz.
+set -u
+OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
+source ledger_jax/bench/gpu_common.sh
+rows=("$@"); [ ${#rows[@]} -eq 0 ] && rows=(oracle none ledger tracker-only)
+RUN=/tmp/train_small
+if ! ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then
+  RUN=/tmp/rows_ckpt; rm -rf "$RUN"
+  python3 -m ledger_jax.train.export import "$RUN" "${ROWS_FROM:-checkpoints/small}" 2>&1 | tail -1 | tee -a "$OUT/summary.txt"
+fi
+echo "weights: $RUN (latest step $(ls "$RUN"/checkpoints | sort -n | tail -1))" | tee -a "$OUT/summary.txt"
+for P in "${rows[@]}"; do
+  dir=/tmp/rows/$P; extra=""
+  if [ -n "${ROWS_RESUME:-}" ] && [ -d "$dir" ]; then extra="--resume"; else rm -rf "$dir"; fi
+  left=$(( DEADLINE - SECONDS ))
+  if [ "$left" -lt 60 ]; then echo "=== row $P: skipped (deadline)" | tee -a "$OUT/summary.txt"; continue; fi
+  echo "=== row $P: ${left}s" | tee -a "$OUT/summary.txt"
+  t0=$(date +%s)
+  timeout --signal=TERM --kill-after=30 "$left" python3 -m ledger_jax.sweep --policy pi05 --checkpoint "$RUN" \
+    --planner "$P" --perception pixels --on-defer hold --backend mjx --split test --seeds "${ROWS_SEEDS:-7}" \
+    --tasks "${ROWS_TASKS:-all}" --episodes "${ROWS_EPISODES:-10}" --batch "${ROWS_BATCH:-10}" \
+    --workers "${ROWS_WORKERS:-8}" --out "$dir" $extra ${ROWS_ARGS:-} --no-progress > "$OUT/row_$P.log" 2>&1
+  echo "rc=$? wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
+  [ -f "$dir/table.md" ] && cat "$dir/table.md" | tee -a "$OUT/summary.txt"
+  [ -f "$dir/table.md" ] || tail -5 "$OUT/row_$P.log" | sed 's/^/    /' | tee -a "$OUT/summary.txt"
+  tar czf "$OUT/rows_$P.tgz" -C /tmp/rows --exclude='*.mp4' "$P" 2>/dev/null || true
+done
+finish
+exit 0

@@ -3,6 +3,7 @@ demonstration each) recorded on the cpu backend at 32x32 in both formats, checke
 readers (pyarrow, OpenCV), re-rendered on the device bit for bit against the frames the episodes
 showed (their live poses drawn as the pi0.5 runner draws them), read back through ``open_dataset``
 against NumPy references, resumed and refused."""
+import dataclasses
 import json
 import os
 import shutil
@@ -256,3 +257,41 @@ def test_frame_cache_gives_the_host_path_frames(recorded, tmp_path, capsys):
     # resuming the build writes the rest and the frames are the same
     CA.build_cache(open_dataset(root), progress=False)
     np.testing.assert_array_equal(open_dataset(root).images(samples, fields["memory_index"])["memory"], want["memory"])
+
+
+def test_merge_renumbers_episodes_and_keeps_their_arrays(recorded, runner_for, tmp_path, capsys):
+    """``python -m ledger_jax.data merge``: a second recording (seed 1) and the fixture's dataset become
+    one states dataset whose episodes are the sources' in order, array for array; overlapping episode
+    keys and a different resolution are refused, and nothing readable is left behind."""
+    from ledger_jax.data.__main__ import main as data_main
+    other = str(tmp_path / "seed1")
+    record(dataclasses.replace(SETTINGS, seeds=(1,), episodes=1, format="states", batch=1), other, progress=False,
+           runner_for=runner_for)
+    out = str(tmp_path / "merged")
+    assert data_main(["merge", out, recorded[0], other]) == 0
+    assert "3 episodes" in capsys.readouterr().out
+    ds, a, b = open_dataset(out), open_dataset(recorded[0]), open_dataset(other)
+    assert ds.format == "states" and json.load(open(os.path.join(out, schema.INFO_PATH)))["formats"] == ["states"]
+    sources = [(a, 0), (a, 1), (b, 0)]
+    assert [(e["seed"], e["index"]) for e in ds.episodes] == [(0, 0), (0, 1), (1, 0)]
+    assert [e["episode_index"] for e in ds.episodes] == [0, 1, 2]
+    for k, (src, e) in enumerate(sources):
+        for name, arr in src.arrays(e).items():
+            np.testing.assert_array_equal(ds.arrays(k)[name], arr, err_msg=f"episode {k} {name}")
+    assert len(ds.samples()) == len(a.samples()) + len(b.samples())
+    instructions = list(dict.fromkeys(e["tasks"][0] for src, e in ((s, s.episodes[i]) for s, i in sources)))
+    assert [json.loads(x) for x in open(os.path.join(out, schema.TASKS_PATH))] == \
+        [{"task_index": i, "task": t} for i, t in enumerate(instructions)]
+    att = [json.loads(x) for x in open(os.path.join(out, schema.ATTEMPTS_PATH))]
+    assert sorted(x["episode_index"] for x in att if x["status"] == "success") == [0, 1, 2]
+    assert json.load(open(os.path.join(out, schema.RECORD_PATH)))["settings"]["seeds"] == [0, 1]
+    # the same episodes twice, and a source of another resolution, are refused before anything is written
+    assert data_main(["merge", str(tmp_path / "twice"), other, other]) == 2
+    assert "is also in" in capsys.readouterr().err and not os.path.exists(tmp_path / "twice")
+    odd = str(tmp_path / "odd")
+    shutil.copytree(other, odd)
+    info = json.load(open(os.path.join(odd, schema.INFO_PATH)))
+    json.dump(dict(info, res=64), open(os.path.join(odd, schema.INFO_PATH), "w"))
+    assert data_main(["merge", str(tmp_path / "mixed"), other, odd]) == 2
+    assert "field 'res'" in capsys.readouterr().err
+    assert data_main(["merge", out, other]) == 2                                     # not empty

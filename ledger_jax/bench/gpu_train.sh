@@ -11,7 +11,9 @@
 #                    in ${RECORD_PROCS:-8} processes at once for at most ${RECORD_S:-240} s, merged into /tmp/demos
 #                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
 #                    TRAIN_DATA (a fresh machine keeps no dataset between calls; RECORD_KEEP=1 reuses /tmp/demos
-#                    when the machine is the last call's); RECORD_ARGS: more recorder flags (e.g. --res 64)
+#                    when the machine is the last call's); RECORD_ARGS: more recorder flags (e.g. --res 64);
+#                    RECORD_SEEDS (default 0); RECORD_PLATFORM=cpu runs the recorders' JAX on the host's cores
+#                    (with RECORD_BACKEND=cpu: C MuJoCo); RECORD_CARRIED: carried states datasets merged in too
 #   train            python -m ledger_jax.train --config ${TRAIN_CONFIG:-small} on the dataset directory $TRAIN_DATA until the
 #                    deadline (SIGTERM saves a checkpoint), resuming from the exported checkpoint in
 #                    $TRAIN_FROM (default checkpoints/small, when it holds checkpoint.json); then the
@@ -45,14 +47,17 @@ print(chr(10).join(sorted(resolve_tasks(sys.argv[1].split(','), envs.TASKS), key
   t0=$(date +%s)
   for ((k = 0; k < P && k < ${#TL[@]}; k++)); do
     mine=""; for ((i = k; i < ${#TL[@]}; i += P)); do mine="${mine:+$mine,}${TL[$i]}"; done
-    timeout --signal=TERM --kill-after=20 "$lim" python3 -m ledger_jax.record --tasks "$mine" --split train --seeds 0 \
+    ${RECORD_PLATFORM:+env JAX_PLATFORMS=$RECORD_PLATFORM} timeout --signal=TERM --kill-after=20 "$lim" \
+      python3 -m ledger_jax.record --tasks "$mine" --split train --seeds "${RECORD_SEEDS:-0}" \
       --episodes "${RECORD_EPISODES:-64}" --format states --backend "${RECORD_BACKEND:-mjx}" --batch "${RECORD_BATCH:-64}" \
       --out /tmp/demos_part$k ${RECORD_ARGS:-} --no-progress > "$OUT/record_demos_$k.log" 2>&1 &
     pids+=($!); parts+=(/tmp/demos_part$k)
   done
   for p in "${pids[@]}"; do wait "$p"; done
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
-  have=(); for d in "${parts[@]}"; do [ -f "$d/meta/info.json" ] && have+=("$d"); done
+  have=(); for d in ${RECORD_CARRIED:-} "${parts[@]}"; do
+    [ -f "$d/meta/info.json" ] && [ "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['total_episodes'])" "$d/meta/info.json")" -gt 0 ] && have+=("$d")
+  done
   python3 -m ledger_jax.data merge /tmp/demos "${have[@]}" 2>&1 | tail -2 | tee -a "$OUT/summary.txt"
   python3 -m ledger_jax.data info /tmp/demos 2>&1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}

@@ -9,7 +9,8 @@ their states files, joins ``meta/tasks.jsonl`` by instruction and ``meta/attempt
 new episode indices, and writes ``meta/info.json`` last, so an interrupted merge leaves no dataset
 that reads as whole. The sources must share the format, resolution, split and states version, and
 no (task, split, seed, index) episode key may be in two of them. Only the ``states`` format is
-merged: LeRobot parquet files carry their episode and task indices in every row.
+merged (a source holding both formats gives its states): LeRobot parquet files carry their episode
+and task indices in every row.
 """
 from __future__ import annotations
 
@@ -23,7 +24,8 @@ from ledger_jax.data.dataset import DatasetError, committed_episodes, read_json,
 from ledger_jax.record.store import attempt_key
 from ledger_jax.results import atomic_write
 
-SAME = ("formats", "res", "split", "states_version", "fps", "robot_type")
+SAME = ("res", "split", "states_version", "fps", "robot_type")
+LEROBOT_ONLY = ("codebase_version", "total_videos", "data_path", "video_path", "features")
 
 
 def _link_or_copy(src: str, dst: str) -> None:
@@ -42,7 +44,7 @@ def merge(out: str, sources: Sequence[str]) -> Dict[str, Any]:  # host
         raise DatasetError(f"{out}: not empty; merge writes a new dataset")
     infos = [read_json(s, schema.INFO_PATH) for s in sources]
     for s, info in zip(sources, infos):
-        if info.get("formats") != ["states"]:
+        if "states" not in (info.get("formats") or []):
             raise DatasetError(f"{s}: formats {info.get('formats')}; merge joins datasets of the 'states' format only "
                                f"(LeRobot parquet rows carry their episode and task indices)")
         for f in SAME:
@@ -84,7 +86,7 @@ def merge(out: str, sources: Sequence[str]) -> Dict[str, Any]:  # host
             if task in scenes and scenes[task] != scene:
                 raise DatasetError(f"{s}: task {task}'s scene differs from the one in an earlier source")
             scenes[task] = scene
-    settings = dict(records[0])
+    settings = dict(records[0], format="states")
     settings["tasks"] = list(dict.fromkeys(t for r in records for t in r["tasks"]))
     settings["seeds"] = sorted({int(x) for r in records for x in r["seeds"]})
     settings["episodes"] = max(int(r["episodes"]) for r in records)
@@ -95,7 +97,8 @@ def merge(out: str, sources: Sequence[str]) -> Dict[str, Any]:  # host
     atomic_write(os.path.join(out, schema.EPISODES_PATH), "".join(json.dumps(e) + "\n" for e in episodes))
     atomic_write(os.path.join(out, schema.ATTEMPTS_PATH), "".join(json.dumps(a) + "\n" for a in attempts))
     n = len(episodes)
-    info = dict(infos[0], total_episodes=n, total_frames=frames, total_tasks=len(tasks),
+    info = {k: v for k, v in infos[0].items() if k not in LEROBOT_ONLY}
+    info = dict(info, formats=["states"], total_episodes=n, total_frames=frames, total_tasks=len(tasks),
                 total_chunks=schema.episode_chunk(n - 1) + 1 if n else 0,
                 splits={infos[0]["split"]: f"0:{n}"} if n else {}, scenes=scenes)
     atomic_write(os.path.join(out, schema.INFO_PATH), json.dumps(info, indent=1))

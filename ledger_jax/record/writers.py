@@ -24,7 +24,7 @@ def episode_meta(log: EpisodeLog, k: int) -> Dict[str, Any]:
 
 def stage_states(store, k: int, log: EpisodeLog) -> Dict[str, str]:
     path = os.path.join(store.staging(f"{k:06d}"), "states.npz")
-    np.savez(path, **log.arrays)
+    np.savez_compressed(path, **log.arrays)
     return {schema.states_path(k): path}
 
 

@@ -3,8 +3,8 @@
 #   bash ledger_jax/bench/gpu_rows.sh [oracle] [none] [ledger] [tracker-only]     (no names: all four, this order)
 # Weights: the training run /tmp/train_small when this machine kept it from the last call (gpu_train.sh),
 # else the exported checkpoint in $ROWS_FROM (default checkpoints/small; python -m ledger_jax.train.export import).
-# Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels
-#   --on-defer hold --backend mjx --split test --seeds ${ROWS_SEEDS:-7} --tasks ${ROWS_TASKS:-all}
+# Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels (the
+#   oracle row: --perception oracle, its subgoals come from the simulator) --on-defer hold --backend mjx --split test --seeds ${ROWS_SEEDS:-7} --tasks ${ROWS_TASKS:-all}
 #   --episodes ${ROWS_EPISODES:-10} --batch ${ROWS_BATCH:-10} --workers ${ROWS_WORKERS:-8} ${ROWS_ARGS:-}
 # into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the call's deadline comes; a row cut
 # short is continued by the next call with --resume when ROWS_RESUME=1 and the machine is the same.
@@ -28,7 +28,7 @@ for P in "${rows[@]}"; do
   echo "=== row $P: ${left}s" | tee -a "$OUT/summary.txt"
   t0=$(date +%s)
   timeout --signal=TERM --kill-after=30 "$left" python3 -m ledger_jax.sweep --policy pi05 --checkpoint "$RUN" \
-    --planner "$P" --perception pixels --on-defer hold --backend mjx --split test --seeds "${ROWS_SEEDS:-7}" \
+    --planner "$P" --perception "$([ "$P" = oracle ] && echo oracle || echo pixels)" --on-defer hold --backend mjx --split test --seeds "${ROWS_SEEDS:-7}" \
     --tasks "${ROWS_TASKS:-all}" --episodes "${ROWS_EPISODES:-10}" --batch "${ROWS_BATCH:-10}" \
     --workers "${ROWS_WORKERS:-8}" --out "$dir" $extra ${ROWS_ARGS:-} --no-progress > "$OUT/row_$P.log" 2>&1
   echo "rc=$? wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # The paper's four rows with one set of trained weights, on one GPU in one device call, from the repo root:
-#   bash ledger_jax/bench/gpu_rows.sh [oracle] [none] [ledger] [tracker-only]     (no names: all four, this order)
+#   bash ledger_jax/bench/gpu_rows.sh [none] [ledger] [tracker-only] [oracle]     (no names: all four, this order;
+# the three pixel rows first: their XLA programs are the same, so the second and third load them from the compile
+# cache: VideoUnmask on CPU compiles 39 s for ledger, then 16 s for tracker-only and 15 s for none)
 # Weights: the training run /tmp/train_small when this machine kept it from the last call (gpu_train.sh),
 # else the exported checkpoint in $ROWS_FROM (default checkpoints/small; python -m ledger_jax.train.export import).
 # Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels (the
@@ -13,7 +15,7 @@
 set -u
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"
 source ledger_jax/bench/gpu_common.sh
-rows=("$@"); [ ${#rows[@]} -eq 0 ] && rows=(oracle none ledger tracker-only)
+rows=("$@"); [ ${#rows[@]} -eq 0 ] && rows=(none ledger tracker-only oracle)
 RUN=/tmp/train_small
 if ! ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then
   RUN=/tmp/rows_ckpt; rm -rf "$RUN"

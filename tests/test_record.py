@@ -295,3 +295,38 @@ def test_merge_renumbers_episodes_and_keeps_their_arrays(recorded, runner_for, t
     assert data_main(["merge", str(tmp_path / "mixed"), other, odd]) == 2
     assert "field 'res'" in capsys.readouterr().err
     assert data_main(["merge", out, other]) == 2                                     # not empty
+
+
+def test_parallel_recorders_merge_into_one_dataset(tmp_path, capsys):
+    """``--workers 2``: two recorder processes (a task each, longest first) and one merged states dataset
+    whose episodes are the parts' own, array for array; ``--resume`` records nothing more and merges the
+    same episodes again; a second run without ``--resume``, the LeRobot format and 0 workers are refused."""
+    from ledger_jax.record.parallel import PARTS_DIR, deal_tasks
+    out = str(tmp_path / "par")
+    argv = ["--tasks", "PickXtimes,VideoUnmask", "--episodes", "1", "--seeds", "0", "--format", "states",
+            "--res", str(RES), "--backend", "cpu", "--batch", "1", "--chunk", str(CHUNK), "--workers", "2",
+            "--out", out, "--no-progress"]
+    assert deal_tasks(["PickXtimes", "VideoUnmask", "BinFill"], 2) == [["BinFill", "PickXtimes"], ["VideoUnmask"]]
+    assert main(argv) == 0
+    groups = deal_tasks(["PickXtimes", "VideoUnmask"], 2)
+    parts = [open_dataset(os.path.join(out, PARTS_DIR, f"part-{k}")) for k in range(2)]
+    assert [p.tasks for p in parts] == groups
+    ds = open_dataset(out)
+    assert [e["task"] for e in ds.episodes] == [g[0] for g in groups] and ds.format == "states"
+    for k, part in enumerate(parts):
+        for name, arr in part.arrays(0).items():
+            np.testing.assert_array_equal(ds.arrays(k)[name], arr, err_msg=f"episode {k} {name}")
+    before = {k: ds.arrays(k)["xpos"].copy() for k in range(2)}
+    assert main(argv) == 2 and "pass --resume" in capsys.readouterr().err
+    assert main(argv + ["--resume"]) == 0
+    again = open_dataset(out)
+    assert len(again.episodes) == 2
+    for k in range(2):
+        np.testing.assert_array_equal(again.arrays(k)["xpos"], before[k])
+    att = [json.loads(x) for x in open(os.path.join(out, PARTS_DIR, "part-0", schema.ATTEMPTS_PATH))]
+    assert len(att) == 1                                  # the resumed part ran no episode again
+    capsys.readouterr()
+    assert main(argv[:-5] + ["--workers", "2", "--format", "both", "--out", str(tmp_path / "b")]) == 2
+    assert "'states' format only" in capsys.readouterr().err
+    assert main(argv[:-4] + ["0", "--out", str(tmp_path / "c")]) == 2
+    assert "field 'workers'" in capsys.readouterr().err

@@ -37,8 +37,9 @@ if has record && [ -n "${TRAIN_RECORD:-}" ] && [ -f /tmp/demos/meta/info.json ] 
   python3 -m ledger_jax.data info /tmp/demos 2>&1 | head -1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
 elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
-  # ${RECORD_PROCS:-8} recorder processes share the card, task k of the list in process k mod RECORD_PROCS (their
-  # compiles run at once on the host's cores); the parts are merged into /tmp/demos
+  # ${RECORD_PROCS:-8} recorder processes share the host (as python -m ledger_jax.record --workers does), task k of
+  # the list in process k mod RECORD_PROCS (their compiles run at once on the host's cores); the parts, and any
+  # carried datasets, are merged into /tmp/demos
   rm -rf /tmp/demos /tmp/demos_part*
   mapfile -t TL < <(python3 -c "import envs, sys; from ledger_jax.config import resolve_tasks; from ledger_jax.workers import MEASURED_S_PER_EPISODE as M
 print(chr(10).join(sorted(resolve_tasks(sys.argv[1].split(','), envs.TASKS), key=lambda t: -M.get(t, 0))))" "$TRAIN_RECORD")

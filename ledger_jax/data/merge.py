@@ -36,11 +36,12 @@ def _link_or_copy(src: str, dst: str) -> None:
         shutil.copyfile(src, dst)
 
 
-def merge(out: str, sources: Sequence[str]) -> Dict[str, Any]:  # host
-    """Write the merged dataset to ``out`` (a new or empty folder); returns its ``info``."""
+def merge(out: str, sources: Sequence[str], keep: Sequence[str] = ()) -> Dict[str, Any]:  # host
+    """Write the merged dataset to ``out`` (a new or empty folder, but for the entries named in
+    ``keep``); returns its ``info``."""
     if not sources:
         raise DatasetError("merge: no source datasets named")
-    if os.path.isdir(out) and os.listdir(out):
+    if os.path.isdir(out) and set(os.listdir(out)) - set(keep):
         raise DatasetError(f"{out}: not empty; merge writes a new dataset")
     infos = [read_json(s, schema.INFO_PATH) for s in sources]
     for s, info in zip(sources, infos):

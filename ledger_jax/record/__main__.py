@@ -3,6 +3,7 @@
     python -m ledger_jax.record --tasks Permanence --split train --episodes 100 --seeds 0 --out runs/demos
     python -m ledger_jax.record --tasks all --split val --episodes 50 --seeds 0,1 --format states --out runs/val
     python -m ledger_jax.record ... --out runs/demos --resume      # continue an interrupted recording
+    python -m ledger_jax.record --tasks all --format states --workers 8 --out runs/demos   # 8 processes, merged
 """
 from __future__ import annotations
 
@@ -27,6 +28,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="image side in pixels: RoboMME's 224 or 256; smaller for CPU runs (at least 8)")
     p.add_argument("--batch", type=int, default=0, help="episodes stepped at once (default: cpu 16, mjx 1024)")
     p.add_argument("--chunk", type=int, default=100, help="control steps per compiled chunk")
+    p.add_argument("--workers", type=int, default=1,
+                   help="recorder processes at once, each a share of the tasks, merged into --out (states format)")
     p.add_argument("--resume", action="store_true", help="continue the dataset in --out (same settings)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p.parse_args(argv)
@@ -52,6 +55,10 @@ def main(argv=None) -> int:
     try:
         settings = settings_from(args)
         enable_compilation_cache()
+        if args.workers < 1:
+            raise C.ConfigError(f"field 'workers': must be >= 1, got {args.workers}")
+        if args.workers > 1:
+            return _main_parallel(settings, args)
         summary = record(settings, args.out, resume=args.resume, progress=not args.no_progress)
     except C.ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
@@ -64,6 +71,26 @@ def main(argv=None) -> int:
           f"{summary['wall_s']:.1f} s ({summary['frames_per_s']:.0f} frames/s; device {summary['device_s']:.1f} s, "
           f"writing {summary['write_s']:.1f} s)")
     return 0
+
+
+def _main_parallel(settings, args) -> int:
+    from ledger_jax.data import DatasetError
+    from ledger_jax.record import summary_table
+    from ledger_jax.record.parallel import record_parallel
+    try:
+        summary = record_parallel(settings, args.out, args.workers, resume=args.resume)
+    except DatasetError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(summary_table(summary))
+    print(f"{summary['episodes']} episodes, {summary['frames']} frames in {args.out} (merged from "
+          f"{summary['processes']} recorder processes; this run {summary['wall_s']:.1f} s)")
+    for line in summary["failed"]:
+        print(f"error: {line}", file=sys.stderr)
+    if summary["interrupted"]:
+        print(f"interrupted: every committed episode is kept in {args.out}; rerun with --resume", file=sys.stderr)
+        return 130
+    return 1 if summary["failed"] else 0
 
 
 if __name__ == "__main__":

@@ -7,8 +7,9 @@
 # else the exported checkpoint in $ROWS_FROM (default checkpoints/small; python -m ledger_jax.train.export import).
 # Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels (the
 #   oracle row: --perception oracle, its subgoals come from the simulator) --on-defer hold --backend mjx --split test --seeds ${ROWS_SEEDS:-7} --tasks ${ROWS_TASKS:-all}
-#   --episodes ${ROWS_EPISODES:-10} --batch ${ROWS_BATCH:-10} --workers ${ROWS_WORKERS:-8} ${ROWS_ARGS:-}
-# into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the call's deadline comes; a row cut
+#   --episodes ${ROWS_EPISODES:-10} --batch ${ROWS_BATCH:-10} --workers ${ROWS_WORKERS:-16} ${ROWS_ARGS:-}
+# (16 workers: every task of the first row compiles at once; with 8, each took 250-320 s to compile and the
+# second 8 tasks could not start stepping within one call) into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the call's deadline comes; a row cut
 # short is continued by the next call with --resume when ROWS_RESUME=1 and the machine is the same.
 # Results: $OUT/summary.txt (commands, walls, each row's table), $OUT/rows_P.tgz (the sweep folder without
 # videos), $OUT/logs.tgz.
@@ -32,7 +33,7 @@ for P in "${rows[@]}"; do
   timeout --signal=TERM --kill-after=30 "$left" python3 -m ledger_jax.sweep --policy pi05 --checkpoint "$RUN" \
     --planner "$P" --perception "$([ "$P" = oracle ] && echo oracle || echo pixels)" --on-defer hold --backend mjx --split test --seeds "${ROWS_SEEDS:-7}" \
     --tasks "${ROWS_TASKS:-all}" --episodes "${ROWS_EPISODES:-10}" --batch "${ROWS_BATCH:-10}" \
-    --workers "${ROWS_WORKERS:-8}" --out "$dir" $extra ${ROWS_ARGS:-} --no-progress > "$OUT/row_$P.log" 2>&1
+    --workers "${ROWS_WORKERS:-16}" --out "$dir" $extra ${ROWS_ARGS:-} --no-progress > "$OUT/row_$P.log" 2>&1
   echo "rc=$? wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
   [ -f "$dir/table.md" ] && cat "$dir/table.md" | tee -a "$OUT/summary.txt"
   [ -f "$dir/table.md" ] || tail -5 "$OUT/row_$P.log" | sed 's/^/    /' | tee -a "$OUT/summary.txt"

@@ -8,7 +8,7 @@
 #   bench_pi05_full  ... --config pi05 --batch 32 --no-lora --remat --no-ema (full fine-tune; may not fit)
 #   record           (with TRAIN_RECORD=TASKS) python -m ledger_jax.record of those tasks' train split (states,
 #                    ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx} --batch ${RECORD_BATCH:-64})
-#                    in ${RECORD_PROCS:-8} processes at once for at most ${RECORD_S:-240} s, merged into /tmp/demos
+#                    with --workers ${RECORD_PROCS:-8} for at most ${RECORD_S:-240} s (then SIGINT), merged into /tmp/demos
 #                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
 #                    TRAIN_DATA (a fresh machine keeps no dataset between calls; RECORD_KEEP=1 reuses /tmp/demos
 #                    when the machine is the last call's); RECORD_ARGS: more recorder flags (e.g. --res 64);
@@ -37,26 +37,21 @@ if has record && [ -n "${TRAIN_RECORD:-}" ] && [ -f /tmp/demos/meta/info.json ] 
   python3 -m ledger_jax.data info /tmp/demos 2>&1 | head -1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
 elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
-  # ${RECORD_PROCS:-8} recorder processes share the host (as python -m ledger_jax.record --workers does), task k of
-  # the list in process k mod RECORD_PROCS (their compiles run at once on the host's cores); the parts, and any
-  # carried datasets, are merged into /tmp/demos
-  rm -rf /tmp/demos /tmp/demos_part*
-  mapfile -t TL < <(python3 -c "import envs, sys; from ledger_jax.config import resolve_tasks; from ledger_jax.workers import MEASURED_S_PER_EPISODE as M
-print(chr(10).join(sorted(resolve_tasks(sys.argv[1].split(','), envs.TASKS), key=lambda t: -M.get(t, 0))))" "$TRAIN_RECORD")
-  P=${RECORD_PROCS:-8}; lim=${RECORD_S:-240}; pids=(); parts=()
-  echo "=== record_demos: ${#TL[@]} tasks in $P processes, ${RECORD_EPISODES:-64} episodes a task, ${lim}s" | tee -a "$OUT/summary.txt"
+  # python -m ledger_jax.record --workers ${RECORD_PROCS:-8}: recorder processes at once, each a share of the tasks
+  # (their compiles run at once on the host's cores), merged; then merged again with any carried datasets
+  rm -rf /tmp/demos /tmp/demos_new
+  P=${RECORD_PROCS:-8}; lim=${RECORD_S:-240}
+  echo "=== record_demos: $TRAIN_RECORD in $P processes, ${RECORD_EPISODES:-64} episodes a task, ${lim}s" | tee -a "$OUT/summary.txt"
   t0=$(date +%s)
-  for ((k = 0; k < P && k < ${#TL[@]}; k++)); do
-    mine=""; for ((i = k; i < ${#TL[@]}; i += P)); do mine="${mine:+$mine,}${TL[$i]}"; done
-    ${RECORD_PLATFORM:+env JAX_PLATFORMS=$RECORD_PLATFORM} timeout --signal=TERM --kill-after=20 "$lim" \
-      python3 -m ledger_jax.record --tasks "$mine" --split train --seeds "${RECORD_SEEDS:-0}" \
+  if [ "$P" -gt 0 ]; then
+    ${RECORD_PLATFORM:+env JAX_PLATFORMS=$RECORD_PLATFORM} timeout --signal=INT --kill-after=60 "$lim" \
+      python3 -m ledger_jax.record --tasks "$TRAIN_RECORD" --split train --seeds "${RECORD_SEEDS:-0}" \
       --episodes "${RECORD_EPISODES:-64}" --format states --backend "${RECORD_BACKEND:-mjx}" --batch "${RECORD_BATCH:-64}" \
-      --out /tmp/demos_part$k ${RECORD_ARGS:-} --no-progress > "$OUT/record_demos_$k.log" 2>&1 &
-    pids+=($!); parts+=(/tmp/demos_part$k)
-  done
-  for p in "${pids[@]}"; do wait "$p"; done
+      --workers "$P" --out /tmp/demos_new ${RECORD_ARGS:-} --no-progress > "$OUT/record_demos.log" 2>&1
+    for f in /tmp/demos_new/.parts/part-*.log; do [ -f "$f" ] && cp "$f" "$OUT/record_$(basename "$f")"; done
+  fi
   echo "wall=$(( $(date +%s) - t0 ))s" | tee -a "$OUT/summary.txt"
-  have=(); for d in ${RECORD_CARRIED:-} "${parts[@]}"; do
+  have=(); for d in ${RECORD_CARRIED:-} /tmp/demos_new; do
     [ -f "$d/meta/info.json" ] && [ "$(python3 -c "import json,sys; print(json.load(open(sys.argv[1]))['total_episodes'])" "$d/meta/info.json")" -gt 0 ] && have+=("$d")
   done
   python3 -m ledger_jax.data merge /tmp/demos "${have[@]}" 2>&1 | tail -2 | tee -a "$OUT/summary.txt"

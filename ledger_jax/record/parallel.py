@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -25,6 +26,7 @@ from ledger_jax.data import schema
 from ledger_jax.record.store import SAME_ON_RESUME, Settings
 
 PARTS_DIR = ".parts"
+INTERRUPT_GRACE_S = 10.0          # a child's own SIGINT handling before the parent forwards one
 PLAN_PATH = os.path.join(PARTS_DIR, "plan.json")
 
 
@@ -56,7 +58,7 @@ def record_parallel(settings: Settings, out: str, workers: int, resume: bool = F
                     log=print) -> Dict[str, Any]:
     """# host: record ``settings`` in ``workers`` child processes and merge them into ``out``.
     Returns a summary shaped like ``record``'s (per-task counts over the merged dataset's attempts)."""
-    from ledger_jax.data.dataset import read_jsonl
+    from ledger_jax.data.dataset import read_json, read_jsonl
     from ledger_jax.data.merge import merge
     from ledger_jax.record import check_settings
     s = check_settings(settings)
@@ -99,10 +101,18 @@ def record_parallel(settings: Settings, out: str, workers: int, resume: bool = F
         for p, *_ in procs:
             p.wait()
     except KeyboardInterrupt:
+        # A Ctrl-C (or `timeout --signal=INT`) reaches the whole process group: the children stop on
+        # their own, keeping their committed episodes; those that did not get it are sent SIGINT.
         interrupted = True
+        deadline = time.time() + INTERRUPT_GRACE_S
+        for p, *_ in procs:
+            try:
+                p.wait(timeout=max(0.0, deadline - time.time()))
+            except subprocess.TimeoutExpired:
+                pass
         for p, *_ in procs:
             if p.poll() is None:
-                p.send_signal(2)          # SIGINT: each child keeps its committed episodes
+                p.send_signal(signal.SIGINT)
         for p, *_ in procs:
             p.wait()
     failed = []
@@ -111,7 +121,7 @@ def record_parallel(settings: Settings, out: str, workers: int, resume: bool = F
         if p.returncode not in (0, 130):
             failed.append(f"process for {', '.join(group)} exited {p.returncode} (log: {part}.log)")
     have = [d for d in parts if os.path.exists(os.path.join(d, schema.INFO_PATH))
-            and json.load(open(os.path.join(d, schema.INFO_PATH)))["total_episodes"] > 0]
+            and read_json(d, schema.INFO_PATH)["total_episodes"] > 0]
     _clear_merged(out)
     info = merge(out, have, keep=(PARTS_DIR,)) if have else None
     summary: Dict[str, Any] = {"tasks": {}, "episodes": info["total_episodes"] if info else 0,

@@ -67,10 +67,8 @@ def record_parallel(settings: Settings, out: str, workers: int, resume: bool = F
                             f"parts are merged, and LeRobot parquet rows carry their episode indices); got "
                             f"format {s.format!r}")
     plan_path = os.path.join(out, PLAN_PATH)
-    held = None
     if os.path.exists(plan_path):
-        with open(plan_path, encoding="utf-8") as f:
-            held = json.load(f)
+        held = read_json(out, PLAN_PATH)
         if not resume:
             raise C.ConfigError(f"field 'out': {out} already holds a parallel recording ({PLAN_PATH}); pass --resume "
                                 f"to continue it with the same settings, or choose another --out")

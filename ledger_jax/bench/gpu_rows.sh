@@ -1,16 +1,16 @@
 #!/usr/bin/env bash
-# The paper's four rows with one set of trained weights, on one GPU in one device call, from the repo root:
+# The paper's four rows with one set of trained weights, on one GPU in one job, from the repo root:
 #   bash ledger_jax/bench/gpu_rows.sh [none] [ledger] [tracker-only] [oracle]     (no names: all four, this order;
 # the three pixel rows first: their XLA programs are the same, so the second and third load them from the compile
 # cache: VideoUnmask on CPU compiles 39 s for ledger, then 16 s for tracker-only and 15 s for none)
-# Weights: the training run /tmp/train_small when this machine kept it from the last call (gpu_train.sh),
+# Weights: the training run /tmp/train_small when this machine kept it from the last job (gpu_train.sh),
 # else the exported checkpoint in $ROWS_FROM (default checkpoints/small; python -m ledger_jax.train.export import).
 # Each row: python -m ledger_jax.sweep --policy pi05 --checkpoint RUN --planner P --perception pixels (the
 #   oracle row: --perception oracle, its subgoals come from the simulator) --on-defer hold --backend mjx --split test --seeds ${ROWS_SEEDS:-7} --tasks ${ROWS_TASKS:-all}
 #   --episodes ${ROWS_EPISODES:-10} --batch ${ROWS_BATCH:-10} --workers ${ROWS_WORKERS:-16} ${ROWS_ARGS:-}
 # (16 workers: every task of the first row compiles at once; with 8, each took 250-320 s to compile and the
-# second 8 tasks could not start stepping within one call) into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the call's deadline comes; a row cut
-# short is continued by the next call with --resume when ROWS_RESUME=1 and the machine is the same.
+# second 8 tasks could not start stepping within one job) into /tmp/rows/P, stopped (SIGTERM: finished episodes kept) when the job's deadline (DEADLINE) comes; a row cut
+# short is continued by the next job with --resume when ROWS_RESUME=1 and the machine is the same.
 # Results: $OUT/summary.txt (commands, walls, each row's table), $OUT/rows_P.tgz (the sweep folder without
 # videos), $OUT/logs.tgz.
 set -u

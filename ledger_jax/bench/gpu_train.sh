@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Training on one GPU in one device call (at most ~9 minutes), from the repo root:
+# Training on one GPU in one job (at most ~9 minutes), from the repo root:
 #   bash ledger_jax/bench/gpu_train.sh [bench_small] [bench_pi05] [bench_pi05_full] [record] [train]
 # (no names: all of them; 'record' runs only when TRAIN_RECORD is set, 'train' only when TRAIN_DATA is set
 # or 'record' made it)
@@ -11,7 +11,7 @@
 #                    with --workers ${RECORD_PROCS:-8} for at most ${RECORD_S:-240} s (then SIGINT), merged into /tmp/demos
 #                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
 #                    TRAIN_DATA (a fresh machine keeps no dataset between calls; RECORD_KEEP=1 reuses /tmp/demos
-#                    when the machine is the last call's); RECORD_ARGS: more recorder flags (e.g. --res 64);
+#                    when the machine is the last job's); RECORD_ARGS: more recorder flags (e.g. --res 64);
 #                    RECORD_SEEDS (default 0); RECORD_PLATFORM=cpu runs the recorders' JAX on the host's cores
 #                    (with RECORD_BACKEND=cpu: C MuJoCo); RECORD_CARRIED: carried states datasets merged in too
 #   train            python -m ledger_jax.train --config ${TRAIN_CONFIG:-small} on the dataset directory $TRAIN_DATA until the
@@ -19,8 +19,8 @@
 #                    $TRAIN_FROM (default checkpoints/small, when it holds checkpoint.json); then the
 #                    checkpoint is exported to $OUT/ckpt/ as files of at most 16 MB (bf16 parameters; the
 #                    AdamW state only when everything fits in 96 MB, else AdamW resumes fresh). Bring
-#                    $OUT/ckpt back as $TRAIN_FROM to continue in the next call (a machine kept from the last
-#                    call continues its own /tmp/train_small). TRAIN_ARGS: more trainer flags (e.g. --batch 128).
+#                    $OUT/ckpt back as $TRAIN_FROM to continue in the next job (a machine kept from the last
+#                    job continues its own /tmp/train_small). TRAIN_ARGS: more trainer flags (e.g. --batch 128).
 # Every figure: samples/s and MFU against the bf16 matmul rate measured in the same process.
 # Results: $OUT/summary.txt (the commands, their JSON lines and a table last), $OUT/logs.tgz, $OUT/ckpt/.
 set -u
@@ -33,7 +33,7 @@ has bench_small && run bench_train_small 150 $B --config small --batch "${SMALL_
 has bench_pi05 && run bench_train_pi05 240 $B --config pi05 --batch 32 --lora --remat
 has bench_pi05_full && run bench_train_pi05_full 200 $B --config pi05 --batch 32 --no-lora --remat --no-ema
 if has record && [ -n "${TRAIN_RECORD:-}" ] && [ -f /tmp/demos/meta/info.json ] && [ -n "${RECORD_KEEP:-}" ]; then
-  echo "=== record_demos: kept /tmp/demos from the last call on this machine" | tee -a "$OUT/summary.txt"
+  echo "=== record_demos: kept /tmp/demos from the last job on this machine" | tee -a "$OUT/summary.txt"
   python3 -m ledger_jax.data info /tmp/demos 2>&1 | head -1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
 elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
@@ -60,7 +60,7 @@ elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
 fi
 if has train && [ -n "${TRAIN_DATA:-}" ]; then
   RUN=/tmp/train_small; FROM=${TRAIN_FROM:-checkpoints/small}; RESUME=""
-  if ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then   # a machine kept from the last call: its run goes on
+  if ls "$RUN"/checkpoints/[0-9]* >/dev/null 2>&1; then   # a machine kept from the last job: its run goes on
     RESUME="--resume"; echo "resuming $RUN (kept on this machine)" | tee -a "$OUT/summary.txt"
   elif [ -f "$FROM/checkpoint.json" ]; then
     rm -rf "$RUN"

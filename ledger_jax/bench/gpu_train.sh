@@ -10,7 +10,7 @@
 #                    ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx} --batch ${RECORD_BATCH:-64})
 #                    with --workers ${RECORD_PROCS:-8} for at most ${RECORD_S:-240} s (then SIGINT), merged into /tmp/demos
 #                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
-#                    TRAIN_DATA (a fresh machine keeps no dataset between calls; RECORD_KEEP=1 reuses /tmp/demos
+#                    TRAIN_DATA (a fresh machine keeps no dataset between jobs; RECORD_KEEP=1 reuses /tmp/demos
 #                    when the machine is the last job's); RECORD_ARGS: more recorder flags (e.g. --res 64);
 #                    RECORD_SEEDS (default 0); RECORD_PLATFORM=cpu runs the recorders' JAX on the host's cores
 #                    (with RECORD_BACKEND=cpu: C MuJoCo); RECORD_CARRIED: carried states datasets merged in too

@@ -330,3 +330,35 @@ def test_parallel_recorders_merge_into_one_dataset(tmp_path, capsys):
     assert "'states' format only" in capsys.readouterr().err
     assert main(argv[:-4] + ["0", "--out", str(tmp_path / "c")]) == 2
     assert "field 'workers'" in capsys.readouterr().err
+    _apart_renders_the_in_step_pixels(again)
+
+
+def _apart_renders_the_in_step_pixels(ds):
+    """Training's ``images="device-apart"``: one program per task's group of rows, compiled at once in
+    threads, gives the pixels of ``DeviceFrames.render`` (the in-step path) for a two-task batch."""
+    import jax
+    from ledger_jax.train.images import ApartImages
+    from ledger_jax.train.sharding import make_mesh
+    from ledger_jax.train.step import Batch
+    frames = ds.device_source()
+    groups = frames.groups(4)
+    assert len(frames.tasks) == 2 and [n for _, n in groups] == list(frames.counts(4)) and sum(frames.counts(4)) == 4
+    assert [a for a, _ in groups] == [0, groups[0][1]]
+    by_task = {t: [e["episode_index"] for e in ds.episodes if e["task"] == t] for t in frames.tasks}
+    episode = np.asarray([by_task[frames.tasks[i]][0] for i, (_, n) in enumerate(groups) for _ in range(n)], np.int32)
+    fr = np.asarray([[5, 0, 2], [9, 0, 4], [3, 0, 1], [12, 3, 6]], np.int32)       # t, then memory frames
+    zeros = lambda *s: np.zeros(s, np.int32)
+    batch = Batch(tokens=zeros(4, 3), token_mask=zeros(4, 3).astype(bool), actions=zeros(4, 2, 2).astype(np.float32),
+                  action_pad=zeros(4, 2).astype(bool), episode=episode, frames=fr)
+    tables = jax.device_put(frames.tables)
+    images = ApartImages(frames, 4, make_mesh())
+    assert images.compile(tables, batch) > 0
+    got = images(batch, tables)
+    want = jax.jit(frames.render)(tables, episode, fr)
+    np.testing.assert_array_equal(np.asarray(got.front), np.asarray(want["front"])[:, 0])
+    np.testing.assert_array_equal(np.asarray(got.memory), np.asarray(want["front"])[:, 1:])
+    np.testing.assert_array_equal(np.asarray(got.wrist), np.asarray(want["wrist"])[:, 0])
+    assert got.episode is None and got.frames is None
+    assert len(np.unique(np.asarray(got.front).reshape(4, -1), axis=0)) == 4       # four different frames
+    spec = images.image_batch(batch, tables)
+    assert (spec.front.shape, spec.memory.shape) == (got.front.shape, got.memory.shape)

@@ -24,7 +24,7 @@ from ledger_jax.train import metrics as MET
 from policies.pi05.checkpoint import CheckpointError
 from train_fixture import FixtureDataset
 
-STEPS, SAVE = 40, 20
+STEPS, SAVE, APART = 40, 20, 10
 
 
 def _tcfg(**kw):
@@ -59,7 +59,9 @@ def runs(tmp_path_factory):
             signal.raise_signal(signal.SIGTERM)
     b1 = L.train(_tcfg(images="host"), str(root / "B"), dataset=ds, eval_runner=FakeSweep(), on_step=stop_at)
     b2 = L.train(_tcfg(images="host"), str(root / "B"), dataset=ds, eval_runner=FakeSweep(), resume=True)
-    return dict(root=root, ds=ds, a=a, b1=b1, b2=b2, sweep=sweep)
+    # C: rendered on the device by a program of its own before the step (``images="device-apart"``)
+    c = L.train(_tcfg(images="device-apart").replace(eval_every=0, steps=APART), str(root / "C"), dataset=ds)
+    return dict(root=root, ds=ds, a=a, b1=b1, b2=b2, c=c, sweep=sweep)
 
 
 def _losses(run_dir):
@@ -89,6 +91,17 @@ def test_resume_matches_the_uninterrupted_run(runs):
     s20 = EX.flat_with_paths(_state(os.path.join(a.out, "checkpoints", str(SAVE)))["params"])
     moved = max(np.abs(np.asarray(s20[k]) - np.asarray(v)).max() for k, v in EX.flat_with_paths(sa["params"]).items())
     assert diff < moved / 50, (diff, moved)
+
+
+def test_rendering_apart_from_the_step_trains_the_same(runs):
+    """The frames rendered before the step by their own program give run A's losses (same pixels,
+    same data order, same draws), and the images reach the step as the host-image batch does."""
+    c = runs["c"]
+    assert (c.status, c.step) == ("done", APART)
+    la, lc = _losses(runs["a"].out), _losses(c.out)
+    assert sorted(lc) == list(range(1, APART + 1))
+    np.testing.assert_allclose([lc[s] for s in lc], [la[s] for s in lc], rtol=1e-2)
+    assert lc[1] != lc[2]                                       # the losses are real steps, not one value
 
 
 def test_outputs_metrics_and_evaluation_hook(runs):

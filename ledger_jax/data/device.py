@@ -111,24 +111,38 @@ class DeviceFrames:
         self.tables = tables
         self.sample_counts = tuple(int(c) for c in sample_counts)
 
+    @property
+    def frame_shape(self) -> Tuple[int, int, int]:
+        """(H, W, 3) of every rendered frame."""
+        return (self.scenes[0].res, self.scenes[0].res, 3)
+
     def counts(self, batch: int) -> Tuple[int, ...]:
         """Rows of each task (``self.tasks`` order) in a batch of ``batch`` samples: in proportion to
         the task's training samples. ``render`` expects the rows grouped in this order."""
         return batch_counts(batch, self.sample_counts)
 
+    def groups(self, batch: int) -> Tuple[Tuple[int, int], ...]:
+        """(first row, rows) of each task's group in a batch of ``batch`` samples (``self.tasks`` order)."""
+        starts = np.concatenate([[0], np.cumsum(self.counts(batch))[:-1]])
+        return tuple((int(a), int(n)) for a, n in zip(starts, self.counts(batch)))
+
+    def render_group(self, i: int, task_table, ep_local, episode, frame, cameras: Sequence[str] = schema.CAMERAS):
+        """Task ``i``'s rows only: episode i32[n], frame i32[n, F] -> {camera: u8[n, F, H, W, 3]}, from
+        that task's table ``tables["tasks"][i]`` and ``tables["ep_local"]`` (pure and jittable: one
+        program per task, so the tasks' renderers can be compiled apart and at once)."""
+        t = task_table
+        row = t["ep_start"][ep_local[episode]][:, None] + frame
+        return self.scenes[i].render(t["xpos"][row], t["xquat"][row], t["palette"][t["rgba_index"][row]], cameras)
+
     def render(self, tables, episode, frame, cameras: Sequence[str] = schema.CAMERAS):
         """episode i32[B] (dataset episode_index), frame i32[B, F] -> {camera: u8[B, F, H, W, 3]};
         rows grouped by task as ``counts(B)`` says. Pure and jittable."""
-        B = episode.shape[0]
         out = {cam: [] for cam in cameras}
-        start = 0
-        for scene, t, n in zip(self.scenes, tables["tasks"], self.counts(B)):
-            e = tables["ep_local"][episode[start:start + n]]
-            row = t["ep_start"][e][:, None] + frame[start:start + n]
-            pics = scene.render(t["xpos"][row], t["xquat"][row], t["palette"][t["rgba_index"][row]], cameras)
+        for i, (a, n) in enumerate(self.groups(episode.shape[0])):
+            pics = self.render_group(i, tables["tasks"][i], tables["ep_local"], episode[a:a + n], frame[a:a + n],
+                                     cameras)
             for cam in cameras:
                 out[cam].append(pics[cam])
-            start += n
         return {cam: jnp.concatenate(v, 0) if len(v) > 1 else v[0] for cam, v in out.items()}
 
     def nbytes(self) -> int:

@@ -24,7 +24,7 @@ FLAGS = {
     "--weight-decay": ("weight_decay", float, "AdamW weight decay"),
     "--dtype": ("dtype", str, "compute dtype: bfloat16 | float32 (master weights stay float32)"),
     "--seed": ("seed", int, "data order, dropout and noise seed"),
-    "--images": ("images", str, "auto | host (ds.images) | device (rendered inside the step)"),
+    "--images": ("images", str, "auto | host (ds.images) | device (rendered inside the step) | device-apart (one render program per task, compiled at once, before the step)"),
     "--log-every": ("log_every", int, "steps between metrics lines"),
     "--save-every": ("save_every", int, "steps between checkpoints"),
     "--keep": ("keep", int, "checkpoints kept"),

@@ -19,7 +19,7 @@ from envs.tasks.base import SUITES
 # The paper's curriculum (Sec. "Short-Term Memory"): temporal and procedural suites drop the
 # subgoal with probability 0.9, spatial and object suites with 0.15.
 DEFAULT_DROPOUT = {"Counting": 0.9, "Imitation": 0.9, "Permanence": 0.15, "Reference": 0.15}
-IMAGES = ("auto", "host", "device")
+IMAGES = ("auto", "host", "device", "device-apart")
 DTYPES = ("bfloat16", "float32")
 # what a resumed run may change; everything else must match the run's saved config
 RESUMABLE = ("steps", "log_every", "save_every", "keep", "eval_every", "eval_tasks", "eval_episodes", "eval_batch",
@@ -52,7 +52,8 @@ class TrainConfig:
     memory_grad: bool = False       # backpropagate into SigLIP through the 32 memory frames too
     dropout: Tuple[Tuple[str, float], ...] = tuple(DEFAULT_DROPOUT.items())  # (suite or task, p)
     seed: int = 0
-    images: str = "auto"            # host: ds.images; device: ds.device_source().render inside the step
+    images: str = "auto"            # host: ds.images; device: ds.device_source().render inside the step;
+                                    # device-apart: rendered on the device by one program per task, before the step
     fsdp: bool = False              # shard parameters and optimiser state over the mesh (else replicated)
     log_every: int = 10
     save_every: int = 1000

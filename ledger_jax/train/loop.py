@@ -14,6 +14,7 @@ good checkpoint stays. SIGINT / SIGTERM stop at the next step boundary with a ch
 """
 from __future__ import annotations
 
+import concurrent.futures as cf
 import dataclasses
 import functools
 import json
@@ -31,6 +32,7 @@ from ledger_jax.train import checkpoints as CK
 from ledger_jax.train import config as TC
 from ledger_jax.train import data as D
 from ledger_jax.train import evaluation as EV
+from ledger_jax.train import images as IM
 from ledger_jax.train import metrics as MET
 from ledger_jax.train import sharding as SH
 from ledger_jax.train import step as ST
@@ -151,6 +153,22 @@ def compiled(tcfg: TC.TrainConfig, cfg: Pi05Config, render: Optional[Callable], 
     return abstract, state_sh, j_init, j_step
 
 
+def image_path(tcfg: TC.TrainConfig, source) -> str:
+    """host | device | device-apart: where the step's frames come from. ``auto`` renders on the device
+    when the dataset can (states), apart from the step when it holds several tasks (their renderers
+    then compile at once instead of inside the one training program)."""
+    if source is None:
+        return "host"
+    if tcfg.images == "auto":
+        return "device-apart" if len(getattr(source, "tasks", ())) > 1 else "device"
+    return tcfg.images
+
+
+def _with_shardings(abstract, shardings):
+    """Shape/dtype leaves of ``abstract`` carrying ``shardings``: a state to lower the step for."""
+    return jax.tree.map(lambda a, sh: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=sh), abstract, shardings)
+
+
 def _structure(batch: ST.Batch):
     """The batch's pytree with every leaf 0: which image path (hashable, a ``compiled`` key)."""
     return jax.tree.map(lambda _: 0, batch)
@@ -205,9 +223,9 @@ def prepare(tcfg: TC.TrainConfig, out: str, *, data: Optional[str], dataset, res
     main = jax.process_index() == 0
     run_assets = os.path.join(out, "assets")
     ds = dataset if dataset is not None else D.open_dataset(data)
-    source = ds.device_source() if tcfg.images in ("auto", "device") else None
-    if tcfg.images == "device" and source is None:
-        raise TrainError("field 'images': 'device' needs a dataset with device_source() (the states format)")
+    source = ds.device_source() if tcfg.images != "host" else None
+    if tcfg.images.startswith("device") and source is None:
+        raise TrainError(f"field 'images': {tcfg.images!r} needs a dataset with device_source() (the states format)")
     D.check_dataset(ds, tcfg, cfg, host_images=source is None)
     norm_path = os.path.join(run_assets, tcfg.asset_id, "norm_stats.json")
     norm_stats = json.load(open(norm_path))["norm_stats"] if resume else D.norm_stats_of(ds)
@@ -249,13 +267,29 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
     status, message, step, last_ckpt = "done", "", start, (_step_dir(out, start) if restored else None)
     try:
         first = pre.get(start)
-        abstract, state_sh, j_init, j_step = compiled(step_key(tcfg), su.cfg, su.source.render if su.source else None,
-                                                      su.mesh, fsdp_min_bytes, _structure(first[0]))
+        tables = jax.device_put(su.source.tables, SH.replicated(su.mesh)) if su.source else None
+        apart = image_path(tcfg, su.source) == "device-apart"
+        images = IM.ApartImages(su.source, tcfg.batch, su.mesh) if apart else None
+        in_step = su.source.render if su.source is not None and not apart else None
+        if apart:
+            first_global = SH.global_batch(first[0], su.mesh, tcfg.batch)
+            image_batch = images.image_batch(first_global, tables)
+            abstract, state_sh, j_init, j_step = compiled(step_key(tcfg), su.cfg, None, su.mesh, fsdp_min_bytes,
+                                                          _structure(image_batch))
+            # the renderers compile in threads while this thread compiles the step (XLA releases the GIL)
+            with cf.ThreadPoolExecutor(max_workers=1) as pool:
+                rendering = pool.submit(images.compile, tables, first_global)
+                run_step = j_step.lower(_with_shardings(abstract, state_sh), image_batch, None).compile()
+                rendering.result()
+            step_fn = lambda state, b: run_step(state, images(SH.global_batch(b, su.mesh, tcfg.batch), tables), None)
+        else:
+            abstract, state_sh, j_init, j_step = compiled(step_key(tcfg), su.cfg, in_step, su.mesh, fsdp_min_bytes,
+                                                          _structure(first[0]))
+            step_fn = lambda state, b: j_step(state, SH.global_batch(b, su.mesh, tcfg.batch), tables)
         if restored:
             state = CK.restore(mngr, start, CK.abstract_of(abstract, state_sh))
         else:
             state = j_init(*initial_params(tcfg, su.cfg))
-        tables = jax.device_put(su.source.tables, SH.replicated(su.mesh)) if su.source else None
         peak = MET.matmul_rate()
         if su.main:
             log, bar = MET.MetricsLog(os.path.join(out, "metrics.jsonl"), start), _progress(tcfg, start)
@@ -265,7 +299,7 @@ def train(tcfg: TC.TrainConfig, out: str, *, data: Optional[str] = None, dataset
         with _Stop() as stop:
             for s in range(start, tcfg.steps):
                 b, info = first if s == start else pre.get(s)
-                state, m = j_step(state, SH.global_batch(b, su.mesh, tcfg.batch), tables)
+                state, m = step_fn(state, b)
                 step = s + 1
                 pending.append((step, m, info))
                 if s == start:  # the first step compiles: rates are measured from its end

@@ -8,7 +8,7 @@
 #   bench_pi05_full  ... --config pi05 --batch 32 --no-lora --remat --no-ema (full fine-tune; may not fit)
 #   record           (with TRAIN_RECORD=TASKS) python -m ledger_jax.record of those tasks' train split (states,
 #                    ${RECORD_EPISODES:-64} episodes a task, --backend ${RECORD_BACKEND:-mjx} --batch ${RECORD_BATCH:-64})
-#                    with --workers ${RECORD_PROCS:-8} for at most ${RECORD_S:-240} s (then SIGINT), merged into /tmp/demos
+#                    with --workers ${RECORD_PROCS:-16} for at most ${RECORD_S:-240} s (then SIGINT), merged into /tmp/demos
 #                    (python -m ledger_jax.data merge); the episodes committed by then stay readable and become
 #                    TRAIN_DATA (a fresh machine keeps no dataset between jobs; RECORD_KEEP=1 reuses /tmp/demos
 #                    when the machine is the last job's); RECORD_ARGS: more recorder flags (e.g. --res 64);
@@ -37,10 +37,10 @@ if has record && [ -n "${TRAIN_RECORD:-}" ] && [ -f /tmp/demos/meta/info.json ] 
   python3 -m ledger_jax.data info /tmp/demos 2>&1 | head -1 | tee -a "$OUT/summary.txt"
   TRAIN_DATA=${TRAIN_DATA:-/tmp/demos}
 elif has record && [ -n "${TRAIN_RECORD:-}" ]; then
-  # python -m ledger_jax.record --workers ${RECORD_PROCS:-8}: recorder processes at once, each a share of the tasks
+  # python -m ledger_jax.record --workers ${RECORD_PROCS:-16}: recorder processes at once, each a share of the tasks
   # (their compiles run at once on the host's cores), merged; then merged again with any carried datasets
   rm -rf /tmp/demos /tmp/demos_new
-  P=${RECORD_PROCS:-8}; lim=${RECORD_S:-240}
+  P=${RECORD_PROCS:-16}; lim=${RECORD_S:-240}
   echo "=== record_demos: $TRAIN_RECORD in $P processes, ${RECORD_EPISODES:-64} episodes a task, ${lim}s" | tee -a "$OUT/summary.txt"
   t0=$(date +%s)
   if [ "$P" -gt 0 ]; then

@@ -127,3 +127,47 @@ def test_gpu_explore_groups_named_in_the_docs_exist():
     unknown = {n for n in named if n not in groups and re.fullmatch(r"(physics|render|policy|tasks|loop|paper|gpu)-[a-z0-9-]+", n)}
     assert not unknown, f"docs name gpu_explore groups that do not exist: {sorted(unknown)}"
     assert {"physics-implicit", "render-fused-vs-xla", "paper-protocol", "loop-batch"} <= named
+
+
+def _ep(task, index, step, planner, success, seed=7):
+    return {"task": task, "split": "test", "seed": seed, "index": index, "planner": planner,
+            "status": "success" if success else "timeout", "reason": "success" if success else "timeout",
+            "assisted": False, "assists": [], "steps": 10, "checkpoint": {"path": f"RUN/checkpoints/{step}", "step": step}}
+
+
+def test_curve_groups_by_checkpoint_step_and_row(tmp_path, capsys):
+    """``bench curve``: success per suite and Avg against the step, one row per planner, from the
+    episodes' own checkpoint field; records without a checkpoint are refused."""
+    from ledger_jax.bench.curve import main
+    from ledger_jax import results as R
+    runs = []
+    # step 500: PickXtimes 1 of 2 (Counting 50), VideoUnmask 0 of 2; step 1000: 2 of 2 and 1 of 2
+    for step, wins in ((500, {"PickXtimes": [1, 0], "VideoUnmask": [0, 0]}),
+                       (1000, {"PickXtimes": [1, 1], "VideoUnmask": [1, 0]})):
+        d = tmp_path / f"s{step}"
+        d.mkdir()
+        for t, ws in wins.items():
+            for i, w in enumerate(ws):
+                R.append_episode(str(d / "episodes.jsonl"), _ep(t, i, step, "oracle", w))
+        runs.append(str(d))
+        led = tmp_path / f"ledger{step}.jsonl"          # an episodes file of another row
+        R.append_episode(str(led), _ep("VideoUnmask", 0, step, "ledger", step == 1000))
+        runs.append(str(led))
+    out = tmp_path / "curve"
+    assert main(runs + ["--out", str(out), "--json"]) == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["rows"]
+    assert [p["step"] for p in res["Oracle"]] == [500, 1000]
+    o500, o1000 = res["Oracle"]
+    assert (o500["suites"], o500["avg"]) == ({"Counting": 0.5, "Permanence": 0.0}, 0.25)
+    assert (o1000["suites"], o1000["avg"]) == ({"Counting": 1.0, "Permanence": 0.5}, 0.75)
+    assert [(p["step"], p["avg"], p["episodes"]) for p in res["Ledger"]] == [(500, 0.0, 1), (1000, 1.0, 1)]
+    md = (out / "curve.md").read_text()
+    assert "**Oracle**" in md and "| 1000 | 4 | 2 | 100.0 | 50.0 | - | - | 75.0 |" in md
+    assert os.path.getsize(out / "curve.png") > 1000
+    bad = tmp_path / "scripted"
+    bad.mkdir()
+    rec = _ep("PickXtimes", 0, 1, "oracle", True)
+    del rec["checkpoint"]
+    R.append_episode(str(bad / "episodes.jsonl"), rec)
+    assert main([str(bad), "--out", str(tmp_path / "c2")]) == 2
+    assert "no 'checkpoint'" in capsys.readouterr().err

@@ -3,7 +3,8 @@
 A child process (``XLA_FLAGS=--xla_force_host_platform_device_count=4`` must be set before JAX
 starts) runs the jitted step of config ``tiny`` (float32, batch 4, frames rendered inside the
 step) on a 1-device mesh and on a 4-device mesh with every divisible parameter, optimiser and
-EMA array sharded (FSDP with no size floor), from the same weights and batches.
+EMA array sharded (FSDP with no size floor), from the same weights and batches; and on the 4-device
+mesh with the frames rendered by a program of their own before the step (``images="device-apart"``).
 """
 import json
 import os
@@ -43,6 +44,21 @@ for n in (1, 4):
         losses.append(float(m["loss"]))
     out[n] = dict(losses=losses, sharded=sum(not x.sharding.is_fully_replicated for x in jax.tree.leaves(state)))
     weights[n] = np.concatenate([np.ravel(np.asarray(x)) for x in jax.tree.leaves(state["params"])])
+# the frames rendered apart from the step (``images="device-apart"``) on the 4-device mesh
+from ledger_jax.train import images as IM
+mesh = Mesh(np.asarray(jax.devices()[:4]), (SH.AXIS,))
+tables = jax.device_put(src.tables, SH.replicated(mesh))
+images = IM.ApartImages(src, tcfg.batch, mesh)
+first = SH.global_batch(feeder.batch(0)[0], mesh, tcfg.batch)
+images.compile(tables, first)
+_, _, j_init, j_step = L.compiled(L.step_key(tcfg), cfg, None, mesh, 0, L._structure(images.image_batch(first, tables)))
+state = j_init(*L.initial_params(tcfg, cfg))
+losses = []
+for s in range(2):
+    b = images(SH.global_batch(feeder.batch(s)[0], mesh, tcfg.batch), tables)
+    state, m = j_step(state, b, None)
+    losses.append(float(m["loss"]))
+out["apart"] = dict(losses=losses, front_sharded=not b.front.sharding.is_fully_replicated)
 out["weights_diff"] = float(np.abs(weights[4] - weights[1]).max())
 out["weights_moved"] = float(np.abs(weights[1] - init).max())
 print(json.dumps(out))
@@ -65,3 +81,6 @@ def test_four_devices_give_the_one_device_losses(tmp_path):
     # update of ~lr either way), far less than the steps moved them
     assert out["weights_diff"] < out["weights_moved"] / 4
     assert abs(one["losses"][1] - one["losses"][0]) > 1e-4   # step 2 saw updated weights
+    # rendered apart from the step, the images split over the 4 devices as the batch is: the same losses
+    assert out["apart"]["front_sharded"]
+    np.testing.assert_allclose(out["apart"]["losses"], one["losses"], rtol=2e-5)

@@ -152,6 +152,11 @@ def test_curve_groups_by_checkpoint_step_and_row(tmp_path, capsys):
         runs.append(str(d))
         led = tmp_path / f"ledger{step}.jsonl"          # an episodes file of another row
         R.append_episode(str(led), _ep("VideoUnmask", 0, step, "ledger", step == 1000))
+        if step == 1000:                                  # as kept in docs/bench
+            with open(led, "rb") as f, gzip.open(str(led) + ".gz", "wb") as g:
+                g.write(f.read())
+            os.remove(led)
+            led = str(led) + ".gz"
         runs.append(str(led))
     out = tmp_path / "curve"
     assert main(runs + ["--out", str(out), "--json"]) == 0

@@ -12,6 +12,7 @@ Host code only; no JAX.
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import sys
@@ -24,10 +25,14 @@ ROW_NAMES = {"oracle": "Oracle", "ledger": "Ledger", "tracker-only": "Tracker", 
 
 
 def load(path: str) -> List[Dict[str, Any]]:
-    """Episode records of a sweep directory (merged file and part files) or an episodes file, each
+    """Episode records of a sweep directory (merged file and part files) or an episodes file
+    (``.jsonl``, or ``.jsonl.gz`` as kept in docs/bench), each
     (planner, step, episode) once."""
     if os.path.isdir(path):
         recs = DI.read_all(path)
+    elif path.endswith(".gz") and os.path.exists(path):
+        with gzip.open(path, "rt", encoding="utf-8") as f:
+            recs = [json.loads(line) for line in f if line.strip()]
     elif os.path.exists(path):
         recs = R.read_episodes(path)
     else:

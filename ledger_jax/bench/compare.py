@@ -28,6 +28,12 @@ from ledger_jax import results as R
 
 def load(path: str) -> Dict[Tuple, Dict[str, Any]]:
     """Episode records by key from a sweep directory (merged file and part files) or a .jsonl file."""
+    return {R.episode_key(r): r for r in records(path)}
+
+
+def records(path: str) -> List[Dict[str, Any]]:
+    """Episode records of a sweep directory (merged file and part files, one per key) or of an
+    episodes file (``.jsonl``, or ``.jsonl.gz`` as kept in docs/bench)."""
     if os.path.isdir(path):
         recs = DI.read_all(path)
     elif path.endswith(".gz") and os.path.exists(path):
@@ -37,7 +43,7 @@ def load(path: str) -> Dict[Tuple, Dict[str, Any]]:
         recs = R.read_episodes(path)
     else:
         raise FileNotFoundError(f"{path}: no such sweep directory or episodes file")
-    return {R.episode_key(r): r for r in recs}
+    return recs
 
 
 def outcome(rec: Mapping[str, Any]) -> Tuple:

@@ -12,33 +12,22 @@ Host code only; no JAX.
 from __future__ import annotations
 
 import argparse
-import gzip
 import json
 import os
 import sys
 from typing import Any, Dict, List, Mapping, Sequence
 
-from ledger_jax import distributed as DI
 from ledger_jax import results as R
+from ledger_jax.bench.compare import records
 
 ROW_NAMES = {"oracle": "Oracle", "ledger": "Ledger", "tracker-only": "Tracker", "none": "FrameSamp"}
 
 
 def load(path: str) -> List[Dict[str, Any]]:
-    """Episode records of a sweep directory (merged file and part files) or an episodes file
-    (``.jsonl``, or ``.jsonl.gz`` as kept in docs/bench), each
-    (planner, step, episode) once."""
-    if os.path.isdir(path):
-        recs = DI.read_all(path)
-    elif path.endswith(".gz") and os.path.exists(path):
-        with gzip.open(path, "rt", encoding="utf-8") as f:
-            recs = [json.loads(line) for line in f if line.strip()]
-    elif os.path.exists(path):
-        recs = R.read_episodes(path)
-    else:
-        raise FileNotFoundError(f"{path}: no such sweep directory or episodes file")
+    """Episode records of a sweep directory or episodes file (``compare.records``), each (planner,
+    step, episode) once."""
     seen = {}
-    for r in recs:
+    for r in records(path):
         seen[(r.get("planner"), checkpoint_step(r)) + tuple(R.episode_key(r))] = r
     return list(seen.values())
 

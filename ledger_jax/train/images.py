@@ -94,10 +94,13 @@ class ApartImages:
                                              tree)
         jobs = [(fn, abstract(self._args(i, tables, batch))) for fn, (i, _) in self._pieces]
         n = threads or len(jobs)
+        def build(job):
+            lowered = job[0].lower(*job[1])
+            return lowered.out_info, lowered.compile()
         with cf.ThreadPoolExecutor(max_workers=max(1, n)) as pool:
-            self._exe = list(pool.map(lambda job: job[0].lower(*job[1]).compile(), jobs))
-        parts = [jax.eval_shape(fn, *args) for fn, args in jobs]
-        self._join_exe = self._join.lower(parts).compile()
+            built = list(pool.map(build, jobs))
+        self._exe = [exe for _, exe in built]
+        self._join_exe = self._join.lower([out for out, _ in built]).compile()
         return time.perf_counter() - t0
 
     def __call__(self, batch: Batch, tables) -> Batch:

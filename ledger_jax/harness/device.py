@@ -41,6 +41,7 @@ from envs.tasks.demo import demo_next, demo_over
 from ledger_jax import sharding as SH
 from ledger_jax.ledger import boundaries as BD
 from ledger_jax.ledger import tracker as TR
+from ledger_jax.ledger.perception import frame_key
 
 EXEC_DONE_FALLBACK = 20      # control steps after the policy finished its step with no boundary event
 EXIT_DIV = 8                 # early exit: a chunk ends once 1 / EXIT_DIV of its running slots stopped
@@ -76,6 +77,7 @@ class Loop:
     record_video: bool
     demo_frames: bool = False  # the demonstration's world poses are recorded (a video captioner's frames)
     bcfg: BD.BoundaryConfig = BD.BoundaryConfig()
+    track_after: bool = False  # the tracker runs after the chunk (``track``), over the poses the chunk records
 
     @property
     def task(self):
@@ -134,7 +136,10 @@ def step(loop: Loop, sl: Slot, i=0):
         s2 = _where(over, env.end_demo(ep, s2), s2)
     else:
         over = jnp.bool_(False)
-    trk = loop.perception.step(sl.trk, sl.seen, ep, s2, (i % every) == 0)
+    if loop.track_after:     # only the clock inside the chunk; ``track`` runs the tracker afterwards
+        trk = sl.trk.replace(t=sl.trk.t + 1)
+    else:
+        trk = loop.perception.step(sl.trk, sl.seen, ep, s2, (i % every) == 0)
     bnd, _ = BD.boundary_step(loop.bcfg, sl.bnd, s2.obs.grip, s2.obs.tcp_pos)
     rollout = ~in_demo
     since = jnp.where(rollout & done & ~bnd.done, sl.since_done + 1, 0)
@@ -167,6 +172,8 @@ def record(loop: Loop, sl: Slot, out: Slot, frozen) -> Dict[str, Any]:
         rec.update(trk_xy=sl.trk.position, trk_ok=sl.trk.visible)
     if loop.demo_frames:
         rec.update(xpos=sl.s.phys.xpos, xquat=sl.s.phys.xquat, rgba=sl.s.rgba)
+    if loop.track_after:     # what ``track`` needs: the poses after the step, where the slot stepped
+        rec["obs"] = dict(stepped=~frozen, xpos=out.s.phys.xpos, xquat=out.s.phys.xquat, rgba=out.s.rgba)
     if loop.record_video:
         rec["video"] = dict(stepped=~frozen, xpos=out.s.phys.xpos, xquat=out.s.phys.xquat, rgba=out.s.rgba,
                             pos=out.trk.position, vis=out.trk.visible, cov=out.trk.covered_since)
@@ -206,6 +213,33 @@ def chunk(loop: Loop, slots: Slot, stop_after):
     n, slots, rec, _ = jax.lax.while_loop(lambda c: (c[0] < loop.K) & c[3], body,
                                           (jnp.int32(0), slots, rec0, jnp.bool_(True)))
     return slots, rec, n
+
+
+def track(loop: Loop, slots: Slot, rec, n):
+    """The tracker over a chunk that ran with ``track_after``: per chunk step k < n, every slot's
+    ``perception.step`` on the frame of the poses the chunk recorded (observation steps, ``k % every
+    == 0``) or its ``skip``, kept where the slot stepped, as the chunk would have done. Returns the
+    slots with their tracks and the record with its track columns filled in."""
+    per = loop.perception
+    every = int(per.every)
+    obs = rec.pop("obs")
+    trk0 = slots.trk.replace(t=slots.trk.t - jnp.sum(obs["stepped"] & (jnp.arange(loop.K) < n)[:, None], 0,
+                                                      dtype=slots.trk.t.dtype))
+
+    def body(trk, k):
+        o = jax.tree.map(lambda x: x[k], obs)
+        frames = lambda: jax.vmap(lambda t, p, q, c: per.tracker.step(t, per.camera.frame(p, q, c, frame_key(t.key, t.t))))(
+            trk, o["xpos"], o["xquat"], o["rgba"])
+        new = jax.lax.cond(k % every == 0, frames, lambda: jax.vmap(per.tracker.skip)(trk))
+        keep = o["stepped"] & (k < n)
+        out = jax.tree.map(lambda a, b: jnp.where(_bcast(keep, a), a, b), new, trk)
+        return out, (trk.position, trk.visible, out.position, out.visible, out.covered_since)
+    trk, (pre_p, pre_v, pos, vis, cov) = jax.lax.scan(body, trk0, jnp.arange(loop.K))
+    if "trk_xy" in rec:
+        rec.update(trk_xy=pre_p, trk_ok=pre_v)
+    if loop.record_video:
+        rec["video"].update(pos=pos, vis=vis, cov=cov)
+    return slots.replace(trk=trk), rec
 
 
 def select(mask, new: Slot, slots: Slot) -> Slot:

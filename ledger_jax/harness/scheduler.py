@@ -70,7 +70,9 @@ class TaskRunner:
         demo_ex = self.policy.executor if self.policy.executor is not None else Executor(self.env)
         self.loop = D.Loop(env=self.env, policy=self.policy, perception=self.perception, demo_ex=demo_ex, K=self.K,
                            record_video=self.record_video,
-                           demo_frames=task.has_demo and self.privilege.captioner == "vlm")
+                           demo_frames=task.has_demo and self.privilege.captioner == "vlm",
+                           track_after=bool(self.perception.renders) and jax.default_backend() == "cpu"
+                           and os.environ.get("LEDGER_JAX_TRACK_AFTER", "1") == "1")
         self.timing: Optional[RunTiming] = None
         shard = functools.partial(SH.over_episodes, mesh=self.mesh)
         loop = self.loop
@@ -79,6 +81,8 @@ class TaskRunner:
         renders = bool(self.perception.renders) and self.B >= D.RENDER_OPT_MIN_BATCH
         self._jit_chunk = self._program("chunk", shard(functools.partial(D.chunk, loop), in_axes=(0, None),
                                                        out_axes=(0, 1, None)), donate=(0,), renders=renders)
+        self._jit_track = (jax.jit(shard(functools.partial(D.track, loop), in_axes=(0, 1, None), out_axes=(0, 1)),
+                                   donate_argnums=(0,)) if loop.track_after else None)
         self._jit_fresh = self._program("fresh", shard(jax.vmap(functools.partial(D.fresh, loop)), in_axes=(0,) * 3,
                                                        out_axes=0), renders=renders)
         # Every unit that returns slots goes through ``_program``, so their outputs share one placement
@@ -179,6 +183,8 @@ class TaskRunner:
                 n_run = int(runnable.sum())
                 c0, t1 = tm.compile_s, time.time()
                 self.slots, rec, n = self._jit_chunk(self.slots, self._stop_after(n_run))
+                if self._jit_track is not None:
+                    self.slots, rec = self._jit_track(self.slots, rec, n)
                 n = int(n)                      # waits for the device: this times the chunk
                 self.env.physics.raise_pending_errors()   # C MuJoCo failed inside the chunk (cpu)
                 tm.chunk(n_run, n, time.time() - t1 - (tm.compile_s - c0))

@@ -71,8 +71,7 @@ class TaskRunner:
         self.loop = D.Loop(env=self.env, policy=self.policy, perception=self.perception, demo_ex=demo_ex, K=self.K,
                            record_video=self.record_video,
                            demo_frames=task.has_demo and self.privilege.captioner == "vlm",
-                           track_after=bool(self.perception.renders) and jax.default_backend() == "cpu"
-                           and os.environ.get("LEDGER_JAX_TRACK_AFTER", "1") == "1")
+                           track_after=bool(self.perception.renders) and track_after())
         self.timing: Optional[RunTiming] = None
         shard = functools.partial(SH.over_episodes, mesh=self.mesh)
         loop = self.loop
@@ -108,7 +107,7 @@ class TaskRunner:
         p = self.perception
         return (__name__, self.task.name, self.B, self.n_dev, self.K, *(getattr(self.cfg, f) for f in RUNNER_FIELDS),
                 self.policy.key, self.record_video, f"{type(p).__module__}.{type(p).__qualname__}", repr(p.cfg),
-                repr(self.loop.bcfg), jax.default_backend())
+                repr(self.loop.bcfg), jax.default_backend(), self.loop.track_after)
 
     def _program(self, name, fn, donate=(), renders=False):
         """``fn`` jitted: through the traced-program cache when this runner may use it."""
@@ -359,13 +358,21 @@ RUNNER_FIELDS = ("backend", "split", "decision_loop", "planner", "perception", "
                  "perception_every", "perception_shadows", "captioner")
 
 
+def track_after() -> bool:
+    """On a CPU the pixel tracker runs after each chunk, in a program of its own at full optimisation
+    (``device.track``: the closed loop's programs compile at XLA level 0, where the renderer runs
+    about 10x slower); ``LEDGER_JAX_TRACK_AFTER=0`` keeps it inside the chunk. Same records either way."""
+    return jax.default_backend() == "cpu" and os.environ.get("LEDGER_JAX_TRACK_AFTER", "1") == "1"
+
+
 def _runner(task, cfg, planner, policy, queue, env=None) -> Tuple[TaskRunner, int]:
     """The cached runner of a run of ``queue`` (built on first use) and its batch."""
     n_dev = SH.resolve(getattr(cfg, "devices", 1), cfg.batch)
     B = SH.round_up(min(cfg.batch, len(queue)), n_dev) if queue else cfg.batch
     if env is not None:
         return TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy, env=env), B
-    key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key)
+    key = (task.name, B, n_dev, *(getattr(cfg, f) for f in RUNNER_FIELDS), cfg.chunk, cfg.videos > 0, policy.key,
+           track_after())
     runner = _RUNNERS.get(key)
     if runner is None:
         runner = _RUNNERS.put(key, TaskRunner(task, dataclasses.replace(cfg, batch=B, devices=n_dev), planner, policy))

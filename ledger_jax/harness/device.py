@@ -41,7 +41,6 @@ from envs.tasks.demo import demo_next, demo_over
 from ledger_jax import sharding as SH
 from ledger_jax.ledger import boundaries as BD
 from ledger_jax.ledger import tracker as TR
-from ledger_jax.ledger.perception import frame_key
 
 EXEC_DONE_FALLBACK = 20      # control steps after the policy finished its step with no boundary event
 EXIT_DIV = 8                 # early exit: a chunk ends once 1 / EXIT_DIV of its running slots stopped
@@ -228,7 +227,7 @@ def track(loop: Loop, slots: Slot, rec, n):
 
     def body(trk, k):
         o = jax.tree.map(lambda x: x[k], obs)
-        frames = lambda: jax.vmap(lambda t, p, q, c: per.tracker.step(t, per.camera.frame(p, q, c, frame_key(t.key, t.t))))(
+        frames = lambda: jax.vmap(lambda t, p, q, c: per.tracker.step(t, per.frame(p, q, c, t.key, t.t)))(
             trk, o["xpos"], o["xquat"], o["rgba"])
         new = jax.lax.cond(k % every == 0, frames, lambda: jax.vmap(per.tracker.skip)(trk))
         keep = o["stepped"] & (k < n)

@@ -134,8 +134,13 @@ class PixelPerception:
     def n_tracks(self) -> int:
         return self.tracker.n_tracks
 
+    def frame(self, xpos, xquat, rgba, key, t):
+        """Device: the tracker's frame of one world's poses and colours at tick ``t`` (its relabelling
+        key from the episode's ``key``)."""
+        return self.camera.frame(xpos, xquat, rgba, frame_key(key, t))
+
     def _frame(self, s, key, t):
-        return self.camera.frame(s.phys.xpos, s.phys.xquat, s.rgba, frame_key(key, t))
+        return self.frame(s.phys.xpos, s.phys.xquat, s.rgba, key, t)
 
     # ------------------------------------------------------------------ device (single episode)
     def init(self, ep, s, cand, key):
